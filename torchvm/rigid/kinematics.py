@@ -150,7 +150,8 @@ def _point_jacobian(model: RigidBodyModel, kin: BodyKinematics, link: str, point
         return x.new_zeros(*batch, 6, model.nq)
     mask = _buf(model, "ancestors", x)[b]  # (n,)
     w, v0 = kin.S[..., :3], kin.S[..., 3:]
-    v = v0 + torch.linalg.cross(w, x.unsqueeze(-2))
+    w, x = torch.broadcast_tensors(w, x.unsqueeze(-2))
+    v = v0 + torch.linalg.cross(w, x)
     J = torch.cat((v, w), -1) * mask.unsqueeze(-1)  # (..., n, 6)
     return J.transpose(-1, -2).expand(*batch, 6, model.nq)
 

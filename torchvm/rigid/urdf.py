@@ -58,23 +58,30 @@ def load_robot(source: str | Path) -> RigidBodyModel:
 # Checking the file
 
 
-def _where(path: Path, el: etree._Element) -> str:
-    what = el.tag + (f" {el.get('name')!r}" if el.get("name") is not None else "")
-    return f"{path}:{el.sourceline}: {what}"
+def _where(path: Path, owner: etree._Element, el: etree._Element | None = None) -> str:
+    """``file:line: joint 'name'`` (and ``<tag>`` of a sub-element) for error messages."""
+    what = owner.tag + (f" {owner.get('name')!r}" if owner.get("name") is not None else "")
+    if el is not None and el is not owner:
+        what += f" <{el.tag}>"
+    return f"{path}:{(el if el is not None else owner).sourceline}: {what}"
 
 
-def _numbers(path: Path, el: etree._Element, attr: str, count: int, default: str | None) -> list[float]:
+def _numbers(
+    path: Path, owner: etree._Element, el: etree._Element, attr: str, count: int, default: str | None
+) -> list[float]:
+    """Parse ``count`` finite numbers from attribute ``attr`` of ``el`` (inside ``owner``)."""
+    where = _where(path, owner, el)
     text = el.get(attr, default)
     if text is None:
-        raise ValueError(f"{_where(path, el)}: missing attribute {attr!r}")
+        raise ValueError(f"{where}: missing attribute {attr!r}")
     try:
         values = [float(t) for t in text.split()]
     except ValueError:
-        raise ValueError(f"{_where(path, el)}: attribute {attr}={text!r} is not a list of numbers") from None
+        raise ValueError(f"{where}: attribute {attr}={text!r} is not a list of numbers") from None
     if len(values) != count:
-        raise ValueError(f"{_where(path, el)}: attribute {attr}={text!r} needs {count} numbers")
+        raise ValueError(f"{where}: attribute {attr}={text!r} needs {count} numbers")
     if not all(math.isfinite(v) for v in values):
-        raise ValueError(f"{_where(path, el)}: attribute {attr}={text!r} has a non-finite number")
+        raise ValueError(f"{where}: attribute {attr}={text!r} has a non-finite number")
     return values
 
 
@@ -82,20 +89,21 @@ def _check_inertial(path: Path, link: etree._Element) -> None:
     inertial = link.find("inertial")
     if inertial is None:
         return
+    owner = link
     origin = inertial.find("origin")
     if origin is not None:
-        _numbers(path, origin, "xyz", 3, "0 0 0")
-        _numbers(path, origin, "rpy", 3, "0 0 0")
+        _numbers(path, owner, origin, "xyz", 3, "0 0 0")
+        _numbers(path, owner, origin, "rpy", 3, "0 0 0")
     mass_el = inertial.find("mass")
     if mass_el is None:
         raise ValueError(f"{_where(path, link)}: <inertial> has no <mass>")
-    (mass,) = _numbers(path, mass_el, "value", 1, None)
+    (mass,) = _numbers(path, link, mass_el, "value", 1, None)
     if mass < 0:
         raise ValueError(f"{_where(path, link)}: negative mass {mass}")
     inertia_el = inertial.find("inertia")
     if inertia_el is None:
         raise ValueError(f"{_where(path, link)}: <inertial> has no <inertia>")
-    v = {k: _numbers(path, inertia_el, k, 1, "0")[0] for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")}
+    v = {k: _numbers(path, link, inertia_el, k, 1, "0")[0] for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")}
     I = np.array([[v["ixx"], v["ixy"], v["ixz"]], [v["ixy"], v["iyy"], v["iyz"]], [v["ixz"], v["iyz"], v["izz"]]])
     eig = np.linalg.eigvalsh(I)
     tol = 1e-9 * max(1.0, float(np.abs(eig).max()))
@@ -144,19 +152,19 @@ def _check_urdf(path: Path) -> tuple[str, list[etree._Element], list[etree._Elem
         if child in child_of:
             raise ValueError(f"{_where(path, j)}: link {child!r} already has parent joint {child_of[child].get('name')!r}")
         child_of[child] = j
-        origin = j.find("origin")
+        origin, owner = j.find("origin"), j
         if origin is not None:
-            _numbers(path, origin, "xyz", 3, "0 0 0")
-            _numbers(path, origin, "rpy", 3, "0 0 0")
+            _numbers(path, owner, origin, "xyz", 3, "0 0 0")
+            _numbers(path, owner, origin, "rpy", 3, "0 0 0")
         axis = j.find("axis")
         if axis is not None and jtype != "fixed":
-            a = _numbers(path, axis, "xyz", 3, "1 0 0")
+            a = _numbers(path, j, axis, "xyz", 3, "1 0 0")
             if math.hypot(*a) < 1e-12:
                 raise ValueError(f"{_where(path, j)}: zero joint axis")
         limit = j.find("limit")
         if limit is not None and jtype in ("revolute", "prismatic"):
             for attr in ("lower", "upper"):
-                _numbers(path, limit, attr, 1, "0")
+                _numbers(path, j, limit, attr, 1, "0")
     roots = [n for n in names if n not in child_of]
     if len(roots) != 1:
         if not roots:
