@@ -146,7 +146,17 @@ def forward_dynamics(
     _check_q(model, q)
     _check_q(model, qd, "qd")
     _check_q(model, tau, "tau")
-    kin = body_kinematics(model, q)
+    return _forward_dynamics(model, body_kinematics(model, q), qd, tau, f_ext, gravity)
+
+
+def _forward_dynamics(
+    model: RigidBodyModel,
+    kin: BodyKinematics,
+    qd: Tensor,
+    tau: Tensor,
+    f_ext: Tensor | None = None,
+    gravity: Tensor | None = None,
+) -> Tensor:
     h = _rnea(model, kin, qd, None, gravity, f_ext)
     L = torch.linalg.cholesky(_crba(model, kin))
     return torch.cholesky_solve((tau - h).unsqueeze(-1), L).squeeze(-1)

@@ -1,0 +1,292 @@
+"""The closed loop: robot + virtual model controller + exogenous channels + performance output.
+
+State ``x = [q, q_c, q̇, q̇_c]`` (..., 2 (n_r + n_c)). The plant uses the true state; the controller
+measures ``q + n_q`` and ``q̇ + n_q̇``; exogenous forces act at robot points; a reference
+displacement moves every :class:`~torchvm.coordinates.Reference`. The raw performance input
+``w`` (..., n_w) is split into the channels in the order they are given and scaled by their
+weights (a diagonal ``W_w``).
+
+Energy audit (gravity compensated): the storage is
+``E = T_robot + T_structure + Σ V_springs`` (true state), and along any solution
+``dE/dt = P_supplied − P_dissipated`` with ``P_dissipated = Σ_dampers F·ż ≥ 0`` and
+``P_supplied`` = power of the exogenous forces + power injected by measurement noise
+(``q̇ᵀ Δu_r + q̇_cᵀ Δu_c``, Δ = noisy − noise-free control) + power through moving references.
+Hence ``E(t1) − E(t0) ≤ ∫ P_supplied``: see :meth:`ClosedLoop.power_balance` and
+:meth:`ClosedLoop.audit_dynamics`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from .components import PositiveParameter
+from .controller import Controller
+from .coordinates import Coordinate, MechanismState, mechanism_state
+from .rigid.dynamics import _forward_dynamics, _kinetic_energy
+
+__all__ = ["Channel", "Output", "ClosedLoop", "CHANNEL_KINDS"]
+
+CHANNEL_KINDS = ("force", "q_noise", "qd_noise", "reference")
+_ZERO_GRAVITY = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True, eq=False)
+class Channel:
+    """An exogenous input channel.
+
+    ``kind``: ``"force"`` (a force (N) on the robot at the point coordinate ``at``), ``"q_noise"``
+    / ``"qd_noise"`` (added to the measured robot q / q̇), ``"reference"`` (displacement of the
+    references, (3,)). ``weight``: scalar or per-element diagonal of this block of W_w.
+    """
+
+    kind: str
+    weight: float | Sequence[float] = 1.0
+    at: Coordinate | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class Output:
+    """A performance output block: ``source`` is a coordinate (its value z) or ``"control"``
+    (the virtual-mechanism torque u_vm on the robot); ``weight`` scalar or diagonal."""
+
+    source: Coordinate | str
+    weight: float | Sequence[float] = 1.0
+
+
+def _weight(w, dim: int, where: str) -> Tensor:
+    t = torch.as_tensor(w, dtype=torch.float64)
+    if t.ndim == 0:
+        t = t.expand(dim).clone()
+    if t.shape != (dim,):
+        raise ValueError(f"{where}: weight must be a scalar or have {dim} entries, got shape {tuple(t.shape)}")
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{where}: weight must be finite, got {t.tolist()}")
+    return t
+
+
+class ClosedLoop(nn.Module):
+    """Robot and controller in feedback, with exogenous channels and a performance output.
+
+    Args:
+        controller: the :class:`~torchvm.controller.Controller` (its robot is the plant).
+        q0: initial robot configuration (n_r,) or per-scenario (B, n_r).
+        channels: ``{name: Channel}``; the raw input w concatenates them in this order.
+        outputs: ``{name: Output}``; y concatenates them in this order.
+        qd0, qc0, qcd0: initial robot velocity and virtual-structure state (default zero).
+        tunable: ``{name: PositiveParameter}`` exported by the tuner (default: every positive
+            parameter of the controller, named ``component.parameter``).
+        plant_gravity: gravity acting on the robot (default (0, 0, −9.81)).
+
+    Attributes: ``n_w``, ``n_y``, ``channels`` (name → slice of w), ``outputs_slices``,
+    ``tunable`` (ModuleDict), ``n_r``, ``n_c``.
+    """
+
+    def __init__(
+        self,
+        controller: Controller,
+        q0: Sequence[float] | Tensor,
+        channels: Mapping[str, Channel] | None = None,
+        outputs: Mapping[str, Output] | None = None,
+        qd0: Sequence[float] | Tensor | None = None,
+        qc0: Sequence[float] | Tensor | None = None,
+        qcd0: Sequence[float] | Tensor | None = None,
+        tunable: Mapping[str, PositiveParameter] | None = None,
+        plant_gravity: Tensor | None = None,
+    ):
+        super().__init__()
+        self.controller = controller
+        self.robot = controller.robot
+        self.n_r = self.robot.nq
+        self.n_c = controller.structure.nq if controller.structure is not None else 0
+        self.plant_gravity = plant_gravity
+        dims = {"q_noise": self.n_r, "qd_noise": self.n_r, "reference": 3}
+        self.channel_specs = dict(channels or {})
+        self.channels: dict[str, slice] = {}
+        self.ports = nn.ModuleDict()
+        start = 0
+        for name, ch in self.channel_specs.items():
+            if ch.kind not in CHANNEL_KINDS:
+                raise ValueError(f"channel {name!r}: unknown kind {ch.kind!r} (kinds: {', '.join(CHANNEL_KINDS)})")
+            if ch.kind == "force":
+                if ch.at is None or not ch.at.uses_robot or ch.at.uses_structure:
+                    raise ValueError(f"channel {name!r}: a force channel needs `at`, a coordinate on the robot")
+                ch.at.check(self.robot, controller.structure)
+                self.ports[name] = ch.at
+                dim = ch.at.dim
+            else:
+                if ch.at is not None:
+                    raise ValueError(f"channel {name!r}: `at` only applies to force channels")
+                if ch.kind in (c.kind for n, c in self.channel_specs.items() if n != name and c.kind != "force"):
+                    raise ValueError(f"channel {name!r}: only one {ch.kind!r} channel is allowed")
+                dim = dims[ch.kind]
+            self.register_buffer(f"_w_{name}", _weight(ch.weight, dim, f"channel {name!r}"))
+            self.channels[name] = slice(start, start + dim)
+            start += dim
+        self.n_w = start
+        self.output_specs = dict(outputs or {})
+        self.outputs_slices: dict[str, slice] = {}
+        self.output_coordinates = nn.ModuleDict()
+        start = 0
+        for name, out in self.output_specs.items():
+            if isinstance(out.source, Coordinate):
+                out.source.check(self.robot, controller.structure)
+                self.output_coordinates[name] = out.source
+                dim = out.source.dim
+            elif out.source == "control":
+                dim = self.n_r
+            else:
+                raise ValueError(f"output {name!r}: source must be a Coordinate or 'control', got {out.source!r}")
+            self.register_buffer(f"_y_{name}", _weight(out.weight, dim, f"output {name!r}"))
+            self.outputs_slices[name] = slice(start, start + dim)
+            start += dim
+        self.n_y = start
+        self.register_buffer("q0", self._initial("q0", q0, self.n_r))
+        self.register_buffer("qd0", self._initial("qd0", qd0, self.n_r))
+        self.register_buffer("qc0", self._initial("qc0", qc0, self.n_c))
+        self.register_buffer("qcd0", self._initial("qcd0", qcd0, self.n_c))
+        self.tunable = nn.ModuleDict(dict(tunable) if tunable is not None else {
+            k.replace(".", "/"): v for k, v in controller.tunable().items()
+        })
+
+    @staticmethod
+    def _initial(name: str, value, n: int) -> Tensor:
+        t = torch.zeros(n, dtype=torch.float64) if value is None else torch.as_tensor(value, dtype=torch.float64)
+        if t.shape[-1:] != (n,) or t.ndim > 2:
+            raise ValueError(f"{name} must have shape ({n},) or (batch, {n}), got {tuple(t.shape)}")
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name} must be finite, got {t.tolist()}")
+        return t
+
+    # ------------------------------------------------------------------------------------
+    @property
+    def n_x(self) -> int:
+        return 2 * (self.n_r + self.n_c)
+
+    def initial_state(self, batch: int) -> Tensor:
+        """Initial states (batch, n_x) in the dtype/device of the controller's parameters."""
+        like = next(iter(self.parameters()), self.q0)
+        parts = []
+        for t in (self.q0, self.qc0, self.qd0, self.qcd0):
+            if t.ndim == 2 and t.shape[0] not in (1, batch):
+                raise ValueError(f"initial state has {t.shape[0]} rows but the batch has {batch} scenarios")
+            parts.append(t.to(like).expand(batch, t.shape[-1]))
+        return torch.cat(parts, -1)
+
+    def split(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``x`` (..., n_x) -> ``(q, q_c, q̇, q̇_c)``."""
+        if x.shape[-1] != self.n_x:
+            raise ValueError(f"state must have shape (..., {self.n_x}), got {tuple(x.shape)}")
+        r, c = self.n_r, self.n_c
+        return x[..., :r], x[..., r : r + c], x[..., r + c : 2 * r + c], x[..., 2 * r + c :]
+
+    def _inputs(self, w: Tensor | None, w_dot: Tensor | None, x: Tensor) -> dict[str, Tensor]:
+        if w is None:
+            if self.n_w:
+                raise ValueError(f"this closed loop has inputs {list(self.channels)}: pass w (..., {self.n_w})")
+            return {}
+        if w.shape[-1] != self.n_w:
+            raise ValueError(f"w must have shape (..., {self.n_w}) for channels {self.channels}, got {tuple(w.shape)}")
+        out: dict[str, Tensor] = {}
+        for name, sl in self.channels.items():
+            weight = getattr(self, f"_w_{name}").to(w)
+            kind = self.channel_specs[name].kind
+            out[name] = w[..., sl] * weight
+            if kind == "reference" and w_dot is not None:
+                out["reference_rate"] = w_dot[..., sl] * weight
+        return out
+
+    def _kind(self, inputs: dict[str, Tensor], kind: str) -> Tensor | None:
+        for name, ch in self.channel_specs.items():
+            if ch.kind == kind:
+                return inputs[name]
+        return None
+
+    def _states(self, x: Tensor, inputs: dict[str, Tensor]) -> tuple[MechanismState, MechanismState]:
+        q, qc, qd, qcd = self.split(x)
+        structure = self.controller.structure_model()
+        ref, ref_rate = self._kind(inputs, "reference"), inputs.get("reference_rate")
+        true = mechanism_state(self.robot, q, qd, structure, qc, qcd, ref, ref_rate)
+        nq, nqd = self._kind(inputs, "q_noise"), self._kind(inputs, "qd_noise")
+        if nq is None and nqd is None:
+            return true, true
+        qm = q if nq is None else q + nq
+        qdm = qd if nqd is None else qd + nqd
+        return true, mechanism_state(self.robot, qm, qdm, structure, qc, qcd, ref, ref_rate)
+
+    def _port_torque(self, s: MechanismState, inputs: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """Joint torque of the exogenous forces and their power at the true state ``s``."""
+        tau = torch.zeros_like(s.qd)
+        power = s.q.new_zeros(s.q.shape[:-1])
+        for name, coord in self.ports.items():
+            v = coord.evaluate(s)
+            d = inputs[name]
+            tau = tau + (v.J_r.transpose(-1, -2) @ d.unsqueeze(-1)).squeeze(-1)
+            power = power + (d * v.zd).sum(-1)
+        return tau, power
+
+    def _output(self, s: MechanismState, u_vm: Tensor) -> Tensor:
+        parts = []
+        for name, out in self.output_specs.items():
+            weight = getattr(self, f"_y_{name}").to(s.q)
+            value = u_vm if isinstance(out.source, str) else self.output_coordinates[name].evaluate(s).z
+            parts.append(value * weight)
+        if not parts:
+            return s.q.new_zeros(*s.q.shape[:-1], 0)
+        return torch.cat(parts, -1)
+
+    def dynamics(self, t: Tensor, x: Tensor, w: Tensor | None = None, w_dot: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``(ẋ (..., n_x), y (..., n_y))`` at time ``t`` for raw input ``w`` (..., n_w) and, when a
+        reference channel exists, its time derivative ``w_dot`` (needed by components on
+        references that use velocities; zero if omitted)."""
+        inputs = self._inputs(w, w_dot, x)
+        true, meas = self._states(x, inputs)
+        u_r, u_c, u_vm = self.controller.forces(meas)
+        tau_d, _ = self._port_torque(true, inputs)
+        qdd = _forward_dynamics(self.robot, true.kin, true.qd, u_r + tau_d, gravity=self.plant_gravity)
+        batch = qdd.shape[:-1]
+        if self.n_c:
+            zero_g = true.qc.new_tensor(_ZERO_GRAVITY)
+            qcdd = _forward_dynamics(true.structure, true.kin_c, true.qcd, u_c.expand(*batch, self.n_c), gravity=zero_g)
+        else:
+            qcdd = qdd.new_zeros(*batch, 0)
+        xdot = torch.cat((true.qd.expand(*batch, self.n_r), true.qcd.expand(*batch, self.n_c), qdd, qcdd), -1)
+        return xdot, self._output(true, u_vm)
+
+    forward = dynamics
+
+    # ------------------------------------------------------------------------------------
+    def storage(self, t: Tensor, x: Tensor, w: Tensor | None = None) -> Tensor:
+        """Closed-loop storage ``E`` (...,): robot and virtual-structure kinetic energy plus
+        spring energies (gravity is compensated, so the robot's potential does not enter)."""
+        inputs = self._inputs(w, None, x)
+        true, _ = self._states(x, inputs)
+        E = _kinetic_energy(self.robot, true.kin, true.qd) + self.controller.storage(true)
+        if self.n_c:
+            E = E + _kinetic_energy(true.structure, true.kin_c, true.qcd)
+        return E
+
+    def power_balance(self, t: Tensor, x: Tensor, w: Tensor | None = None, w_dot: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``(P_supplied, P_dissipated)`` (...,) at time ``t``; see the module docstring."""
+        inputs = self._inputs(w, w_dot, x)
+        true, meas = self._states(x, inputs)
+        _, power = self._port_torque(true, inputs)
+        if meas is not true:
+            ur_m, uc_m, _ = self.controller.forces(meas)
+            ur_t, uc_t, _ = self.controller.forces(true)
+            power = power + ((ur_m - ur_t) * true.qd).sum(-1)
+            if self.n_c:
+                power = power + ((uc_m - uc_t) * true.qcd).sum(-1)
+        power = power + self.controller.reference_power(true)
+        return power, self.controller.dissipation(true)
+
+    def audit_dynamics(self, t: Tensor, xa: Tensor, w: Tensor | None = None, w_dot: Tensor | None = None) -> Tensor:
+        """Derivative of ``[x, ∫P_supplied, ∫P_dissipated]`` (..., n_x + 2), for checking
+        ``E(t1) − E(t0) = ∫P_supplied − ∫P_dissipated ≤ ∫P_supplied`` on a rollout."""
+        x = xa[..., : self.n_x]
+        xdot, _ = self.dynamics(t, x, w, w_dot)
+        supplied, dissipated = self.power_balance(t, x, w, w_dot)
+        return torch.cat((xdot, supplied.unsqueeze(-1), dissipated.unsqueeze(-1)), -1)

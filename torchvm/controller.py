@@ -1,0 +1,204 @@
+"""The virtual model controller: virtual structure + components on coordinates + gravity
+compensation.
+
+Every component sits on a coordinate (``torchvm.coordinates``). Springs and dampers may sit
+anywhere — between robot and virtual structure or reference (interface components), on the
+robot alone (e.g. joint dampers) or inside the virtual structure; inerters only between a point
+of the virtual structure and ground. The control law is::
+
+    u_r = g(q) − Σ_k J_r,kᵀ F_k        (robot joint torques)
+    u_c =      − Σ_k J_c,kᵀ F_k        (virtual-structure generalized forces)
+
+with ``F_k`` the force carried by component k (``Spring.force(z)``, ``Damper.force(z, ż)``) and
+``g`` the gravity torque of the robot model. Since springs store ``V_k(z)`` and dampers dissipate
+``F_k·ż ≥ 0``, the controller is passive (see :meth:`Controller.storage` and
+:meth:`Controller.dissipation`).
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import torch
+from torch import Tensor, nn
+
+from .components import Damper, Inerter, PositiveParameter, Spring
+from .coordinates import Coordinate, CoordinateValue, Difference, MechanismState, StructurePoint, WorldPoint
+from .rigid.dynamics import _rnea
+from .rigid.model import RigidBodyModel
+from .structures import with_point_masses
+
+__all__ = ["Controller"]
+
+
+def _inerter_point(name: str, coord: Coordinate) -> StructurePoint:
+    """The virtual-structure point of an inerter to ground; raise for anything else."""
+    if isinstance(coord, StructurePoint):
+        return coord
+    if isinstance(coord, Difference) and isinstance(coord.a, StructurePoint) and isinstance(coord.b, WorldPoint):
+        return coord.a
+    if coord.uses_robot:
+        raise ValueError(
+            f"inerter {name!r} is attached to the robot; inerters may only connect a virtual-structure "
+            "point to ground (robot accelerations are not available to the controller)"
+        )
+    raise ValueError(
+        f"inerter {name!r}: its coordinate must be a StructurePoint (to ground) or "
+        f"Difference(StructurePoint, WorldPoint), got {type(coord).__name__}"
+    )
+
+
+class Controller(nn.Module):
+    """A virtual mechanism acting on ``robot``.
+
+    Args:
+        robot: the robot model (gravity compensation and coordinates use it).
+        components: ``{name: (coordinate, component)}``; a coordinate object may be shared by
+            several components (it is then evaluated once per call).
+        structure: the virtual structure (or ``None``); its inertia matrix, with the inerters
+            folded in, must be positive definite.
+        gravity_compensation: add ``g(q)`` of the robot model to ``u_r``.
+        gravity: gravity vector used for the compensation (default (0, 0, −9.81)).
+
+    Raises ``ValueError``/``TypeError`` naming the component for unknown links or joints, an
+    inerter attached to the robot, a per-axis parameter whose size is not the coordinate's, an
+    unknown component type, or a singular virtual-structure inertia.
+    """
+
+    def __init__(
+        self,
+        robot: RigidBodyModel,
+        components: Mapping[str, tuple[Coordinate, nn.Module]],
+        structure: RigidBodyModel | None = None,
+        gravity_compensation: bool = True,
+        gravity: Tensor | None = None,
+    ):
+        super().__init__()
+        self.robot = robot
+        self.structure = structure
+        self.gravity_compensation = gravity_compensation
+        self.gravity = gravity
+        self.components = nn.ModuleDict()
+        self.coordinates = nn.ModuleDict()
+        self._inerters: list[tuple[str, StructurePoint]] = []
+        for name, (coord, comp) in components.items():
+            if not isinstance(coord, Coordinate):
+                raise TypeError(f"component {name!r}: {coord!r} is not a Coordinate")
+            if not isinstance(comp, (Spring, Damper, Inerter)):
+                raise TypeError(f"component {name!r}: {type(comp).__name__} is not a Spring, Damper or Inerter")
+            try:
+                coord.check(robot, structure)
+            except ValueError as e:
+                raise ValueError(f"component {name!r}: {e}") from None
+            for pname, param in comp.parameters_physical().items():
+                if param.per_axis and param.theta.shape[0] != coord.dim:
+                    raise ValueError(
+                        f"component {name!r}: per-axis {pname} has {param.theta.shape[0]} values "
+                        f"but its coordinate {type(coord).__name__} has size {coord.dim}"
+                    )
+            if isinstance(comp, Inerter):
+                point = _inerter_point(name, coord)
+                if comp.parameters_physical()["inertance"].per_axis:
+                    raise ValueError(f"inerter {name!r}: only a scalar inertance can connect a point to ground")
+                self._inerters.append((name, point))
+            self.components[name] = comp
+            self.coordinates[name] = coord
+        if structure is not None:
+            Mc = self._check_structure()
+            if not bool((torch.linalg.eigvalsh(Mc) > 0).all()):
+                raise ValueError(
+                    f"virtual structure {structure.name!r}: its inertia matrix at q_c = 0 is singular "
+                    f"(eigenvalues {torch.linalg.eigvalsh(Mc).tolist()}); give its bodies mass and inertia or attach inerters"
+                )
+
+    def _check_structure(self) -> Tensor:
+        from .rigid.dynamics import crba
+
+        model = self.structure_model()
+        with torch.no_grad():
+            return crba(model, model.mass.new_zeros(model.nq))
+
+    # ------------------------------------------------------------------------------------
+    def structure_model(self) -> RigidBodyModel | None:
+        """The virtual structure with its inerters folded in as point masses (differentiable in
+        the inertances)."""
+        if self.structure is None:
+            return None
+        masses = []
+        for name, point in self._inerters:
+            body = self.structure.link_body[self.structure.link_index(point.link)]
+            offset_R = self.structure.link_R[self.structure.link_index(point.link)]
+            offset_p = self.structure.link_p[self.structure.link_index(point.link)]
+            local = offset_p + offset_R @ point.point.to(offset_p)
+            masses.append((body, local, self.components[name].parameters_physical()["inertance"].value))
+        return with_point_masses(self.structure, masses)
+
+    def tunable(self) -> dict[str, PositiveParameter]:
+        """Every positive parameter, named ``component.parameter``."""
+        return {
+            f"{name}.{pname}": p
+            for name, comp in self.components.items()
+            for pname, p in comp.parameters_physical().items()
+        }
+
+    # ------------------------------------------------------------------------------------
+    def _values(self, s: MechanismState) -> dict[str, CoordinateValue]:
+        cache: dict[int, CoordinateValue] = {}
+        out = {}
+        for name, coord in self.coordinates.items():
+            if isinstance(self.components[name], Inerter):
+                continue
+            key = id(coord)
+            if key not in cache:
+                cache[key] = coord.evaluate(s)
+            out[name] = cache[key]
+        return out
+
+    def _component_forces(self, s: MechanismState) -> dict[str, tuple[CoordinateValue, Tensor]]:
+        out = {}
+        for name, v in self._values(s).items():
+            comp = self.components[name]
+            F = comp.force(v.z) if isinstance(comp, Spring) else comp.force(v.z, v.zd)
+            out[name] = (v, F)
+        return out
+
+    def forces(self, s: MechanismState) -> tuple[Tensor, Tensor, Tensor]:
+        """Control actions at the (measured) state ``s``: ``(u_r (..., n_r), u_c (..., n_c),
+        u_vm (..., n_r))`` where ``u_vm`` is the robot torque of the virtual mechanism alone
+        (``u_r`` without gravity compensation)."""
+        batch = torch.broadcast_shapes(s.q.shape[:-1], s.qc.shape[:-1])
+        u_vm = s.q.new_zeros(*batch, s.q.shape[-1])
+        u_c = s.q.new_zeros(*batch, s.qc.shape[-1])
+        for v, F in self._component_forces(s).values():
+            u_vm = u_vm - (v.J_r.transpose(-1, -2) @ F.unsqueeze(-1)).squeeze(-1)
+            if u_c.shape[-1]:
+                u_c = u_c - (v.J_c.transpose(-1, -2) @ F.unsqueeze(-1)).squeeze(-1)
+        u_r = u_vm
+        if self.gravity_compensation:
+            u_r = u_vm + _rnea(s.robot, s.kin, torch.zeros_like(s.qd), None, self.gravity, None)
+        return u_r, u_c, u_vm
+
+    def storage(self, s: MechanismState) -> Tensor:
+        """Energy stored in the springs (...,)."""
+        total = s.q.new_zeros(s.q.shape[:-1])
+        for name, v in self._values(s).items():
+            comp = self.components[name]
+            if isinstance(comp, Spring):
+                total = total + comp.energy(v.z)
+        return total
+
+    def dissipation(self, s: MechanismState) -> Tensor:
+        """Power dissipated by the dampers (...,), ``Σ F·ż ≥ 0``."""
+        total = s.q.new_zeros(s.q.shape[:-1])
+        for name, v in self._values(s).items():
+            comp = self.components[name]
+            if isinstance(comp, Damper):
+                total = total + comp.power(v.z, v.zd)
+        return total
+
+    def reference_power(self, s: MechanismState) -> Tensor:
+        """Power supplied through moving references, ``Σ F·z_t`` (...,)."""
+        total = s.q.new_zeros(s.q.shape[:-1])
+        for v, F in self._component_forces(s).values():
+            total = total + (F * v.z_t).sum(-1)
+        return total

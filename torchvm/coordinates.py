@@ -1,0 +1,345 @@
+"""Coordinates: where virtual components and exogenous forces attach.
+
+A coordinate maps the mechanism's configuration (robot ``q``, virtual-structure ``q_c``, time)
+to a vector ``z`` (..., d) and gives the Jacobians of its velocity::
+
+    ż = J_r q̇ + J_c q̇_c + z_t
+
+``J_r`` (..., d, n_r) for the robot, ``J_c`` (..., d, n_c) for the virtual structure and ``z_t``
+(..., d) the explicit time derivative (non-zero only for references r(t)). A force ``F`` carried
+by a component on ``z`` acts on the mechanism as the generalized forces ``−J_rᵀ F`` (robot) and
+``−J_cᵀ F`` (virtual structure); an exogenous force ``d`` applied *at* a point coordinate acts as
+``+J_rᵀ d``. All positions are in the world (root) frame.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from .rigid.kinematics import BodyKinematics, _link_pose, _point_jacobian, _point_position, body_kinematics
+from .rigid.model import RigidBodyModel
+
+__all__ = [
+    "MechanismState",
+    "CoordinateValue",
+    "Coordinate",
+    "RobotPoint",
+    "StructurePoint",
+    "WorldPoint",
+    "Reference",
+    "Difference",
+    "RobotJoints",
+    "StructureJoints",
+    "RCMError",
+    "AxisPointNearest",
+    "mechanism_state",
+]
+
+
+class MechanismState(NamedTuple):
+    """Everything a coordinate may read, at one instant, for a batch (...,).
+
+    ``robot``/``structure`` are the models (``structure`` may be ``None``); ``q``, ``qd`` (..., n_r);
+    ``qc``, ``qcd`` (..., n_c); ``kin``/``kin_c`` their body kinematics; ``reference`` (..., k)
+    the reference displacement r(t) and ``reference_rate`` its time derivative.
+    """
+
+    robot: RigidBodyModel
+    q: Tensor
+    qd: Tensor
+    kin: BodyKinematics
+    structure: RigidBodyModel | None
+    qc: Tensor
+    qcd: Tensor
+    kin_c: BodyKinematics | None
+    reference: Tensor | None
+    reference_rate: Tensor | None
+
+
+def mechanism_state(
+    robot: RigidBodyModel,
+    q: Tensor,
+    qd: Tensor,
+    structure: RigidBodyModel | None = None,
+    qc: Tensor | None = None,
+    qcd: Tensor | None = None,
+    reference: Tensor | None = None,
+    reference_rate: Tensor | None = None,
+) -> MechanismState:
+    """Build a :class:`MechanismState`, computing the body kinematics once."""
+    if qc is None:
+        qc = q.new_zeros(*q.shape[:-1], 0)
+        qcd = qc
+    kin_c = body_kinematics(structure, qc) if structure is not None else None
+    return MechanismState(robot, q, qd, body_kinematics(robot, q), structure, qc, qcd, kin_c, reference, reference_rate)
+
+
+class CoordinateValue(NamedTuple):
+    """``z`` (..., d), ``zd`` (..., d), ``J_r`` (..., d, n_r), ``J_c`` (..., d, n_c), ``z_t`` (..., d)."""
+
+    z: Tensor
+    zd: Tensor
+    J_r: Tensor
+    J_c: Tensor
+    z_t: Tensor
+
+
+def _velocity(J_r: Tensor, J_c: Tensor, s: MechanismState, z_t: Tensor) -> Tensor:
+    zd = (J_r @ s.qd.unsqueeze(-1)).squeeze(-1) + z_t
+    if J_c.shape[-1]:
+        zd = zd + (J_c @ s.qcd.unsqueeze(-1)).squeeze(-1)
+    return zd
+
+
+def _zeros_jac(z: Tensor, n: int) -> Tensor:
+    return z.new_zeros(*z.shape, n)
+
+
+class Coordinate(nn.Module):
+    """Base class. Subclasses implement :meth:`evaluate`; ``dim`` is the size d of ``z``;
+    ``uses_robot``/``uses_structure`` tell which Jacobians can be non-zero."""
+
+    dim: int = 3
+    uses_robot: bool = False
+    uses_structure: bool = False
+
+    def evaluate(self, s: MechanismState) -> CoordinateValue:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def check(self, robot: RigidBodyModel, structure: RigidBodyModel | None) -> None:
+        """Raise ``ValueError`` if the coordinate refers to links or joints the models lack."""
+
+
+def _as_buffer(module: nn.Module, name: str, value, tail: tuple[int, ...]) -> None:
+    """Register ``value`` (float64 unless already a tensor) as a buffer with trailing shape ``tail``."""
+    t = value if isinstance(value, Tensor) else torch.as_tensor(value, dtype=torch.float64)
+    if t.ndim < len(tail) or tuple(t.shape[t.ndim - len(tail):]) != tail:
+        raise ValueError(f"{type(module).__name__}: {name} must have shape (..., {', '.join(map(str, tail))}), got {tuple(t.shape)}")
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{type(module).__name__}: {name} must be finite, got {t.tolist()}")
+    module.register_buffer(name, t)
+
+
+class _LinkPoint(Coordinate):
+    def __init__(self, link: str, point: Sequence[float] | Tensor = (0.0, 0.0, 0.0)):
+        super().__init__()
+        self.link = link
+        _as_buffer(self, "point", point, (3,))
+
+    def _model(self, robot, structure):
+        return robot if self.uses_robot else structure
+
+    def check(self, robot, structure):
+        model = self._model(robot, structure)
+        where = "robot" if self.uses_robot else "virtual structure"
+        if model is None:
+            raise ValueError(f"{type(self).__name__}({self.link!r}): the controller has no virtual structure")
+        if self.link not in model.link_names:
+            raise ValueError(f"{type(self).__name__}: the {where} has no link {self.link!r}; links are {model.link_names}")
+
+    def evaluate(self, s: MechanismState) -> CoordinateValue:
+        model, kin = (s.robot, s.kin) if self.uses_robot else (s.structure, s.kin_c)
+        point = self.point.to(s.q)
+        z = _point_position(model, kin, self.link, point)
+        J = _point_jacobian(model, kin, self.link, point)[..., :3, :]
+        other = _zeros_jac(z, s.qc.shape[-1] if self.uses_robot else s.q.shape[-1])
+        J_r, J_c = (J, other) if self.uses_robot else (other, J)
+        z_t = torch.zeros_like(z)
+        return CoordinateValue(z, _velocity(J_r, J_c, s, z_t), J_r, J_c, z_t)
+
+
+class RobotPoint(_LinkPoint):
+    """World position (3,) of a point fixed on a robot link; ``point`` in the link frame."""
+
+    uses_robot = True
+
+
+class StructurePoint(_LinkPoint):
+    """World position (3,) of a point fixed on a virtual-structure link; ``point`` in its frame."""
+
+    uses_structure = True
+
+
+class WorldPoint(Coordinate):
+    """A fixed world point ``position`` (3,) or per-scenario (..., 3); zero Jacobians."""
+
+    def __init__(self, position: Sequence[float] | Tensor):
+        super().__init__()
+        _as_buffer(self, "position", position, (3,))
+
+    def evaluate(self, s: MechanismState) -> CoordinateValue:
+        z = self.position.to(s.q).expand(*torch.broadcast_shapes(self.position.shape[:-1], s.q.shape[:-1]), 3)
+        zero = torch.zeros_like(z)
+        return CoordinateValue(z, zero, _zeros_jac(z, s.q.shape[-1]), _zeros_jac(z, s.qc.shape[-1]), zero)
+
+
+class Reference(Coordinate):
+    """A time-varying reference ``r(t) = nominal + displacement(t)`` (3,), with the displacement
+    taken from the closed loop's ``reference`` channel (zero without one). ``nominal`` (3,) or
+    per-scenario (..., 3)."""
+
+    def __init__(self, nominal: Sequence[float] | Tensor):
+        super().__init__()
+        _as_buffer(self, "nominal", nominal, (3,))
+
+    def evaluate(self, s: MechanismState) -> CoordinateValue:
+        z = self.nominal.to(s.q).expand(*torch.broadcast_shapes(self.nominal.shape[:-1], s.q.shape[:-1]), 3)
+        z_t = torch.zeros_like(z)
+        if s.reference is not None:
+            z = z + s.reference
+            if s.reference_rate is not None:
+                z_t = z_t + s.reference_rate
+        return CoordinateValue(z, z_t, _zeros_jac(z, s.q.shape[-1]), _zeros_jac(z, s.qc.shape[-1]), z_t)
+
+
+class Difference(Coordinate):
+    """``z = a − b`` for two coordinates of the same size (e.g. the extension of a spring
+    between a robot point and a virtual-structure point)."""
+
+    def __init__(self, a: Coordinate, b: Coordinate):
+        super().__init__()
+        if a.dim != b.dim:
+            raise ValueError(f"Difference: coordinates of different sizes {a.dim} and {b.dim}")
+        self.a, self.b = a, b
+        self.dim = a.dim
+        self.uses_robot = a.uses_robot or b.uses_robot
+        self.uses_structure = a.uses_structure or b.uses_structure
+
+    def check(self, robot, structure):
+        self.a.check(robot, structure)
+        self.b.check(robot, structure)
+
+    def evaluate(self, s: MechanismState) -> CoordinateValue:
+        va, vb = self.a.evaluate(s), self.b.evaluate(s)
+        return CoordinateValue(*(x - y for x, y in zip(va, vb)))
+
+
+class _Joints(Coordinate):
+    def __init__(self, joints: Sequence[int | str]):
+        super().__init__()
+        self.joints = list(joints)
+        self.dim = len(self.joints)
+        if not self.joints:
+            raise ValueError(f"{type(self).__name__}: no joints given")
+
+    def _indices(self, model: RigidBodyModel | None) -> list[int]:
+        where = "robot" if self.uses_robot else "virtual structure"
+        if model is None:
+            raise ValueError(f"{type(self).__name__}: the controller has no virtual structure")
+        out = []
+        for j in self.joints:
+            if isinstance(j, str):
+                if j not in model.joint_names:
+                    raise ValueError(f"{type(self).__name__}: the {where} has no joint {j!r}; joints are {model.joint_names}")
+                out.append(model.joint_names.index(j))
+            else:
+                if not 0 <= int(j) < model.nq:
+                    raise ValueError(f"{type(self).__name__}: joint index {j} out of range for the {where} ({model.nq} joints)")
+                out.append(int(j))
+        return out
+
+    def check(self, robot, structure):
+        self._indices(robot if self.uses_robot else structure)
+
+    def evaluate(self, s: MechanismState) -> CoordinateValue:
+        model, q = (s.robot, s.q) if self.uses_robot else (s.structure, s.qc)
+        idx = self._indices(model)
+        z = q[..., idx]
+        sel = torch.eye(q.shape[-1], dtype=q.dtype, device=q.device)[idx].expand(*z.shape, q.shape[-1])
+        other = _zeros_jac(z, (s.qc if self.uses_robot else s.q).shape[-1])
+        J_r, J_c = (sel, other) if self.uses_robot else (other, sel)
+        z_t = torch.zeros_like(z)
+        return CoordinateValue(z, _velocity(J_r, J_c, s, z_t), J_r, J_c, z_t)
+
+
+class RobotJoints(_Joints):
+    """Robot joint positions ``q[joints]`` (by index or name)."""
+
+    uses_robot = True
+
+
+class StructureJoints(_Joints):
+    """Virtual-structure joint positions ``q_c[joints]`` (by index or name)."""
+
+    uses_structure = True
+
+
+def _frame(module: nn.Module, s: MechanismState) -> tuple[Tensor, Tensor]:
+    """World pose of ``link ∘ (frame_R, frame_p)`` on the robot."""
+    R, p = _link_pose(s.robot, s.kin, module.link)
+    fR, fp = module.frame_R.to(s.q), module.frame_p.to(s.q)
+    return R @ fR, p + (R @ fp.unsqueeze(-1)).squeeze(-1)
+
+
+def _frame_buffers(module: nn.Module, frame_R, frame_p) -> None:
+    _as_buffer(module, "frame_R", torch.eye(3, dtype=torch.float64) if frame_R is None else frame_R, (3, 3))
+    _as_buffer(module, "frame_p", (0.0, 0.0, 0.0) if frame_p is None else frame_p, (3,))
+
+
+class RCMError(Coordinate):
+    """The RCM error of paper Fig. 10: the x-y position (2,) of a fixed world point ``rcm`` in an
+    instrument frame fixed on a robot link (``link`` ∘ ``frame_R``, ``frame_p``), whose z axis is
+    the instrument axis; its norm is the distance from the RCM to the axis.
+
+    ``e = [Rᵀ (x_rcm − p)]_{xy}`` and ``ė = −[Rᵀ v_m]_{xy}`` with ``v_m`` the velocity of the link's
+    material point at the RCM, so ``J_r = −[Rᵀ J_v(material point at x_rcm)]_{xy}``.
+    """
+
+    dim = 2
+    uses_robot = True
+
+    def __init__(self, link: str, rcm: Sequence[float] | Tensor, frame_R=None, frame_p=None):
+        super().__init__()
+        self.link = link
+        _as_buffer(self, "rcm", rcm, (3,))
+        _frame_buffers(self, frame_R, frame_p)
+
+    def check(self, robot, structure):
+        if self.link not in robot.link_names:
+            raise ValueError(f"RCMError: the robot has no link {self.link!r}; links are {robot.link_names}")
+
+    def evaluate(self, s: MechanismState) -> CoordinateValue:
+        R, p = _frame(self, s)
+        x = self.rcm.to(s.q)
+        local = (R.transpose(-1, -2) @ (x - p).unsqueeze(-1)).squeeze(-1)
+        z = local[..., :2]
+        Rl, pl = _link_pose(s.robot, s.kin, self.link)
+        point_in_link = (Rl.transpose(-1, -2) @ (x - pl).unsqueeze(-1)).squeeze(-1)
+        Jv = _point_jacobian(s.robot, s.kin, self.link, point_in_link)[..., :3, :]
+        J_r = -(R.transpose(-1, -2) @ Jv)[..., :2, :]
+        z_t = torch.zeros_like(z)
+        J_c = _zeros_jac(z, s.qc.shape[-1])
+        return CoordinateValue(z, _velocity(J_r, J_c, s, z_t), J_r, J_c, z_t)
+
+
+class AxisPointNearest(Coordinate):
+    """The point of an instrument axis (the z axis of ``link`` ∘ frame) closest to a world point
+    ``target`` — where a force "at the RCM" acts on the instrument. ``z`` is its world position;
+    the Jacobian is that of the *material* point of the link currently there, which is what an
+    external force applied at that point does work on (``J_r`` is not dz/dq here)."""
+
+    uses_robot = True
+
+    def __init__(self, link: str, target: Sequence[float] | Tensor, frame_R=None, frame_p=None):
+        super().__init__()
+        self.link = link
+        _as_buffer(self, "target", target, (3,))
+        _frame_buffers(self, frame_R, frame_p)
+
+    def check(self, robot, structure):
+        if self.link not in robot.link_names:
+            raise ValueError(f"AxisPointNearest: the robot has no link {self.link!r}; links are {robot.link_names}")
+
+    def evaluate(self, s: MechanismState) -> CoordinateValue:
+        R, p = _frame(self, s)
+        axis = R[..., :, 2]
+        x = p + ((self.target.to(s.q) - p) * axis).sum(-1, keepdim=True) * axis
+        Rl, pl = _link_pose(s.robot, s.kin, self.link)
+        point_in_link = (Rl.transpose(-1, -2) @ (x - pl).unsqueeze(-1)).squeeze(-1)
+        J_r = _point_jacobian(s.robot, s.kin, self.link, point_in_link)[..., :3, :]
+        z_t = torch.zeros_like(x)
+        J_c = _zeros_jac(x, s.qc.shape[-1])
+        return CoordinateValue(x, _velocity(J_r, J_c, s, z_t), J_r, J_c, z_t)
