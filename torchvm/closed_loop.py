@@ -184,9 +184,7 @@ class ClosedLoop(nn.Module):
         return x[..., :r], x[..., r : r + c], x[..., r + c : 2 * r + c], x[..., 2 * r + c :]
 
     def _inputs(self, w: Tensor | None, w_dot: Tensor | None, x: Tensor) -> dict[str, Tensor]:
-        if w is None:
-            if self.n_w:
-                raise ValueError(f"this closed loop has inputs {list(self.channels)}: pass w (..., {self.n_w})")
+        if w is None:  # no exogenous input: every channel is zero
             return {}
         if w.shape[-1] != self.n_w:
             raise ValueError(f"w must have shape (..., {self.n_w}) for channels {self.channels}, got {tuple(w.shape)}")
@@ -202,7 +200,7 @@ class ClosedLoop(nn.Module):
     def _kind(self, inputs: dict[str, Tensor], kind: str) -> Tensor | None:
         for name, ch in self.channel_specs.items():
             if ch.kind == kind:
-                return inputs[name]
+                return inputs.get(name)
         return None
 
     def _states(self, x: Tensor, inputs: dict[str, Tensor]) -> tuple[MechanismState, MechanismState]:
@@ -222,6 +220,8 @@ class ClosedLoop(nn.Module):
         tau = torch.zeros_like(s.qd)
         power = s.q.new_zeros(s.q.shape[:-1])
         for name, coord in self.ports.items():
+            if name not in inputs:
+                continue
             v = coord.evaluate(s)
             d = inputs[name]
             tau = tau + (v.J_r.transpose(-1, -2) @ d.unsqueeze(-1)).squeeze(-1)
@@ -239,7 +239,8 @@ class ClosedLoop(nn.Module):
         return torch.cat(parts, -1)
 
     def dynamics(self, t: Tensor, x: Tensor, w: Tensor | None = None, w_dot: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """``(ẋ (..., n_x), y (..., n_y))`` at time ``t`` for raw input ``w`` (..., n_w) and, when a
+        """``(ẋ (..., n_x), y (..., n_y))`` at time ``t`` for raw input ``w`` (..., n_w) (``None``: all
+        channels zero) and, when a
         reference channel exists, its time derivative ``w_dot`` (needed by components on
         references that use velocities; zero if omitted)."""
         inputs = self._inputs(w, w_dot, x)

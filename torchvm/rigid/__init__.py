@@ -18,7 +18,7 @@ from .kinematics import (
     point_position,
 )
 from .model import Inertial, Joint, RigidBodyModel, build_model, origin_matrix
-from .urdf import bundled_urdf, load_robot
+from .urdf import UrdfTree, bundled_urdf, load_robot, read_urdf
 
 __all__ = [
     "DEFAULT_GRAVITY",
@@ -40,5 +40,7 @@ __all__ = [
     "point_jacobian",
     "point_position",
     "potential_energy",
+    "read_urdf",
     "rnea",
+    "UrdfTree",
 ]

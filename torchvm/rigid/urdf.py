@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from importlib import resources
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,7 @@ from lxml import etree
 
 from .model import MOVING_JOINTS, Inertial, Joint, RigidBodyModel, build_model
 
-__all__ = ["load_robot", "bundled_urdf", "BUNDLED"]
+__all__ = ["load_robot", "read_urdf", "UrdfTree", "bundled_urdf", "BUNDLED"]
 
 BUNDLED = {"panda": "panda.urdf"}
 _UNSUPPORTED = {"floating", "planar"}
@@ -30,6 +31,40 @@ def bundled_urdf(name: str) -> Path:
     return Path(str(resources.files("torchvm.rigid") / "data" / BUNDLED[name]))
 
 
+@dataclass(frozen=True)
+class UrdfTree:
+    """What :func:`read_urdf` finds in a file: the root link, every joint, the link inertials
+    and the order of the moving joints (pytorch-kinematics' chain order)."""
+
+    path: Path
+    name: str
+    root: str
+    joints: list[Joint]
+    inertials: dict[str, Inertial]
+    joint_order: list[str]
+
+    def build(self) -> RigidBodyModel:
+        return build_model(self.root, self.joints, self.inertials, self.joint_order, self.name, str(self.path))
+
+
+def read_urdf(source: str | Path) -> UrdfTree:
+    """Check and read a URDF (path or bundled name) without building the model; add joints or
+    inertials to the result (e.g. a payload) and call ``.build()``. Errors as :func:`load_robot`."""
+    if isinstance(source, str) and source in BUNDLED:
+        path = bundled_urdf(source)
+    else:
+        path = Path(source)
+    if not path.is_file():
+        raise FileNotFoundError(f"URDF file not found: {path}")
+    root, joint_els, link_els, name = _check_urdf(path)
+    joints, inertials = _read_numbers(path, joint_els, link_els)
+    order = _chain_joint_order(path)
+    moving = [j.name for j in joints if j.type != "fixed"]
+    if sorted(order) != sorted(moving):
+        raise ValueError(f"{path}: pytorch-kinematics found joints {order}, the file has {moving}")
+    return UrdfTree(path, name, root, joints, inertials, order)
+
+
 def load_robot(source: str | Path) -> RigidBodyModel:
     """Load a :class:`RigidBodyModel` from a URDF file path or a bundled name (``"panda"``).
 
@@ -38,20 +73,7 @@ def load_robot(source: str | Path) -> RigidBodyModel:
     planar), cycles or several roots, negative masses, inertias that are not positive
     semi-definite or violate the triangle inequality, and non-finite numbers.
     """
-    if isinstance(source, str) and source in BUNDLED:
-        path = bundled_urdf(source)
-    else:
-        path = Path(source)
-    if not path.is_file():
-        raise FileNotFoundError(f"URDF file not found: {path}")
-    root, joints, inertials = _check_urdf(path)
-    joints, inertials = _read_numbers(path, joints, inertials)
-    order = _chain_joint_order(path)
-    moving = [j.name for j in joints if j.type != "fixed"]
-    if sorted(order) != sorted(moving):
-        raise ValueError(f"{path}: pytorch-kinematics found joints {order}, the file has {moving}")
-    name = etree.parse(str(path)).getroot().get("name", path.stem)
-    return build_model(root, joints, inertials, joint_order=order, name=name, source=str(path))
+    return read_urdf(source).build()
 
 
 # --------------------------------------------------------------------------------------------
@@ -118,7 +140,7 @@ def _check_inertial(path: Path, link: etree._Element) -> None:
         )
 
 
-def _check_urdf(path: Path) -> tuple[str, list[etree._Element], list[etree._Element]]:
+def _check_urdf(path: Path) -> tuple[str, list[etree._Element], list[etree._Element], str]:
     try:
         tree = etree.parse(str(path))
     except etree.XMLSyntaxError as e:
@@ -182,7 +204,7 @@ def _check_urdf(path: Path) -> tuple[str, list[etree._Element], list[etree._Elem
     if len(reach) != len(names):
         cyc = sorted(set(names) - reach)
         raise ValueError(f"{path}: links {cyc} form a cycle (not reachable from the root {roots[0]!r})")
-    return roots[0], joints, links
+    return roots[0], joints, links, robot.get("name", path.stem)
 
 
 # --------------------------------------------------------------------------------------------
