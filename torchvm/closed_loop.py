@@ -38,7 +38,8 @@ _ZERO_GRAVITY = (0.0, 0.0, 0.0)
 class Channel:
     """An exogenous input channel.
 
-    ``kind``: ``"force"`` (a force (N) on the robot at the point coordinate ``at``), ``"q_noise"``
+    ``kind``: ``"force"`` (a force on the coordinate ``at``: a force (N) at a point, a torque at a
+    joint coordinate; on robot or virtual structure, acting as ``+Jᵀ d``), ``"q_noise"``
     / ``"qd_noise"`` (added to the measured robot q / q̇), ``"reference"`` (displacement of the
     references, (3,)). ``weight``: scalar or per-element diagonal of this block of W_w.
     """
@@ -80,6 +81,9 @@ class ClosedLoop(nn.Module):
         tunable: ``{name: PositiveParameter}`` exported by the tuner (default: every positive
             parameter of the controller, named ``component.parameter``).
         plant_gravity: gravity acting on the robot (default (0, 0, −9.81)).
+        environment: passive springs and dampers acting on the *true* robot state (walls,
+            tissue), given as a :class:`Controller` without structure or gravity compensation;
+            they enter the storage and the dissipation.
 
     Attributes: ``n_w``, ``n_y``, ``channels`` (name → slice of w), ``outputs_slices``,
     ``tunable`` (ModuleDict), ``n_r``, ``n_c``.
@@ -96,9 +100,13 @@ class ClosedLoop(nn.Module):
         qcd0: Sequence[float] | Tensor | None = None,
         tunable: Mapping[str, PositiveParameter] | None = None,
         plant_gravity: Tensor | None = None,
+        environment: Controller | None = None,
     ):
         super().__init__()
         self.controller = controller
+        if environment is not None and (environment.structure is not None or environment.gravity_compensation):
+            raise ValueError("environment: a passive environment has no virtual structure and no gravity compensation")
+        self.environment = environment
         self.robot = controller.robot
         self.n_r = self.robot.nq
         self.n_c = controller.structure.nq if controller.structure is not None else 0
@@ -112,8 +120,8 @@ class ClosedLoop(nn.Module):
             if ch.kind not in CHANNEL_KINDS:
                 raise ValueError(f"channel {name!r}: unknown kind {ch.kind!r} (kinds: {', '.join(CHANNEL_KINDS)})")
             if ch.kind == "force":
-                if ch.at is None or not ch.at.uses_robot or ch.at.uses_structure:
-                    raise ValueError(f"channel {name!r}: a force channel needs `at`, a coordinate on the robot")
+                if ch.at is None:
+                    raise ValueError(f"channel {name!r}: a force channel needs `at`, the coordinate it acts on")
                 ch.at.check(self.robot, controller.structure)
                 self.ports[name] = ch.at
                 dim = ch.at.dim
@@ -215,9 +223,10 @@ class ClosedLoop(nn.Module):
         qdm = qd if nqd is None else qd + nqd
         return true, mechanism_state(self.robot, qm, qdm, structure, qc, qcd, ref, ref_rate)
 
-    def _port_torque(self, s: MechanismState, inputs: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        """Joint torque of the exogenous forces and their power at the true state ``s``."""
-        tau = torch.zeros_like(s.qd)
+    def _port_forces(self, s: MechanismState, inputs: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+        """Generalized forces of the exogenous forces on robot (..., n_r) and virtual structure
+        (..., n_c), and their power (...,), at the true state ``s``."""
+        tau, tau_c = torch.zeros_like(s.qd), torch.zeros_like(s.qcd)
         power = s.q.new_zeros(s.q.shape[:-1])
         for name, coord in self.ports.items():
             if name not in inputs:
@@ -225,8 +234,10 @@ class ClosedLoop(nn.Module):
             v = coord.evaluate(s)
             d = inputs[name]
             tau = tau + (v.J_r.transpose(-1, -2) @ d.unsqueeze(-1)).squeeze(-1)
+            if self.n_c:
+                tau_c = tau_c + (v.J_c.transpose(-1, -2) @ d.unsqueeze(-1)).squeeze(-1)
             power = power + (d * v.zd).sum(-1)
-        return tau, power
+        return tau, tau_c, power
 
     def _output(self, s: MechanismState, u_vm: Tensor) -> Tensor:
         parts = []
@@ -246,12 +257,14 @@ class ClosedLoop(nn.Module):
         inputs = self._inputs(w, w_dot, x)
         true, meas = self._states(x, inputs)
         u_r, u_c, u_vm = self.controller.forces(meas)
-        tau_d, _ = self._port_torque(true, inputs)
+        tau_d, tau_dc, _ = self._port_forces(true, inputs)
+        if self.environment is not None:
+            tau_d = tau_d + self.environment.forces(true)[0]
         qdd = _forward_dynamics(self.robot, true.kin, true.qd, u_r + tau_d, gravity=self.plant_gravity)
         batch = qdd.shape[:-1]
         if self.n_c:
             zero_g = true.qc.new_tensor(_ZERO_GRAVITY)
-            qcdd = _forward_dynamics(true.structure, true.kin_c, true.qcd, u_c.expand(*batch, self.n_c), gravity=zero_g)
+            qcdd = _forward_dynamics(true.structure, true.kin_c, true.qcd, (u_c + tau_dc).expand(*batch, self.n_c), gravity=zero_g)
         else:
             qcdd = qdd.new_zeros(*batch, 0)
         xdot = torch.cat((true.qd.expand(*batch, self.n_r), true.qcd.expand(*batch, self.n_c), qdd, qcdd), -1)
@@ -266,6 +279,8 @@ class ClosedLoop(nn.Module):
         inputs = self._inputs(w, None, x)
         true, _ = self._states(x, inputs)
         E = _kinetic_energy(self.robot, true.kin, true.qd) + self.controller.storage(true)
+        if self.environment is not None:
+            E = E + self.environment.storage(true)
         if self.n_c:
             E = E + _kinetic_energy(true.structure, true.kin_c, true.qcd)
         return E
@@ -274,7 +289,7 @@ class ClosedLoop(nn.Module):
         """``(P_supplied, P_dissipated)`` (...,) at time ``t``; see the module docstring."""
         inputs = self._inputs(w, w_dot, x)
         true, meas = self._states(x, inputs)
-        _, power = self._port_torque(true, inputs)
+        _, _, power = self._port_forces(true, inputs)
         if meas is not true:
             ur_m, uc_m, _ = self.controller.forces(meas)
             ur_t, uc_t, _ = self.controller.forces(true)
@@ -282,7 +297,10 @@ class ClosedLoop(nn.Module):
             if self.n_c:
                 power = power + ((uc_m - uc_t) * true.qcd).sum(-1)
         power = power + self.controller.reference_power(true)
-        return power, self.controller.dissipation(true)
+        dissipated = self.controller.dissipation(true)
+        if self.environment is not None:
+            dissipated = dissipated + self.environment.dissipation(true)
+        return power, dissipated
 
     def audit_dynamics(self, t: Tensor, xa: Tensor, w: Tensor | None = None, w_dot: Tensor | None = None) -> Tensor:
         """Derivative of ``[x, ∫P_supplied, ∫P_dissipated]`` (..., n_x + 2), for checking

@@ -35,6 +35,7 @@ __all__ = [
     "StructureJoints",
     "RCMError",
     "AxisPointNearest",
+    "Projection",
     "mechanism_state",
 ]
 
@@ -343,3 +344,36 @@ class AxisPointNearest(Coordinate):
         z_t = torch.zeros_like(x)
         J_c = _zeros_jac(x, s.qc.shape[-1])
         return CoordinateValue(x, _velocity(J_r, J_c, s, z_t), J_r, J_c, z_t)
+
+
+class Projection(Coordinate):
+    """``z = nᵀ (c − offset)`` (1,): the component of a coordinate ``c`` along a fixed unit
+    direction ``n`` (3,) — e.g. the penetration of a point through a wall with normal −n."""
+
+    dim = 1
+
+    def __init__(self, coordinate: Coordinate, direction: Sequence[float] | Tensor, offset: float = 0.0):
+        super().__init__()
+        if coordinate.dim != 3:
+            raise ValueError(f"Projection: the coordinate must have size 3, got {coordinate.dim}")
+        n = torch.as_tensor(direction, dtype=torch.float64)
+        if n.shape != (3,) or not bool(n.norm() > 0):
+            raise ValueError(f"Projection: direction must be a non-zero (3,) vector, got {n.tolist()}")
+        self.c = coordinate
+        self.uses_robot, self.uses_structure = coordinate.uses_robot, coordinate.uses_structure
+        self.register_buffer("direction", n / n.norm())
+        self.offset = float(offset)
+
+    def check(self, robot, structure):
+        self.c.check(robot, structure)
+
+    def evaluate(self, s: MechanismState) -> CoordinateValue:
+        v = self.c.evaluate(s)
+        n = self.direction.to(v.z)
+        return CoordinateValue(
+            (v.z * n).sum(-1, keepdim=True) - self.offset,
+            (v.zd * n).sum(-1, keepdim=True),
+            (n.unsqueeze(-1) * v.J_r).sum(-2, keepdim=True),
+            (n.unsqueeze(-1) * v.J_c).sum(-2, keepdim=True),
+            (v.z_t * n).sum(-1, keepdim=True),
+        )

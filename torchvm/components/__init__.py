@@ -20,6 +20,7 @@ from .positive import (
     require_scalar,
 )
 from .springs import (
+    ContactSpring,
     LinearSpring,
     PowerSpring,
     Spring,
@@ -31,6 +32,7 @@ from .springs import (
 )
 
 __all__ = [
+    "ContactSpring",
     "PositiveParameter",
     "positive",
     "as_positive_parameter",

@@ -38,6 +38,7 @@ __all__ = [
     "LinearSpring",
     "TanhSpring",
     "PowerSpring",
+    "ContactSpring",
     "tanh_ratio",
     "log_cosh",
     "log_cosh_sqrt",
@@ -204,3 +205,23 @@ class PowerSpring(Spring):
 
     def extra_repr(self) -> str:
         return f"p={self.p:g}"
+
+
+class ContactSpring(Spring):
+    """One-sided (contact) spring on a scalar penetration ``z`` (..., 1): ``V = ½ k max(z, 0)²``,
+    ``F = k max(z, 0)``. Meant for passive environments (walls, tissue) rather than controllers.
+
+    Args:
+        stiffness: ``k > 0`` [N/m], scalar.
+    """
+
+    def __init__(self, stiffness: ValueLike | PositiveParameter):
+        super().__init__()
+        self.stiffness = as_positive_parameter(stiffness, STIFFNESS_SCALE, "N/m", "stiffness")
+        require_scalar(self.stiffness, "ContactSpring")
+
+    def force(self, z: Tensor) -> Tensor:
+        return self.stiffness.value_for(z) * torch.relu(z)
+
+    def energy(self, z: Tensor) -> Tensor:
+        return 0.5 * (self.stiffness.value_for(z) * torch.relu(z) ** 2).sum(-1)
