@@ -39,3 +39,15 @@ def save_figure(fig, path: str | Path) -> Path:
     fig.savefig(tmp, dpi=120, bbox_inches="tight")
     os.replace(tmp, path)
     return path
+
+
+def run_example(main: Callable, doc: str) -> None:
+    """Command line of the example scripts: ``--quick`` and ``--out DIR``, one torch thread."""
+    import argparse
+
+    p = argparse.ArgumentParser(description=doc.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="short run (what the tests execute)")
+    p.add_argument("--out", type=Path, default=Path("outputs/examples"), help="folder for the figures")
+    a = p.parse_args()
+    torch.set_num_threads(1)
+    main(a.quick, a.out)

@@ -9,7 +9,6 @@ prediction F / c_cart, and the time to reach 63 % of the final speed; writes vir
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import torch
@@ -104,9 +103,6 @@ def main(quick: bool = False, out: Path = Path("outputs/examples")) -> list[dict
 
 
 if __name__ == "__main__":
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true")
-    p.add_argument("--out", type=Path, default=Path("outputs/examples"))
-    a = p.parse_args()
-    torch.set_num_threads(1)
-    main(a.quick, a.out)
+    from common import run_example
+
+    run_example(main, __doc__)
