@@ -1,0 +1,41 @@
+"""The PD cart of paper Sec. VI.A built with the framework: a 1-DOF prismatic robot (a 1 kg
+body on a rail, no gravity), a virtual spring ``k`` and damper ``b`` on its joint coordinate.
+
+    m q̈ = u + d,   u = −k (q + n_q) − b (q̇ + n_q̇)
+
+Channels: ``n_q = 0.01 w₁`` (position noise), ``n_qd = 0.1 w₂`` (velocity noise), ``d = 5 w₃``
+(force on the cart). Output ``y = (100 q, u)``. Tuned parameters ``k`` (θ = ln k) and ``b``
+(θ = ln 100 b). :class:`~torchvm.systems.pd_cart.PDCart` is the same system written out by
+hand, vectorised over parameter sets (used for cost landscapes); a test checks they agree.
+"""
+
+from __future__ import annotations
+
+from ..closed_loop import Channel, ClosedLoop, Output
+from ..components import DAMPING_SCALE, STIFFNESS_SCALE, LinearDamper, LinearSpring, PositiveParameter
+from ..controller import Controller
+from ..coordinates import RobotJoints
+from ..structures import Body, rigid_tree
+
+__all__ = ["pd_cart_closed_loop", "INPUT_WEIGHTS", "OUTPUT_WEIGHTS"]
+
+INPUT_WEIGHTS = {"n_q": 0.01, "n_qd": 0.1, "d": 5.0}
+OUTPUT_WEIGHTS = {"q": 100.0, "u": 1.0}
+
+
+def pd_cart_closed_loop(k: float = 50.0, b: float = 5.0, mass: float = 1.0) -> ClosedLoop:
+    """The PD cart as a :class:`ClosedLoop` (state ``x = (q, q̇)``, at rest at 0)."""
+    if not mass > 0:
+        raise ValueError(f"mass: must be > 0, got {mass}")
+    cart = rigid_tree([Body("cart", "prismatic", (1.0, 0.0, 0.0), mass=float(mass))], name="cart")
+    position = RobotJoints(["cart"])
+    spring = LinearSpring(PositiveParameter(k, STIFFNESS_SCALE, "N/m", "k"))
+    damper = LinearDamper(PositiveParameter(b, DAMPING_SCALE, "N*s/m", "b"))
+    controller = Controller(cart, {"k": (position, spring), "b": (position, damper)}, gravity_compensation=False)
+    channels = {
+        "n_q": Channel("q_noise", INPUT_WEIGHTS["n_q"]),
+        "n_qd": Channel("qd_noise", INPUT_WEIGHTS["n_qd"]),
+        "d": Channel("force", INPUT_WEIGHTS["d"], at=position),
+    }
+    outputs = {"q": Output(position, OUTPUT_WEIGHTS["q"]), "u": Output("control", OUTPUT_WEIGHTS["u"])}
+    return ClosedLoop(controller, [0.0], channels, outputs, tunable={"k": spring.stiffness, "b": damper.damping})
