@@ -19,6 +19,7 @@ from torchvm.coordinates import (
     StructurePoint,
     WorldPoint,
     mechanism_state,
+    Projection,
 )
 from torchvm.rigid import load_robot
 from torchvm.rigid.kinematics import link_pose
@@ -44,6 +45,7 @@ COORDS = {
     "difference": lambda: Difference(RobotPoint("link8", (0.0, 0.0, 0.1)), StructurePoint("v2")),
     "robot joints": lambda: RobotJoints([0, "joint4"]),
     "structure joints": lambda: StructureJoints(["v2", 2]),
+    "projection": lambda: Projection(Difference(RobotPoint("link5", (0.0, 0.1, 0.0)), Reference((0.2, 0.1, 0.3))), (1.0, -2.0, 0.5), 0.1),
     "rcm error": lambda: RCMError("link8", (0.45, 0.1, 0.4), torch.eye(3), torch.tensor([0.1, 0.0, 0.0])),
 }
 

@@ -1,5 +1,33 @@
-"""torchvm: optimal virtual model control of robots in PyTorch."""
+"""torchvm: optimal virtual model control of robots in PyTorch.
 
+The public API in one place; see README.md for a worked example.
+"""
+
+from .closed_loop import Channel, ClosedLoop, Output
+from .components import (
+    ContactSpring,
+    LinearDamper,
+    LinearInerter,
+    LinearSpring,
+    LocalisedDamper,
+    PositiveParameter,
+    PowerSpring,
+    TanhDamper,
+    TanhSpring,
+)
+from .controller import Controller
+from .coordinates import (
+    AxisPointNearest,
+    Difference,
+    Projection,
+    RCMError,
+    Reference,
+    RobotJoints,
+    RobotPoint,
+    StructureJoints,
+    StructurePoint,
+    WorldPoint,
+)
 from .rigid import (
     DEFAULT_GRAVITY,
     Inertial,
@@ -16,7 +44,9 @@ from .rigid import (
     point_jacobian,
     point_position,
     potential_energy,
+    read_urdf,
     rnea,
 )
+from .structures import Body, rigid_tree
 
 __version__ = "0.1.0"
