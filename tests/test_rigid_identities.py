@@ -133,3 +133,26 @@ def test_with_inertials_checks_shapes(all_models):
         model.with_inertials(mass=torch.ones(6))
     with pytest.raises(ValueError, match="mass must be non-negative"):
         model.with_inertials(mass=-torch.ones(7))
+
+
+@pytest.mark.parametrize("name", ["panda", "tree3"])
+def test_large_batches_take_the_same_answer(all_models, name):
+    """Batches of ≥ 32 (unrolled Cholesky) and > 2048 (blocked) agree with small ones (LAPACK)."""
+    model = all_models[name]
+    g = torch.Generator().manual_seed(7)
+    N = 2100
+    q, qd, tau = (torch.randn(N, model.nq, generator=g) for _ in range(3))
+    big = torchvm.forward_dynamics(model, q, qd, tau)
+    idx = torch.tensor([0, 1, 40, 2047, 2048, 2099])
+    small = torch.stack([torchvm.forward_dynamics(model, q[i], qd[i], tau[i]) for i in idx])
+    assert torch.allclose(big[idx], small, rtol=1e-11, atol=1e-11)
+    assert torch.linalg.norm(torchvm.rnea(model, q, qd, big) - tau) <= 1e-9 * torch.linalg.norm(tau)
+
+
+def test_gradcheck_large_batch_path(all_models):
+    model = all_models["panda"]
+    g = torch.Generator().manual_seed(8)
+    q, qd, tau = (torch.randn(40, 7, generator=g) for _ in range(3))
+    mass = model.mass.clone().requires_grad_()
+    f = lambda m, a: torchvm.forward_dynamics(model.with_inertials(mass=m), a, qd, tau)
+    assert torch.autograd.gradcheck(f, (mass, q.requires_grad_()))

@@ -89,3 +89,75 @@ def inertia_apply(mass: Tensor, first_moment: Tensor, rot_inertia: Tensor, m: Te
     n = (rot_inertia @ w.unsqueeze(-1)).squeeze(-1) + torch.linalg.cross(first_moment, v)
     f = mass.unsqueeze(-1) * v - torch.linalg.cross(first_moment, w)
     return torch.cat((n, f), -1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Batch-last helpers (used by the rigid-body algorithms).
+#
+# The batched algorithms keep their tensors in a *batch-last* layout: structure first, the
+# flattened batch B last, e.g. rotations (n, 3, 3, B), motion vectors (n, 6, B). Every slice of
+# a structural index is then a contiguous run of B numbers, so the tiny 3×3 / 6×6 algebra becomes
+# a handful of large, vectorised elementwise operations instead of many tiny matrix products.
+# ---------------------------------------------------------------------------------------------
+
+
+# Below this batch size the products are one broadcast multiply and a sum (fewest operations);
+# above it they accumulate with ``addcmul`` (no (..., r, k, c, B) temporary, less memory traffic).
+_FEW = 64
+
+
+def bl_matvec(A: Tensor, x: Tensor) -> Tensor:
+    """Batch-last matrix-vector product: ``A`` (..., r, c, B), ``x`` (..., c, B) -> (..., r, B).
+    Either batch size may be 1 (broadcast)."""
+    if max(A.shape[-1], x.shape[-1]) < _FEW:
+        return (A * x.unsqueeze(-3)).sum(-2)
+    y = A[..., 0, :] * x[..., 0:1, :]
+    for k in range(1, A.shape[-2]):
+        y = torch.addcmul(y, A[..., k, :], x[..., k : k + 1, :])
+    return y
+
+
+def bl_matmul(A: Tensor, C: Tensor) -> Tensor:
+    """Batch-last matrix product: ``A`` (..., r, k, B), ``C`` (..., k, c, B) -> (..., r, c, B)."""
+    if max(A.shape[-1], C.shape[-1]) < _FEW:
+        return (A.unsqueeze(-2) * C.unsqueeze(-4)).sum(-3)
+    y = A[..., :, 0:1, :] * C[..., 0:1, :, :]
+    for k in range(1, A.shape[-2]):
+        y = torch.addcmul(y, A[..., :, k : k + 1, :], C[..., k : k + 1, :, :])
+    return y
+
+
+def bl_linear(K: Tensor, x: Tensor) -> Tensor:
+    """Constant linear map on the structural axis: ``K`` (r, c), ``x`` (..., c, B) -> (..., r, B)."""
+    return torch.matmul(K, x)
+
+
+def _hat_basis() -> Tensor:
+    """(9, 3): ``skew(v).flatten() = H @ v``."""
+    return skew(torch.eye(3, dtype=torch.float64)).permute(1, 2, 0).reshape(9, 3)
+
+
+def _crm_basis() -> Tensor:
+    """(36, 6): the flattened 6×6 motion cross-product matrix ``crm(m) = [[ω×, 0], [v×, ω×]]``
+    of ``m = [ω; v]`` is ``C @ m``; then ``motion_cross(m, u) = crm(m) u`` and
+    ``force_cross(m, f) = −crm(m)ᵀ f``."""
+    H = _hat_basis().reshape(3, 3, 3)  # H[r, c, k]: entry (r, c) of skew(e_k)
+    C = torch.zeros(6, 6, 6, dtype=torch.float64)
+    C[:3, :3, :3] = H  # ω× (top left)
+    C[3:, 3:, :3] = H  # ω× (bottom right)
+    C[3:, :3, 3:] = H  # v× (bottom left)
+    return C.reshape(36, 6)
+
+
+_BASES = {"hat": _hat_basis(), "crm": _crm_basis()}
+_BASIS_CACHE: dict[tuple[str, torch.dtype, torch.device], Tensor] = {}
+
+
+def bl_basis(name: str, like: Tensor) -> Tensor:
+    """Constant basis ``"hat"`` (9, 3) or ``"crm"`` (36, 6) in the
+    dtype/device of ``like`` (cached)."""
+    key = (name, like.dtype, like.device)
+    basis = _BASIS_CACHE.get(key)
+    if basis is None:
+        basis = _BASIS_CACHE[key] = _BASES[name].to(dtype=like.dtype, device=like.device)
+    return basis

@@ -6,11 +6,13 @@ velocity of the point and the angular velocity of its link, both in world axes.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
+from ..spatial import bl_basis, bl_linear, bl_matmul, bl_matvec
 from .model import RigidBodyModel
 
 __all__ = [
@@ -48,38 +50,83 @@ def _buf(model: RigidBodyModel, key: str, like: Tensor) -> Tensor:
     return getattr(model, key).to(dtype=like.dtype, device=like.device)
 
 
+def _to_batch_last(x: Tensor, batch: torch.Size, inner: int) -> Tensor:
+    """(*x_batch, *inner dims) -> (*inner dims, B) with B = prod(batch), x_batch broadcast to
+    ``batch``. A tensor without batch dims keeps a size-1 batch axis (broadcast); no copy is made
+    when ``x`` came from :func:`_from_batch_last`."""
+    shape = x.shape[x.dim() - inner :]
+    if x.dim() == inner:
+        return x.unsqueeze(-1)
+    x = x.expand(*batch, *shape).reshape(math.prod(batch), *shape).movedim(0, -1)
+    return x if x.stride(-1) == 1 else x.contiguous()
+
+
+def _from_batch_last(x: Tensor, batch: torch.Size) -> Tensor:
+    """Inverse of :func:`_to_batch_last`: (*inner dims, B) -> (*batch, *inner dims) (a view)."""
+    return x.movedim(-1, 0).reshape(*batch, *x.shape[:-1])
+
+
+# Batch columns processed per block by the batched algorithms: small enough for the working set
+# (a few hundred numbers per sample) to stay in the CPU caches, large enough to amortise the
+# per-operation overhead.
+_BLOCK = 2048
+
+
+def _per_block(fn, size: int, *xs: Tensor | None):
+    """``fn(*xs)`` on blocks of at most ``_BLOCK`` batch columns (the last axis of every batch-last
+    tensor of batch size ``size``; size-1 axes broadcast), concatenated along that axis.
+    ``fn`` returns a tensor or a tuple of tensors."""
+    if size <= _BLOCK:
+        return fn(*xs)
+    parts = [
+        fn(*(x[..., s : s + _BLOCK] if x is not None and x.shape[-1] == size else x for x in xs))
+        for s in range(0, size, _BLOCK)
+    ]
+    if isinstance(parts[0], tuple):
+        return type(parts[0])(*(torch.cat(p, -1) for p in zip(*parts)))
+    return torch.cat(parts, -1)
+
+
+def _kinematics_bl(model: RigidBodyModel, q: Tensor) -> BodyKinematics:
+    """:func:`body_kinematics` in the batch-last layout: ``q`` (n, B) -> ``R`` (n, 3, 3, B),
+    ``p`` (n, 3, B), ``S`` (n, 6, B)."""
+    n, B = q.shape
+    if n == 0:
+        return BodyKinematics(q.new_zeros(0, 3, 3, B), q.new_zeros(0, 3, B), q.new_zeros(0, 6, B))
+    # Local 4×4 transforms of all bodies at once (affine in sin q, 1 − cos q and q).
+    Tl = torch.addcmul(_buf(model, "joint_T0", q)[..., None], q.sin()[:, None, None], _buf(model, "joint_Tsin", q)[..., None])
+    Tl = torch.addcmul(Tl, (1.0 - q.cos())[:, None, None], _buf(model, "joint_Tvers", q)[..., None])
+    if "prismatic" in model.joint_types:
+        Tl = torch.addcmul(Tl, q[:, None, None], _buf(model, "joint_Tlin", q)[..., None])
+    # The recursion: world pose [R | p] (3, 4, B) of a body = parent pose @ local transform.
+    T: list[Tensor | None] = [None] * n
+    for i in model.order:
+        parent = model.parents[i]
+        T[i] = Tl[i, :3] if parent < 0 else bl_matmul(T[parent], Tl[i])
+    Ts = torch.stack(T)  # (n, 3, 4, B)
+    R, p = Ts[:, :, :3], Ts[:, :, 3]
+    a = bl_matvec(R, _buf(model, "axis", q)[..., None])  # world joint axes (n, 3, B)
+    p_x_a = bl_matvec(bl_linear(bl_basis("hat", q), p).unflatten(-2, (3, 3)), a)
+    if "prismatic" in model.joint_types:
+        rev = _buf(model, "revolute", q)[:, None, None]
+        S = torch.cat((rev * a, rev * p_x_a + (1.0 - rev) * a), -2)
+    else:
+        S = torch.cat((a, p_x_a), -2)
+    return BodyKinematics(R, p, S)
+
+
 def body_kinematics(model: RigidBodyModel, q: Tensor) -> BodyKinematics:
     """Poses and motion subspaces of every body; ``q`` (..., n). This is the one tree recursion
-    of torchvm: every other algorithm sums over ``model.ancestors`` instead of recursing."""
+    of torchvm: every other algorithm sums over ``model.ancestors`` instead of recursing.
+
+    Computed in the batch-last layout (see :mod:`torchvm.spatial`); the results are views of it."""
     _check_q(model, q)
-    tree_R, tree_p = _buf(model, "tree_R", q), _buf(model, "tree_p", q)
-    rot_B, rot_C, slide = _buf(model, "rot_B", q), _buf(model, "rot_C", q), _buf(model, "slide", q)
-    R: list[Tensor | None] = [None] * model.nq
-    p: list[Tensor | None] = [None] * model.nq
     batch = q.shape[:-1]
-    for i in model.order:
-        qi = q[..., i, None, None]
-        if model.joint_types[i] == "prismatic":
-            Rl = tree_R[i].expand(*batch, 3, 3)
-            pl = tree_p[i] + slide[i] * q[..., i, None]
-        else:
-            Rl = tree_R[i] + torch.sin(qi) * rot_B[i] + (1.0 - torch.cos(qi)) * rot_C[i]
-            pl = tree_p[i].expand(*batch, 3)
-        parent = model.parents[i]
-        if parent < 0:
-            R[i], p[i] = Rl, pl
-        else:
-            Rp = R[parent]
-            R[i] = Rp @ Rl
-            p[i] = p[parent] + (Rp @ pl.unsqueeze(-1)).squeeze(-1)
-    if model.nq == 0:
-        z = q.new_zeros(*batch, 0, 3)
-        return BodyKinematics(q.new_zeros(*batch, 0, 3, 3), z, q.new_zeros(*batch, 0, 6))
-    Rs, ps = torch.stack(R, -3), torch.stack(p, -2)
-    a = (Rs @ _buf(model, "axis", q).unsqueeze(-1)).squeeze(-1)
-    rev = _buf(model, "revolute", q).unsqueeze(-1)
-    S = torch.cat((rev * a, rev * torch.linalg.cross(ps, a) + (1.0 - rev) * a), -1)
-    return BodyKinematics(Rs, ps, S)
+    qb = _to_batch_last(q, batch, 1)
+    kin = _per_block(lambda x: _kinematics_bl(model, x), qb.shape[-1], qb)
+    if q.dim() == 1:
+        return BodyKinematics(*(x.squeeze(-1) for x in kin))
+    return BodyKinematics(*(_from_batch_last(x, batch) for x in kin))
 
 
 def _link_pose(model: RigidBodyModel, kin: BodyKinematics, link: str) -> tuple[Tensor, Tensor]:

@@ -92,6 +92,11 @@ class RigidBodyModel(nn.Module):
     ``link_R`` (L,3,3), ``link_p`` (L,3) pose of every link frame in its body frame;
     ``ancestors`` (n,n) with ``ancestors[i, j] = 1`` iff body j is body i or one of its ancestors;
     ``lower``/``upper`` (n,) joint limits (±inf when absent).
+
+    Precomputed for the batched kinematics: the local transform of body i in its parent body,
+    as a 4×4 homogeneous matrix, is ``joint_T0 + sin(q) joint_Tsin + (1 − cos(q)) joint_Tvers
+    + q joint_Tlin`` (n,4,4 each; Rodrigues' formula for revolute joints, a slide for prismatic
+    ones).
     """
 
     def __init__(
@@ -272,6 +277,12 @@ def build_model(
 
     K = np.stack([_skew(a) for a in axis]) if n else np.zeros((0, 3, 3))
     link_names = [root] + [j.child for j in walk]
+    revolute = np.array([0.0 if by_name[jn].type == "prismatic" else 1.0 for jn in joint_order])
+    T0, Tsin, Tvers, Tlin = (np.zeros((n, 4, 4)) for _ in range(4))
+    T0[:, :3, :3], T0[:, :3, 3], T0[:, 3, 3] = tree_R, tree_p, 1.0
+    Tsin[:, :3, :3] = revolute[:, None, None] * (tree_R @ K)
+    Tvers[:, :3, :3] = revolute[:, None, None] * (tree_R @ K @ K)
+    Tlin[:, :3, 3] = (1.0 - revolute)[:, None] * np.einsum("nij,nj->ni", tree_R, axis)
     arrays = dict(
         tree_R=tree_R,
         tree_p=tree_p,
@@ -279,7 +290,11 @@ def build_model(
         rot_B=tree_R @ K,
         rot_C=tree_R @ K @ K,
         slide=np.einsum("nij,nj->ni", tree_R, axis),
-        revolute=np.array([0.0 if by_name[jn].type == "prismatic" else 1.0 for jn in joint_order]),
+        revolute=revolute,
+        joint_T0=T0,
+        joint_Tsin=Tsin,
+        joint_Tvers=Tvers,
+        joint_Tlin=Tlin,
         mass=mass,
         com=com,
         inertia=inertia,
