@@ -1,0 +1,17 @@
+# @package _global_
+# Short default run (`python train.py`): sampled L2 tuning of the PD cart on 12 sinusoids, 2 s horizon.
+defaults:
+  - override /system: pd_cart
+  - override /scenarios: sine_bank
+  - override /metric: l2
+  - override /integrator: rk4
+  - override /tuner: sampled
+
+name: pd_cart_quick
+scenarios:
+  count: 12
+integrator:
+  horizon: 2.0
+tuner:
+  lr: 0.15
+  steps: 25

@@ -1,0 +1,8 @@
+# Adaptive Dormand-Prince 5(4).
+method: dopri5
+dt: 0.004
+horizon: 10.0
+rtol: 1.0e-6
+atol: 1.0e-8
+adjoint: false
+bound: 1.0e6

@@ -1,0 +1,19 @@
+# Paper eq. 10: controller steps on W_k, then the worst w(omega) is added (Adam ascent, controller frozen).
+kind: adversarial
+lr: 0.05
+steps: 30            # controller steps per round
+max: hard
+temperature: 0.01
+limits: {}
+limit_weight: 1.0
+checkpoint_every: 10
+adversary:
+  rounds: 19         # signals added at most
+  iterations: 500    # paper: 500 Adam iterations per search
+  lr: 2.0            # paper: 2.0
+  candidates: 1      # random draws screened in one batched rollout
+  restarts: 1        # best candidates refined in parallel
+  frequency_min: 0.01   # projection bounds on Omega during the ascent [rad/s]
+  frequency_max: 500.0
+  tol: 0.0           # a search grows the worst case if it finds > (1 + tol) * current worst case
+  patience: 1        # stop after this many consecutive searches without growth

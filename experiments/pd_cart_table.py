@@ -1,0 +1,237 @@
+"""PD cart experiments of the paper (Sec. VI.A): Table I and the cost landscapes (Figs. 9-11).
+
+    python experiments/pd_cart_table.py            # full runs (hours on 2 CPU cores), reuses finished runs
+    python experiments/pd_cart_table.py --quick    # tiny settings, for the tests (~30 s)
+
+Runs ``train.py`` for each experiment (hydra ``experiment=...``) into ``OUT/runs/<name>``
+(skipped when its ``tuned_params.json`` exists; an unfinished run is resumed), then writes
+
+- ``OUT/table.md``: cost, k, b of every run beside the paper's Table I, the true H-infinity norm
+  (python-control) at each tuned point and the true optimum;
+- ``OUT/landscape_<name>.png``: the estimated worst-case cost over a log-spaced (k, b) grid with
+  the run's final scenario set and the optimiser's path, beside the true H-infinity landscape.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from torchvm.baselines import pd_cart_hinf, pd_cart_hinf_landscape, pd_cart_hinf_optimum  # noqa: E402
+from torchvm.config import build_metric, build_system, parse_config  # noqa: E402
+from torchvm.rollout import parameter_sweep  # noqa: E402
+from torchvm.signals import Sines  # noqa: E402
+
+#: Paper Table I: (cost, k, b).
+PAPER_TRUE_GAIN = (5.5362, 237.68, 50.0)
+
+
+@dataclass(frozen=True)
+class Run:
+    name: str
+    label: str
+    experiment: str
+    overrides: tuple[str, ...] = ()
+    paper: tuple[float, float, float] | None = None
+
+    @property
+    def adversarial(self) -> bool:
+        return "adversarial" in self.experiment
+
+    @property
+    def l2(self) -> bool:
+        return "linf" not in self.experiment
+
+
+RUNS = (
+    Run("l2_sampled_24", "24 Scenarios", "pd_cart_l2_sampled", ("scenarios.count=24",), (4.9681, 231.11, 48.51)),
+    Run("l2_sampled_40", "40 Scenarios", "pd_cart_l2_sampled", ("scenarios.count=40",), (4.9675, 230.91, 48.56)),
+    Run("l2_sampled_80", "80 Scenarios", "pd_cart_l2_sampled", ("scenarios.count=80",), (4.9299, 259.91, 47.61)),
+    Run("l2_sampled_400", "400 Scenarios", "pd_cart_l2_sampled", ("scenarios.count=400",), (4.9692, 254.18, 48.26)),
+    Run("l2_adversarial", "Adversarial", "pd_cart_l2_adversarial", (), (5.4942, 244.24, 49.63)),
+    Run("linf_adversarial", "Adversarial (L-inf cost)", "pd_cart_linf_adversarial", (), None),
+)
+
+QUICK = ("integrator.horizon=0.5", "tuner.steps=3", "tuner.lr=0.2")
+QUICK_ADVERSARY = ("tuner.adversary.rounds=1", "tuner.adversary.iterations=2", "tuner.adversary.candidates=4",
+                   "tuner.adversary.restarts=1")
+
+
+def run_all(out: Path, quick: bool = False, jobs: int = 2, names: list[str] | None = None) -> dict[str, Path]:
+    """Run (or reuse, or resume) the experiments; returns ``{name: run directory}``."""
+    runs = [r for r in RUNS if names is None or r.name in names]
+    pending, dirs = [], {}
+    for r in runs:
+        d = out / "runs" / r.name
+        dirs[r.name] = d
+        if not (d / "tuned_params.json").exists():
+            args = [f"experiment={r.experiment}", *r.overrides, f"hydra.run.dir={d}", "progress=false", "resume=true"]
+            if quick:
+                args += [*QUICK, *(QUICK_ADVERSARY if r.adversarial else ())]
+            pending.append((r.name, [sys.executable, str(ROOT / "train.py"), *args]))
+    active: list[tuple[str, subprocess.Popen]] = []
+    while pending or active:
+        while pending and len(active) < jobs:
+            name, cmd = pending.pop(0)
+            active.append((name, subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)))
+        name, p = active.pop(0)
+        _, err = p.communicate()
+        if p.returncode != 0:
+            raise RuntimeError(f"run {name} failed (exit {p.returncode}):\n{err[-3000:]}")
+    return dirs
+
+
+@dataclass
+class RunResult:
+    run: Run
+    cost: float
+    k: float
+    b: float
+    scenarios: int
+    path: list[tuple[float, float]]
+    config: dict
+    signals: Sines
+
+
+def load_run(run: Run, d: Path) -> RunResult:
+    doc = json.loads((d / "tuned_params.json").read_text())
+    rows = [r for r in csv.DictReader((d / "history.csv").open()) if r["phase"] in ("controller", "final")]
+    signals = Sines.from_dict(torch.load(d / "scenarios.pt", weights_only=True))
+    p = doc["parameters"]
+    return RunResult(run, doc["cost"], p["k"]["value"], p["b"]["value"], doc["scenarios"],
+                     [(float(r["k"]), float(r["b"])) for r in rows], doc["config"], signals)
+
+
+def table(results: list[RunResult], optimum: tuple[float, float, float]) -> str:
+    """Markdown table beside the paper's Table I, plus the accuracy checks of the adversarial L2 run."""
+    h_opt, k_opt, b_opt = optimum
+    lines = [
+        "| Run | Scenarios | Cost (estimated) | k [N/m] | b [N s/m] | True H-inf at (k, b) | vs. H-inf optimum "
+        "| Paper cost | Paper k | Paper b |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        f"| True gain (H-inf optimum, python-control) | - | {h_opt:.4f} | {k_opt:.2f} | {b_opt:.2f} | {h_opt:.4f} | - "
+        f"| {PAPER_TRUE_GAIN[0]:.4f} | {PAPER_TRUE_GAIN[1]:.2f} | {PAPER_TRUE_GAIN[2]:.2f} |",
+    ]
+    for r in results:
+        true = pd_cart_hinf(r.k, r.b)
+        paper = r.run.paper
+        pc = " | ".join(f"{v:.4f}" if i == 0 else f"{v:.2f}" for i, v in enumerate(paper)) if paper else "- | - | -"
+        rel = f"{100 * (true / h_opt - 1):+.2f} %"
+        lines.append(f"| {r.run.label} | {r.scenarios} | {r.cost:.4f} | {r.k:.2f} | {r.b:.2f} | {true:.4f} | {rel} | {pc} |")
+    lines += ["", f"Paper's true-gain point (k, b) = ({PAPER_TRUE_GAIN[1]}, {PAPER_TRUE_GAIN[2]}) has true H-inf norm "
+              f"{pd_cart_hinf(PAPER_TRUE_GAIN[1], PAPER_TRUE_GAIN[2]):.4f} (its 5.5362 equals the feedthrough ||D||)."]
+    for r in results:
+        if r.run.adversarial and r.run.l2:
+            true = pd_cart_hinf(r.k, r.b)
+            ok1 = true <= 1.01 * h_opt
+            ok2 = abs(r.cost / h_opt - 1) <= 0.02
+            lines += [
+                "",
+                f"Adversarial L2 check: true H-inf at tuned (k, b) = {true:.4f}, {100 * (true / h_opt - 1):+.2f} % "
+                f"of the minimum {h_opt:.4f} (target within 1 %): {'PASS' if ok1 else 'FAIL'}; estimated cost "
+                f"{r.cost:.4f}, {100 * (r.cost / h_opt - 1):+.2f} % (target within 2 %): {'PASS' if ok2 else 'FAIL'}.",
+            ]
+    return "\n".join(lines) + "\n"
+
+
+def grid(quick: bool, n: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Log-spaced (k, b) grid of the landscapes."""
+    n = n or (5 if quick else 24)
+    return np.geomspace(10.0, 2000.0, n), np.geomspace(1.0, 300.0, n)
+
+
+def estimated_landscape(r: RunResult, ks: np.ndarray, bs: np.ndarray) -> np.ndarray:
+    """Worst case over the run's final scenario set at every grid point, shape ``(len(ks), len(bs))``."""
+    cfg = parse_config(r.config)
+    system = build_system(cfg.system)
+    metric = build_metric(cfg.metric, system)
+    K, B = np.meshgrid(ks, bs, indexing="ij")
+    thetas = {
+        "k": torch.log(torch.as_tensor(K.ravel()) / system.tunable["k"].scale),
+        "b": torch.log(torch.as_tensor(B.ravel()) / system.tunable["b"].scale),
+    }
+    costs = parameter_sweep(system, r.signals, metric, cfg.integrator, thetas)
+    return costs.max(1).values.reshape(K.shape).numpy()
+
+
+def cached_landscape(path: Path, run_dir: Path, r: RunResult, ks: np.ndarray, bs: np.ndarray) -> np.ndarray:
+    """:func:`estimated_landscape`, reused from ``path`` if it is newer than the run and on the same grid."""
+    if path.exists() and path.stat().st_mtime > (run_dir / "tuned_params.json").stat().st_mtime:
+        cached = np.load(path)
+        if np.array_equal(cached["k"], ks) and np.array_equal(cached["b"], bs):
+            return cached["estimated"]
+    est = estimated_landscape(r, ks, bs)
+    np.savez(path, k=ks, b=bs, estimated=est)
+    return est
+
+
+def plot_landscape(r: RunResult, ks, bs, est, true, optimum, path: Path | None = None):
+    """Estimated landscape with the optimiser's path (white; star: tuned) beside the true H-inf one.
+
+    The red cross is the true H-inf optimum. Saves to ``path``, or returns the figure if ``path`` is None.
+    """
+    import matplotlib
+
+    if path is not None:
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), sharey=True, layout="constrained")
+    lo = min(np.nanmin(est), np.nanmin(true))
+    hi = min(max(np.nanmax(est), np.nanmax(true)), 8 * lo)  # contrast near the optimum; above: saturated
+    norm = LogNorm(vmin=lo, vmax=hi)
+    kind = "L2" if r.run.l2 else "L-inf"
+    panels = ((axes[0], est, f"{r.run.label}: estimated {kind} cost"), (axes[1], true, "True H-inf norm"))
+    for ax, Z, title in panels:
+        m = ax.pcolormesh(ks, bs, Z.T, norm=norm, shading="gouraud", cmap="viridis")
+        ax.contour(ks, bs, Z.T, levels=np.geomspace(lo, hi, 10)[1:], colors="k", linewidths=0.4, alpha=0.6)
+        ax.set(xscale="log", yscale="log", xlabel="k [N/m]", title=title)
+        ax.plot(*zip(*r.path), color="white", lw=1.5)
+        ax.plot(r.k, r.b, "*", color="white", ms=12, mec="k")
+        ax.plot(optimum[1], optimum[2], "x", color="red", ms=9, mew=2)
+    axes[0].set_ylabel("b [N s/m]")
+    fig.colorbar(m, ax=axes, label="cost", extend="max")
+    if path is None:
+        return fig
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return None
+
+
+def main(argv: list[str] | None = None) -> str:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="tiny settings (tests)")
+    ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results" / "pd_cart")
+    ap.add_argument("--jobs", type=int, default=2, help="runs in parallel")
+    ap.add_argument("--grid", type=int, default=None, help="landscape grid points per axis")
+    ap.add_argument("--runs", nargs="*", default=None, help="subset of run names")
+    args = ap.parse_args(argv)
+
+    dirs = run_all(args.out, args.quick, args.jobs, args.runs)
+    results = [load_run(r, dirs[r.name]) for r in RUNS if r.name in dirs]
+    optimum = pd_cart_hinf_optimum(starts=((237.68, 50.0),) if args.quick else ((237.68, 50.0), (100.0, 20.0)))
+    text = table(results, optimum)
+    (args.out / "table.md").write_text(text)
+    ks, bs = grid(args.quick, args.grid)
+    true = pd_cart_hinf_landscape(ks, bs)
+    for r in results:
+        est = cached_landscape(args.out / f"landscape_{r.run.name}.npz", dirs[r.run.name], r, ks, bs)
+        plot_landscape(r, ks, bs, est, true, optimum, args.out / f"landscape_{r.run.name}.png")
+    print(text)
+    return text
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,129 @@
+"""End-to-end runs of train.py (subprocesses in a temporary directory)."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchvm.io import load_tuned_params
+from torchvm.systems import PDCart
+
+ROOT = Path(__file__).resolve().parents[1]
+TRAIN = str(ROOT / "train.py")
+FAST = ["integrator.horizon=0.3", "scenarios.count=4", "progress=false", "figures=false"]
+
+
+def start(args, cwd):
+    env = dict(os.environ, HYDRA_FULL_ERROR="0")
+    return subprocess.Popen([sys.executable, TRAIN, *args], cwd=cwd, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def train(args, cwd, timeout=120):
+    p = start(args, cwd)
+    out, err = p.communicate(timeout=timeout)
+    return p.returncode, out, err
+
+
+def test_default_run_end_to_end(tmp_path):
+    t0 = time.perf_counter()
+    rc, out, err = train([], tmp_path)
+    elapsed = time.perf_counter() - t0
+    assert rc == 0, err
+    (run,) = (tmp_path / "outputs" / "pd_cart_quick").iterdir()
+    doc = json.loads((run / "tuned_params.json").read_text())
+    assert set(doc["parameters"]) == {"k", "b"}
+    assert doc["parameters"]["k"]["unit"] == "N/m" and "theta" in doc["parameters"]["b"]
+    assert doc["scenarios"] == 12 and doc["config"]["name"] == "pd_cart_quick"
+    assert doc["torchvm_version"] and doc["cost"] > 0
+    rows = list(csv.DictReader((run / "history.csv").open()))
+    assert rows[0]["phase"] == "controller" and rows[-1]["phase"] == "final"
+    assert float(rows[-1]["worst_cost"]) < float(rows[0]["worst_cost"])
+    assert (run / "cost_history.png").stat().st_size > 0 and (run / "parameters.png").stat().st_size > 0
+    system = PDCart()
+    load_tuned_params(run / "tuned_params.json", system)
+    assert system.tunable["k"].value.item() == pytest.approx(doc["parameters"]["k"]["value"])
+    assert elapsed < 60
+
+
+BROKEN = {
+    "unknown experiment": (["experiment=nope"], "Could not find 'experiment/nope'"),
+    "negative limit": (["+tuner.limits.k=-1.0"], "tuner.limits.k: must be > 0, got -1.0"),
+    "zero scenarios": (["scenarios.count=0"], "scenarios.count: must be >= 1, got 0"),
+    "unknown channel": (["scenarios=sum_of_sines", "+scenarios.ranges.foo=[1.0,2.0]"], "scenarios.ranges.foo: unknown channel"),
+    "unknown metric channel": (["metric.l2_inputs=[bar]"], "metric.l2_inputs: unknown channel 'bar'"),
+    "unknown limit name": (["+tuner.limits.z=3.0"], "tuner.limits.z: unknown parameter"),
+    "bad method": (["integrator.method=rk5"], "integrator.method: unknown method 'rk5'"),
+}
+
+
+def test_broken_configs_fail_before_simulation_naming_the_field(tmp_path):
+    procs = {}
+    for name, (args, _) in BROKEN.items():
+        run = tmp_path / name.replace(" ", "_")
+        procs[name] = (start([*FAST, f"hydra.run.dir={run}", *args], tmp_path), run)
+    for name, (p, run) in procs.items():
+        out, err = p.communicate(timeout=120)
+        message = BROKEN[name][1]
+        assert p.returncode != 0, name
+        assert message in err, f"{name}: {err[-2000:]}"
+        assert not (run / "checkpoint.pt").exists() and not (run / "history.csv").exists(), name
+
+
+def test_diverging_rollout_stops_naming_scenario_and_time(tmp_path):
+    run = tmp_path / "run"
+    # RK4 with b dt = 5 is unstable: the first rollout blows up
+    rc, out, err = train([*FAST, f"hydra.run.dir={run}", "integrator.dt=0.05", "integrator.horizon=2.0", "metric.tau=0.05",
+                           "system.b=100.0"], tmp_path)
+    assert rc == 3, err
+    assert "rollout diverged in scenario" in err and "at t = " in err and "controller step 0" in err
+    saved = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert saved["step"] == 0 and not (run / "tuned_params.json").exists()
+
+
+def read_step(ck):
+    try:
+        return torch.load(ck, weights_only=False)["step"]
+    except (FileNotFoundError, EOFError, RuntimeError):
+        return -1
+
+
+def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
+    args = [*FAST, "tuner.steps=60", "tuner.checkpoint_every=5", "seed=3"]
+    full_dir, killed_dir = tmp_path / "full", tmp_path / "killed"
+    full = start([f"hydra.run.dir={full_dir}", *args], tmp_path)
+    victim = start([f"hydra.run.dir={killed_dir}", *args], tmp_path)
+    deadline = time.time() + 90
+    while read_step(killed_dir / "checkpoint.pt") < 10:
+        assert victim.poll() is None, "run finished before it could be killed"
+        assert time.time() < deadline
+        time.sleep(0.05)
+    victim.send_signal(signal.SIGKILL)
+    victim.communicate()
+    assert not (killed_dir / "tuned_params.json").exists()
+    rc, _, err = train([f"hydra.run.dir={killed_dir}", *args, "resume=true"], tmp_path)
+    assert rc == 0, err
+    assert full.wait(timeout=120) == 0
+    a = json.loads((full_dir / "tuned_params.json").read_text())
+    b = json.loads((killed_dir / "tuned_params.json").read_text())
+    assert a["parameters"] == b["parameters"] and a["cost"] == b["cost"]
+    drop = lambda rows: [{k: v for k, v in r.items() if k != "elapsed_s"} for r in rows]  # noqa: E731
+    ha = drop(csv.DictReader((full_dir / "history.csv").open()))
+    hb = drop(csv.DictReader((killed_dir / "history.csv").open()))
+    assert ha == hb and len(ha) == 61
+
+
+def test_multirun_sweep(tmp_path):
+    sweep = tmp_path / "sweep"
+    rc, _, err = train(["-m", "scenarios.count=2,3", "tuner.steps=2", f"hydra.sweep.dir={sweep}", "integrator.horizon=0.2",
+                        "progress=false", "figures=false"], tmp_path)
+    assert rc == 0, err
+    counts = sorted(json.loads((sweep / d / "tuned_params.json").read_text())["scenarios"] for d in ("0", "1"))
+    assert counts == [2, 3]

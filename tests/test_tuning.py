@@ -1,0 +1,314 @@
+import math
+
+import pytest
+import torch
+from torch import nn
+
+import torchvm.tuning as tuning
+from torchvm.metrics import Metric
+from torchvm.rollout import DivergenceError, Integrator, rollout_costs
+from torchvm.signals import Sines, random_sine_parameters, sine_bank, sines_from_parameters
+from torchvm.systems import PDCart
+from torchvm.tuning import (
+    AdversarySettings,
+    TunerSettings,
+    find_worst_signal,
+    soft_limit_penalty,
+    tune,
+    worst_case,
+)
+
+SHORT = Integrator(dt=4e-3, horizon=0.4)
+TINY = Integrator(dt=4e-3, horizon=0.2)  # for the tuner runs
+
+
+def bank(n=4, seed=0):
+    return sine_bank(n, 3, 0.5, 100.0, torch.Generator().manual_seed(seed))
+
+
+def thetas(system):
+    return [p.theta for p in system.tunable.values()]
+
+
+# ----------------------------------------------------------------------------- gradients
+
+
+def test_rollout_gradient_matches_central_differences():
+    system, sig, metric = PDCart(120.0, 20.0), bank(), Metric()
+
+    def f():
+        return rollout_costs(system, sig, metric, SHORT).sum()
+
+    f().backward()
+    grads = [p.grad.clone() for p in thetas(system)]
+    h = 1e-5
+    for p, g in zip(thetas(system), grads):
+        with torch.no_grad():
+            p += h
+            up = f().item()
+            p -= 2 * h
+            down = f().item()
+            p += h
+        assert g.item() == pytest.approx((up - down) / (2 * h), rel=1e-6, abs=1e-9)
+
+
+def test_linf_rollout_gradient_matches_central_differences():
+    system, sig = PDCart(120.0, 20.0), bank()
+    metric = Metric(l2_inputs=(), l2_outputs=(), linf_inputs=None, linf_outputs=None, tau=0.01)
+
+    def f():
+        return rollout_costs(system, sig, metric, SHORT).sum()
+
+    f().backward()
+    p = system.tunable["k"].theta
+    g = p.grad.item()
+    h = 1e-5
+    with torch.no_grad():
+        p += h
+        up = f().item()
+        p -= 2 * h
+        down = f().item()
+        p += h
+    assert g == pytest.approx((up - down) / (2 * h), rel=1e-5, abs=1e-8)
+
+
+def test_signal_parameter_gradient_matches_central_differences():
+    system = PDCart(120.0, 20.0)
+    omega = random_sine_parameters(2, 3, 50.0, torch.Generator().manual_seed(3)).requires_grad_(True)
+    cost = rollout_costs(system, sines_from_parameters(omega), Metric(), SHORT).sum()
+    (g,) = torch.autograd.grad(cost, omega)
+    h = 1e-6
+    for idx in [(0, 0), (1, 2)]:
+        e = torch.zeros_like(omega)
+        e[idx] = h
+        with torch.no_grad():
+            up = rollout_costs(system, sines_from_parameters(omega + e), Metric(), SHORT).sum()
+            down = rollout_costs(system, sines_from_parameters(omega - e), Metric(), SHORT).sum()
+        assert g[idx].item() == pytest.approx(((up - down) / (2 * h)).item(), rel=1e-5, abs=1e-8)
+
+
+def test_adjoint_gradient_matches_backprop():
+    sig = bank()
+    grads = {}
+    for adjoint in (False, True):
+        system = PDCart(120.0, 20.0)
+        integ = Integrator(dt=4e-3, horizon=0.4, adjoint=adjoint)
+        rollout_costs(system, sig, Metric(), integ).max().backward()
+        grads[adjoint] = torch.stack([p.grad for p in thetas(system)])
+    torch.testing.assert_close(grads[True], grads[False], rtol=1e-5, atol=1e-9)
+
+
+def test_adaptive_solver_agrees_with_rk4():
+    system, sig = PDCart(120.0, 20.0), bank()
+    rk4 = rollout_costs(system, sig, Metric(), Integrator(dt=1e-3, horizon=0.4))
+    dopri = rollout_costs(system, sig, Metric(), Integrator(method="dopri5", horizon=0.4, rtol=1e-8, atol=1e-10))
+    torch.testing.assert_close(dopri, rk4, rtol=1e-6, atol=0)
+
+
+# ---------------------------------------------------------------------------- divergence
+
+
+class Unstable(nn.Module):
+    """x' = 5 x + w: only excited scenarios leave the origin (and grow like exp(5 t))."""
+
+    n_w, n_y = 1, 1
+    channels = {"w": slice(0, 1)}
+
+    def __init__(self):
+        super().__init__()
+        self.tunable = nn.ModuleDict({"a": tuning_positive(1.0)})
+
+    def initial_state(self, batch):
+        return torch.zeros(batch, 1, dtype=torch.float64)
+
+    def dynamics(self, t, x, w):
+        return self.tunable["a"].value * 5 * x + w, x
+
+
+def tuning_positive(v):
+    from torchvm.components import PositiveParameter
+
+    return PositiveParameter(v, name="a")
+
+
+def test_divergence_names_scenario_and_time():
+    amp = torch.tensor([[[0.0]], [[0.0]], [[1.0]]], dtype=torch.float64)
+    f = torch.ones(3, 1, dtype=torch.float64)
+    sig = Sines(amp, f, torch.zeros_like(f))
+    with pytest.raises(DivergenceError, match=r"scenario 2 at t = [0-9.]+ s") as info:
+        rollout_costs(Unstable(), sig, Metric(), Integrator(dt=1e-3, horizon=5.0, bound=100.0))
+    # |x| ~ exp(5 t) / 25 reaches 100 near t = ln(2500) / 5 = 1.56 s
+    assert info.value.scenario == 2 and 1.3 < info.value.time < 1.8
+
+
+def test_non_finite_state_is_divergence():
+    class NaNSystem(Unstable):
+        def dynamics(self, t, x, w):
+            return x * float("nan") + w, x
+
+    sig = bank(2)
+    sig = Sines(sig.amplitude[:, :, :1], sig.frequency, sig.phase)
+    with pytest.raises(DivergenceError, match="non-finite"):
+        rollout_costs(NaNSystem(), sig, Metric(), SHORT)
+
+
+# -------------------------------------------------------------------------- tuner pieces
+
+
+def test_soft_limit_penalty_and_worst_case():
+    system = PDCart(200.0, 10.0)
+    pen = soft_limit_penalty(system.tunable, {"k": 100.0, "b": 20.0}, 3.0)
+    assert pen.item() == pytest.approx(3.0 * (200 / 100 - 1) ** 2)
+    c = torch.tensor([1.0, 2.0, 1.5], dtype=torch.float64)
+    assert worst_case(c).item() == 2.0
+    smooth = worst_case(c, "logsumexp", 0.01).item()
+    assert 2.0 <= smooth < 2.0 + 0.01 * math.log(3) + 1e-12
+
+
+def test_settings_validation_names_fields():
+    with pytest.raises(ValueError, match="tuner.limits.k: must be a finite number > 0"):
+        TunerSettings(limits={"k": -1.0})
+    with pytest.raises(ValueError, match="tuner.adversary: required"):
+        TunerSettings(kind="adversarial")
+    with pytest.raises(ValueError, match="tuner.adversary.restarts"):
+        AdversarySettings(candidates=2, restarts=3)
+    with pytest.raises(ValueError, match="tuner.limits.x: unknown parameter"):
+        tune(PDCart(), bank(), Metric(), SHORT, TunerSettings(steps=1, limits={"x": 1.0}), progress=False)
+
+
+def test_sampled_tuner_reduces_worst_case():
+    system = PDCart(50.0, 5.0)
+    res = tune(system, bank(), Metric(), TINY, TunerSettings(lr=0.1, steps=8), progress=False)
+    first = res.history[0]["worst_cost"]
+    assert res.cost < first
+    assert [r["phase"] for r in res.history] == ["controller"] * 8 + ["final"]
+    assert res.history[-1]["k"] == pytest.approx(system.tunable["k"].value.item())
+
+
+def test_logsumexp_tuner_runs():
+    res = tune(PDCart(), bank(), Metric(), TINY, TunerSettings(lr=0.1, steps=3, max="logsumexp"), progress=False)
+    assert math.isfinite(res.cost)
+
+
+def test_worst_signal_search_increases_cost_and_keeps_controller_fixed():
+    system = PDCart(100.0, 10.0)
+    before = [p.detach().clone() for p in thetas(system)]
+    s = AdversarySettings(iterations=4, lr=0.5, candidates=8, restarts=2, frequency_max=50.0)
+    g = torch.Generator().manual_seed(0)
+    omega, found = find_worst_signal(system, Metric(), SHORT, s, g)
+    g = torch.Generator().manual_seed(0)
+    start = random_sine_parameters(8, 3, 50.0, g)
+    with torch.no_grad():
+        initial_best = rollout_costs(system, sines_from_parameters(start), Metric(), SHORT).max().item()
+    assert found >= initial_best
+    assert 0.01 <= omega[0, 0] <= 50.0
+    assert all(torch.equal(a, p) for a, p in zip(before, thetas(system)))
+    assert all(p.requires_grad for p in thetas(system))
+
+
+ADV = TunerSettings(
+    kind="adversarial",
+    lr=0.1,
+    steps=2,
+    checkpoint_every=2,
+    adversary=AdversarySettings(rounds=2, iterations=2, lr=1.0, candidates=4, restarts=2, frequency_max=100.0),
+)
+SAMPLED = TunerSettings(lr=0.1, steps=7, checkpoint_every=2)
+
+
+def test_adversarial_tuner_grows_scenario_set_deterministically():
+    runs = []
+    for _ in range(2):
+        system = PDCart(50.0, 5.0)
+        res = tune(system, bank(3), Metric(), TINY, ADV, seed=4, progress=False)
+        runs.append((res, [p.detach().clone() for p in thetas(system)]))
+    (res, th), (res2, th2) = runs
+    assert res.signals.batch == 3 + sum(r["phase"] == "adversary" for r in res.history) - ("stopped" in res.stop_reason)
+    assert res.signals.batch > 3
+    assert all(torch.equal(a, b) for a, b in zip(th, th2)) and res.cost == res2.cost
+
+
+def test_adversarial_tuner_stops_when_worst_case_stops_growing():
+    settings = TunerSettings(
+        kind="adversarial", lr=1e-6, steps=1,
+        adversary=AdversarySettings(rounds=5, iterations=1, candidates=1, restarts=1, tol=1e6, patience=2),
+    )
+    res = tune(PDCart(), bank(3), Metric(), TINY, settings, progress=False)
+    # the first search without growth still adds its signal; the second one stops the run
+    assert "stopped growing in round 1" in res.stop_reason and res.signals.batch == 4
+    assert [r["phase"] for r in res.history].count("adversary") == 2
+
+
+# ------------------------------------------------------------------ checkpoint and resume
+
+
+class Interrupt(Exception):
+    pass
+
+
+def interrupting_rollout(after):
+    calls = {"n": 0}
+    real = tuning.rollout_costs
+
+    def fake(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] > after:
+            raise Interrupt
+        return real(*args, **kwargs)
+
+    return fake
+
+
+# rollouts: sampled 7 steps + final; adversarial per round 2 steps, then evaluate, screen, 2 ascent steps
+@pytest.mark.parametrize(
+    ("settings", "after"),
+    [(SAMPLED, 1), (SAMPLED, 5), (ADV, 3), (ADV, 8), (ADV, 12)],
+    ids=["sampled-early", "sampled-mid", "adversary-phase", "second-round", "late"],
+)
+def test_interrupted_run_resumes_to_identical_result(tmp_path, monkeypatch, settings, after):
+    ref_system = PDCart(50.0, 5.0)
+    ref = tune(ref_system, bank(3), Metric(), TINY, settings, seed=1, progress=False)
+
+    ck = tmp_path / "checkpoint.pt"
+    monkeypatch.setattr(tuning, "rollout_costs", interrupting_rollout(after))
+    with pytest.raises(Interrupt):
+        tune(PDCart(50.0, 5.0), bank(3), Metric(), TINY, settings, seed=1, checkpoint=ck, progress=False)
+    monkeypatch.undo()
+    if not ck.exists():  # interrupted before the first checkpoint: resume starts afresh
+        assert after < settings.checkpoint_every
+    system = PDCart(50.0, 5.0)
+    res = tune(system, bank(3), Metric(), TINY, settings, seed=1, checkpoint=ck, resume=True, progress=False)
+    assert all(torch.equal(a, b) for a, b in zip(thetas(system), thetas(ref_system)))
+    assert res.cost == ref.cost and res.signals.batch == ref.signals.batch
+    strip = lambda h: [{k: v for k, v in r.items() if k != "elapsed_s"} for r in h]  # noqa: E731
+    assert strip(res.history) == strip(ref.history)
+    assert not list(tmp_path.glob(".*tmp*"))  # no temporary files left behind
+
+
+def test_resume_with_other_settings_is_refused(tmp_path):
+    ck = tmp_path / "checkpoint.pt"
+    tune(PDCart(), bank(3), Metric(), TINY, TunerSettings(steps=2), checkpoint=ck, fingerprint={"lr": 1}, progress=False)
+    with pytest.raises(ValueError, match="differ: lr"):
+        tune(PDCart(), bank(3), Metric(), TINY, TunerSettings(steps=2), checkpoint=ck, resume=True,
+             fingerprint={"lr": 2}, progress=False)
+
+
+def test_divergence_during_tuning_saves_last_good_state(tmp_path, monkeypatch):
+    ck = tmp_path / "checkpoint.pt"
+    real = tuning.rollout_costs
+    calls = {"n": 0}
+
+    def diverge_on_third(system, signals, metric, integrator):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise DivergenceError(1, 0.25, "|x| exceeds bound")
+        return real(system, signals, metric, integrator)
+
+    monkeypatch.setattr(tuning, "rollout_costs", diverge_on_third)
+    system = PDCart(50.0, 5.0)
+    with pytest.raises(DivergenceError, match=r"scenario 1 at t = 0.25 s \(controller step 2, round 0; last good state saved"):
+        tune(system, bank(3), Metric(), TINY, TunerSettings(lr=0.1, steps=5, checkpoint_every=100), checkpoint=ck,
+             progress=False)
+    saved = torch.load(ck, weights_only=False)
+    assert saved["step"] == 2
+    torch.testing.assert_close(saved["tunable"]["k.theta"], system.tunable["k"].theta.detach())

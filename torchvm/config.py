@@ -1,0 +1,335 @@
+"""Typed run configuration mirroring the hydra config groups, with validation and builders.
+
+Groups (``configs/``): ``system``, ``scenarios``, ``metric``, ``integrator``, ``tuner`` (and
+``experiment``, which only overrides the others). :func:`parse_config` turns the resolved hydra
+config (a plain dict) into a frozen :class:`Config`; errors are ``ConfigError`` naming the field,
+e.g. ``scenarios.count: must be >= 1, got 0``. The builders check the config against the built
+system (channels, parameter names) before anything is simulated.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import torch
+from torch import nn
+
+from torchvm.metrics import Metric
+from torchvm.rollout import Integrator
+from torchvm.signals import Sines, random_sine_parameters, sine_bank, sines_from_parameters, sum_of_sines
+from torchvm.systems import PDCart
+from torchvm.tuning import AdversarySettings, TunerSettings
+
+__all__ = [
+    "ConfigError",
+    "SystemConfig",
+    "ScenarioConfig",
+    "MetricConfig",
+    "Config",
+    "SYSTEMS",
+    "parse_config",
+    "build_system",
+    "build_scenarios",
+    "build_metric",
+    "check_against_system",
+]
+
+#: Systems by config name.
+SYSTEMS: dict[str, type[nn.Module]] = {"pd_cart": PDCart}
+
+SCENARIO_KINDS = ("sine_bank", "sum_of_sines", "random_sines")
+
+
+class ConfigError(ValueError):
+    """An invalid configuration; the message starts with the field at fault."""
+
+
+@dataclass(frozen=True)
+class SystemConfig:
+    """``name`` selects a class of :data:`SYSTEMS`; ``params`` are its constructor arguments."""
+
+    name: str
+    params: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.name not in SYSTEMS:
+            raise ConfigError(f"system.name: unknown system {self.name!r} (known: {', '.join(SYSTEMS)})")
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """The scenario bank (sampled tuner) or initial set (adversarial tuner).
+
+    Attributes:
+        kind: ``sine_bank`` (``eta_i sin(Omega_i t)``, exponential frequencies in ``[f_min, f_max]``),
+            ``sum_of_sines`` (per channel, three sinusoids with frequencies in ``ranges``), or
+            ``random_sines`` (random draws of the adversary's parameterised signal, ``f_max``).
+        count: number of scenarios.
+    """
+
+    kind: str = "sine_bank"
+    count: int = 24
+    f_min: float = 0.1
+    f_max: float = 500.0
+    ranges: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    terms: int = 3
+    amplitude_max: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in SCENARIO_KINDS:
+            raise ConfigError(f"scenarios.kind: unknown kind {self.kind!r} (known: {', '.join(SCENARIO_KINDS)})")
+        if self.count < 1:
+            raise ConfigError(f"scenarios.count: must be >= 1, got {self.count}")
+        if not 0 < self.f_min <= self.f_max:
+            raise ConfigError(f"scenarios.f_min: need 0 < f_min <= f_max, got f_min={self.f_min}, f_max={self.f_max}")
+        if self.terms < 1:
+            raise ConfigError(f"scenarios.terms: must be >= 1, got {self.terms}")
+        if not self.amplitude_max > 0:
+            raise ConfigError(f"scenarios.amplitude_max: must be > 0, got {self.amplitude_max}")
+        if self.kind == "sum_of_sines" and not self.ranges:
+            raise ConfigError("scenarios.ranges: sum_of_sines needs at least one channel range")
+        for name, rng in self.ranges.items():
+            if len(rng) != 2 or not 0 <= rng[0] <= rng[1]:
+                raise ConfigError(f"scenarios.ranges.{name}: must be [min, max] with 0 <= min <= max, got {list(rng)}")
+
+
+@dataclass(frozen=True)
+class MetricConfig:
+    """Split of ``w`` (channel names) and ``y`` (output indices) into the L2 and L-infinity parts."""
+
+    l2_inputs: str | tuple[str, ...] = "all"
+    l2_outputs: str | tuple[int, ...] = "all"
+    linf_inputs: str | tuple[str, ...] = ()
+    linf_outputs: str | tuple[int, ...] = ()
+    eps: float = 1e-6
+    tau: float = 0.01
+
+    def __post_init__(self) -> None:
+        for name in ("eps", "tau"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"metric.{name}: must be > 0, got {getattr(self, name)}")
+        for name in ("l2_inputs", "l2_outputs", "linf_inputs", "linf_outputs"):
+            v = getattr(self, name)
+            if isinstance(v, str) and v != "all":
+                raise ConfigError(f"metric.{name}: must be 'all' or a list, got {v!r}")
+
+
+@dataclass(frozen=True)
+class Config:
+    """A whole run."""
+
+    name: str
+    seed: int
+    system: SystemConfig
+    scenarios: ScenarioConfig
+    metric: MetricConfig
+    integrator: Integrator
+    tuner: TunerSettings
+    resume: bool = False
+    progress: bool = True
+    figures: bool = True
+    threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.threads < 1:
+            raise ConfigError(f"threads: must be >= 1, got {self.threads}")
+        uses_linf = self.metric.linf_inputs not in ((), [])
+        if uses_linf and self.integrator.fixed_step and self.metric.tau < self.integrator.dt / 2:
+            raise ConfigError(
+                f"metric.tau: must be >= integrator.dt / 2 = {self.integrator.dt / 2:g} "
+                f"for a stable peak tracker, got {self.metric.tau}"
+            )
+
+
+# ----------------------------------------------------------------------------------- parsing
+
+
+def _convert(where: str, value: Any, kind: Any) -> Any:
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if kind is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    return kind(where, value)
+
+
+def _names_or_all(where: str, value: Any) -> str | tuple:
+    if value == "all":
+        return "all"
+    if isinstance(value, str) or not isinstance(value, list | tuple):
+        raise ConfigError(f"{where}: must be 'all' or a list, got {value!r}")
+    return tuple(value)
+
+
+def _indices_or_all(where: str, value: Any) -> str | tuple:
+    v = _names_or_all(where, value)
+    if v != "all":
+        for i in v:
+            if isinstance(i, bool) or not isinstance(i, int):
+                raise ConfigError(f"{where}: output indices must be integers, got {i!r}")
+    return v
+
+
+def _limits(where: str, value: Any) -> dict:
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{where}: must be a mapping {{parameter: limit}}, got {value!r}")
+    out = {}
+    for k, v in value.items():
+        out[k] = _convert(f"{where}.{k}", v, float)
+        if not out[k] > 0:
+            raise ConfigError(f"{where}.{k}: must be > 0, got {out[k]}")
+    return out
+
+
+def _ranges(where: str, value: Any) -> dict:
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{where}: must be a mapping {{channel: [min, max]}}, got {value!r}")
+    out = {}
+    for k, v in value.items():
+        if not isinstance(v, list | tuple) or len(v) != 2:
+            raise ConfigError(f"{where}.{k}: must be [min, max], got {v!r}")
+        out[k] = (_convert(f"{where}.{k}", v[0], float), _convert(f"{where}.{k}", v[1], float))
+    return out
+
+
+def _section(prefix: str, data: Any, cls: type, kinds: Mapping[str, Any]) -> Any:
+    """Build dataclass ``cls`` from mapping ``data``, checking keys and types (missing keys: defaults)."""
+    if data is None:
+        data = {}
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{prefix}: expected a mapping, got {data!r}")
+    known = {f.name for f in fields(cls)}
+    for key in data:
+        if key not in known:
+            raise ConfigError(f"{prefix}.{key}: unknown key (known: {', '.join(sorted(known))})")
+    kwargs = {k: _convert(f"{prefix}.{k}", v, kinds[k]) for k, v in data.items()}
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def _adversary(where: str, value: Any) -> AdversarySettings | None:
+    if value is None:
+        return None
+    kinds = {"rounds": int, "iterations": int, "lr": float, "candidates": int, "restarts": int,
+             "frequency_min": float, "frequency_max": float, "tol": float, "patience": int}
+    return _section(where, value, AdversarySettings, kinds)
+
+
+def parse_config(d: Mapping[str, Any]) -> Config:
+    """Validate a resolved config dict (e.g. ``OmegaConf.to_container(cfg, resolve=True)``).
+
+    Raises:
+        ConfigError: naming the field at fault.
+    """
+    d = dict(d)
+    sections = ("system", "scenarios", "metric", "integrator", "tuner")
+    top = {"name": str, "seed": int, "resume": bool, "progress": bool, "figures": bool, "threads": int}
+    for key in d:
+        if key not in top and key not in sections:
+            raise ConfigError(f"{key}: unknown top-level key (known: {', '.join(list(top) + list(sections))})")
+    for key in sections:
+        if not isinstance(d.get(key), Mapping):
+            raise ConfigError(f"{key}: missing config group")
+
+    sys_d = dict(d["system"])
+    if "name" not in sys_d:
+        raise ConfigError("system.name: missing")
+    system = SystemConfig(_convert("system.name", sys_d.pop("name"), str), sys_d)
+
+    scenarios = _section(
+        "scenarios", d["scenarios"], ScenarioConfig,
+        {"kind": str, "count": int, "f_min": float, "f_max": float, "ranges": _ranges, "terms": int,
+         "amplitude_max": float},
+    )
+    metric = _section(
+        "metric", d["metric"], MetricConfig,
+        {"l2_inputs": _names_or_all, "l2_outputs": _indices_or_all, "linf_inputs": _names_or_all,
+         "linf_outputs": _indices_or_all, "eps": float, "tau": float},
+    )
+    integrator = _section(
+        "integrator", d["integrator"], Integrator,
+        {"method": str, "dt": float, "horizon": float, "rtol": float, "atol": float, "adjoint": bool, "bound": float},
+    )
+    tuner = _section(
+        "tuner", d["tuner"], TunerSettings,
+        {"kind": str, "lr": float, "steps": int, "max": str, "temperature": float, "limits": _limits,
+         "limit_weight": float, "checkpoint_every": int, "adversary": _adversary},
+    )
+    kwargs = {k: _convert(k, d[k], kind) for k, kind in top.items() if k in d}
+    if "name" not in kwargs:
+        raise ConfigError("name: missing (the experiment name)")
+    kwargs.setdefault("seed", 0)
+    try:
+        return Config(system=system, scenarios=scenarios, metric=metric, integrator=integrator, tuner=tuner, **kwargs)
+    except ConfigError:
+        raise
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+# ---------------------------------------------------------------------------------- builders
+
+
+def build_system(cfg: SystemConfig) -> nn.Module:
+    """Instantiate the system; bad constructor arguments raise ``ConfigError`` naming ``system.<arg>``."""
+    cls = SYSTEMS[cfg.name]
+    try:
+        return cls(**cfg.params)
+    except TypeError as exc:
+        raise ConfigError(f"system: bad parameters for {cfg.name!r}: {exc}") from None
+    except ValueError as exc:
+        msg = str(exc)
+        raise ConfigError(msg if msg.startswith("system.") else f"system.{msg}") from None
+
+
+def build_scenarios(cfg: ScenarioConfig, system: nn.Module, seed: int) -> Sines:
+    """The scenario bank, drawn deterministically from ``seed``; channel names checked against ``system``."""
+    for name in cfg.ranges:
+        if name not in system.channels:
+            raise ConfigError(f"scenarios.ranges.{name}: unknown channel (channels: {', '.join(system.channels)})")
+    dtype = next(system.parameters()).dtype
+    g = torch.Generator().manual_seed(seed)
+    if cfg.kind == "sine_bank":
+        return sine_bank(cfg.count, system.n_w, cfg.f_min, cfg.f_max, g, dtype)
+    if cfg.kind == "sum_of_sines":
+        return sum_of_sines(cfg.count, system.n_w, system.channels, cfg.ranges, cfg.terms, cfg.amplitude_max, g, dtype)
+    return sines_from_parameters(random_sine_parameters(cfg.count, system.n_w, cfg.f_max, g, dtype))
+
+
+def build_metric(cfg: MetricConfig, system: nn.Module) -> Metric:
+    """The :class:`Metric` with channel names resolved against ``system.channels``."""
+    try:
+        return Metric.from_names(
+            system.channels, system.n_w, system.n_y,
+            cfg.l2_inputs, cfg.l2_outputs, cfg.linf_inputs, cfg.linf_outputs, cfg.eps, cfg.tau,
+        )
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def check_against_system(cfg: Config, system: nn.Module) -> None:
+    """Cross-checks needing the system: names in ``tuner.limits`` must be tunable parameters."""
+    for name in cfg.tuner.limits:
+        if name not in system.tunable:
+            raise ConfigError(f"tuner.limits.{name}: unknown parameter (tunable: {', '.join(system.tunable)})")

@@ -1,0 +1,238 @@
+"""Simulate a closed-loop system over a batch of signals, with its cost states (torchdiffeq).
+
+The ODE state of the batch is the augmented state ``z = [x, c]``: the system state ``x``
+``(B, n_x)`` followed by the cost states ``c`` ``(B, n_c)`` of a :class:`~torchvm.metrics.Metric`.
+Row ``b`` of the batch is scenario ``b`` of the signal bank.
+
+Integration is fixed-step (``rk4``, ``euler``, ... with step ``dt``) or adaptive (``dopri5``, ...
+with ``rtol``/``atol``). Gradients flow by backpropagation through the solver, or by the
+torchdiffeq adjoint method (``adjoint=True``).
+
+The system state is checked on every 4th evaluation of the dynamics (once per RK4 step) and at
+the end: a non-finite entry, or one whose magnitude exceeds ``bound``, raises
+:class:`DivergenceError` naming the scenario and the time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torchdiffeq
+from torch import Tensor, nn
+from torch.func import functional_call
+
+from torchvm.metrics import Metric
+from torchvm.signals import Sines
+
+__all__ = [
+    "DivergenceError",
+    "Integrator",
+    "ClosedLoopODE",
+    "final_state",
+    "rollout_costs",
+    "parameter_sweep",
+]
+
+FIXED_STEP_METHODS = ("euler", "midpoint", "heun2", "heun3", "rk4", "explicit_adams", "implicit_adams", "fixed_adams")
+ADAPTIVE_METHODS = ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")
+
+
+class DivergenceError(RuntimeError):
+    """A rollout left the admissible state region.
+
+    Attributes:
+        scenario: batch index of the first offending scenario.
+        time: simulation time [s] at which it was detected.
+        detail: what was wrong; context: where it happened (e.g. the tuning step).
+    """
+
+    def __init__(self, scenario: int, time: float, detail: str, context: str = ""):
+        self.scenario = scenario
+        self.time = time
+        self.detail = detail
+        self.context = context
+        where = f" ({context})" if context else ""
+        super().__init__(f"rollout diverged in scenario {scenario} at t = {time:.6g} s{where}: {detail}")
+
+    def with_context(self, context: str) -> DivergenceError:
+        """The same error with a description of where it happened."""
+        return DivergenceError(self.scenario, self.time, self.detail, context)
+
+
+@dataclass(frozen=True)
+class Integrator:
+    """ODE solver settings.
+
+    Attributes:
+        method: a torchdiffeq method (fixed-step: ``rk4``, ``euler``, ...; adaptive: ``dopri5``, ...).
+        dt: step [s] of fixed-step methods.
+        horizon: simulation interval ``[0, horizon]`` [s].
+        rtol, atol: tolerances of adaptive methods.
+        adjoint: gradients by the adjoint method instead of backpropagation through the solver.
+        bound: largest admissible magnitude of a system state entry.
+    """
+
+    method: str = "rk4"
+    dt: float = 4e-3
+    horizon: float = 10.0
+    rtol: float = 1e-7
+    atol: float = 1e-9
+    adjoint: bool = False
+    bound: float = 1e6
+
+    def __post_init__(self) -> None:
+        if self.method not in FIXED_STEP_METHODS + ADAPTIVE_METHODS:
+            raise ValueError(
+                f"integrator.method: unknown method {self.method!r} "
+                f"(fixed-step: {', '.join(FIXED_STEP_METHODS)}; adaptive: {', '.join(ADAPTIVE_METHODS)})"
+            )
+        for field in ("dt", "horizon", "rtol", "atol", "bound"):
+            v = getattr(self, field)
+            if not v > 0:
+                raise ValueError(f"integrator.{field}: must be > 0, got {v}")
+        if self.fixed_step and self.dt > self.horizon:
+            raise ValueError(f"integrator.dt: must be <= horizon ({self.horizon}), got {self.dt}")
+
+    @property
+    def fixed_step(self) -> bool:
+        return self.method in FIXED_STEP_METHODS
+
+    def solver_kwargs(self) -> dict:
+        """Keyword arguments for ``torchdiffeq.odeint``."""
+        if self.fixed_step:
+            return {"method": self.method, "options": {"step_size": self.dt}}
+        return {"method": self.method, "rtol": self.rtol, "atol": self.atol}
+
+
+class ClosedLoopODE(nn.Module):
+    """Right-hand side ``f(t, z)`` of the augmented ODE ``z = [x, c]`` for one signal bank.
+
+    Args:
+        system: closed-loop system (protocol in ``docs/INTERFACES.md``).
+        signals: bank of ``B`` raw performance inputs.
+        metric: the cost states.
+        bound: divergence bound on ``|x|``.
+        check_every: the state is checked on every ``check_every``-th evaluation (RK4: once per step).
+    """
+
+    def __init__(self, system: nn.Module, signals: Sines, metric: Metric, bound: float = 1e6, check_every: int = 4):
+        super().__init__()
+        self.system = system
+        self.signals = signals
+        self.metric = metric
+        self.bound = bound
+        self.n_x = system.initial_state(1).shape[-1]
+        self.check_every = check_every
+        self._calls = 0
+
+    def initial(self) -> Tensor:
+        """``z(0)``, shape ``(B, n_x + n_c)``."""
+        x0 = self.system.initial_state(self.signals.batch)
+        return torch.cat([x0, self.metric.initial(self.signals.batch, x0)], -1)
+
+    def check(self, t: Tensor, x: Tensor) -> None:
+        """Raise :class:`DivergenceError` if ``x (B, n_x)`` is non-finite or exceeds the bound."""
+        ok = (x.abs() <= self.bound).all(-1)
+        if not bool(ok.all()):
+            b = int((~ok).nonzero()[0, 0])
+            row = x[b].detach()
+            detail = "non-finite state" if not bool(torch.isfinite(row).all()) else f"|x| exceeds bound {self.bound:g}"
+            raise DivergenceError(b, float(t), f"{detail} (x = {row.tolist()})")
+
+    def forward(self, t: Tensor, z: Tensor) -> Tensor:
+        x, c = z[:, : self.n_x], z[:, self.n_x :]
+        self._calls += 1
+        if (self._calls - 1) % self.check_every == 0:
+            self.check(t, x)
+        w = self.signals(t)
+        xdot, y = self.system.dynamics(t, x, w)
+        return torch.cat([xdot, self.metric.derivative(c, w, y)], -1)
+
+    def adjoint_params(self) -> tuple[Tensor, ...]:
+        """Tensors the adjoint method differentiates: system parameters and signal tensors needing grad."""
+        own = [p for p in self.parameters() if p.requires_grad]
+        return tuple(own + [s for s in self.signals.tensors() if s.requires_grad])
+
+
+def _odeint(func: ClosedLoopODE, z0: Tensor, t: Tensor, integrator: Integrator) -> Tensor:
+    kwargs = integrator.solver_kwargs()
+    if integrator.adjoint:
+        return torchdiffeq.odeint_adjoint(func, z0, t, adjoint_params=func.adjoint_params(), **kwargs)
+    return torchdiffeq.odeint(func, z0, t, **kwargs)
+
+
+def final_state(system: nn.Module, signals: Sines, metric: Metric, integrator: Integrator) -> Tensor:
+    """Augmented state ``z(T) = [x(T), c(T)]``, shape ``(B, n_x + n_c)``; differentiable."""
+    func = ClosedLoopODE(system, signals, metric, integrator.bound)
+    z0 = func.initial()
+    t = torch.tensor([0.0, integrator.horizon], dtype=z0.dtype, device=z0.device)
+    z = _odeint(func, z0, t, integrator)[-1]
+    func.check(t[-1], z[:, : func.n_x])
+    return z
+
+
+def rollout_costs(system: nn.Module, signals: Sines, metric: Metric, integrator: Integrator) -> Tensor:
+    """Aggregate cost ``L(theta, w_b)`` of every scenario, shape ``(B,)``; differentiable."""
+    z = final_state(system, signals, metric, integrator)
+    return metric.cost(z[:, -metric.n_states :])
+
+
+@torch.no_grad()
+def parameter_sweep(
+    system: nn.Module,
+    signals: Sines,
+    metric: Metric,
+    integrator: Integrator,
+    thetas: dict[str, Tensor],
+    chunk: int = 100_000,
+) -> Tensor:
+    """Costs of every scenario for ``G`` parameter sets (no gradients; ``system`` is left unchanged).
+
+    Parameter sets are batched into one rollout (``functional_call`` with ``(G_chunk * B,)`` thetas)
+    when the system's dynamics broadcast such parameter values against its states (true for
+    :class:`~torchvm.systems.PDCart`); otherwise the sets are simulated one after the other.
+
+    Args:
+        thetas: ``{name: (G,) raw theta}`` for every entry of ``system.tunable``.
+        chunk: largest batch ``G_chunk * B`` per rollout.
+
+    Returns:
+        ``(G, B)`` costs.
+    """
+    names = list(system.tunable)
+    missing = set(names) ^ set(thetas)
+    if missing:
+        raise ValueError(f"parameter_sweep: thetas must give exactly {names}, mismatch on {sorted(missing)}")
+    G = next(iter(thetas.values())).shape[0]
+    B = signals.batch
+    per = max(1, chunk // B)
+    try:
+        return torch.cat([_batched_sweep(system, signals, metric, integrator, thetas, g, min(G, g + per))
+                          for g in range(0, G, per)])
+    except (RuntimeError, ValueError, IndexError):  # dynamics do not broadcast batched parameters
+        return _looped_sweep(system, signals, metric, integrator, thetas)
+
+
+def _batched_sweep(system, signals, metric, integrator, thetas, g0, g1) -> Tensor:
+    B = signals.batch
+    func = ClosedLoopODE(system, signals.repeat(g1 - g0), metric, integrator.bound)
+    params = {f"system.tunable.{n}.theta": thetas[n][g0:g1].repeat_interleave(B) for n in system.tunable}
+    z0 = func.initial()
+    t = torch.tensor([0.0, integrator.horizon], dtype=z0.dtype, device=z0.device)
+    z = torchdiffeq.odeint(lambda t_, z_: functional_call(func, params, (t_, z_)), z0, t, **integrator.solver_kwargs())
+    return metric.cost(z[-1][:, -metric.n_states :]).reshape(g1 - g0, B)
+
+
+def _looped_sweep(system, signals, metric, integrator, thetas) -> Tensor:
+    saved = {n: p.theta.detach().clone() for n, p in system.tunable.items()}
+    rows = []
+    try:
+        for g in range(next(iter(thetas.values())).shape[0]):
+            for n, p in system.tunable.items():
+                p.theta.copy_(thetas[n][g])
+            rows.append(rollout_costs(system, signals, metric, integrator))
+    finally:
+        for n, p in system.tunable.items():
+            p.theta.copy_(saved[n])
+    return torch.stack(rows)

@@ -1,0 +1,145 @@
+"""Tune a closed-loop system from a hydra configuration.
+
+    python train.py                                   # short default experiment (pd_cart_quick)
+    python train.py experiment=pd_cart_l2_adversarial
+    python train.py -m experiment=pd_cart_l2_sampled scenarios.count=24,40,80,400
+    python train.py hydra.run.dir=RUN resume=true     # continue a killed run in RUN
+
+Each run writes into its hydra output directory: ``tuned_params.json``, ``history.csv``,
+``scenarios.pt`` (final scenario set), ``checkpoint.pt`` and figures (``cost_history.png``,
+``parameters.png``). A broken config fails before any simulation with a message naming the field
+(exit status 2); a diverging rollout stops the run naming the scenario and time, after the last
+good state was checkpointed (exit status 3).
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from torchvm.config import (
+    Config,
+    ConfigError,
+    build_metric,
+    build_scenarios,
+    build_system,
+    check_against_system,
+    parse_config,
+)
+from torchvm.io import save_tuned_params
+from torchvm.rollout import DivergenceError
+from torchvm.tuning import TuningResult, tune, write_history_csv
+
+log = logging.getLogger("train")
+
+#: Keys that do not change the result (not part of the checkpoint fingerprint).
+RUNTIME_KEYS = ("resume", "progress", "figures", "threads")
+
+#: History columns that are not parameter values.
+HISTORY_KEYS = {"step", "round", "phase", "scenarios", "worst_cost", "worst_scenario", "penalty", "loss",
+                "elapsed_s", "adversary_cost", "adversary_frequency"}
+
+
+def write_figures(result: TuningResult, out: Path) -> None:
+    """``cost_history.png`` (worst case per controller step) and ``parameters.png`` (parameter paths)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in result.history if r["phase"] in ("controller", "final")]
+    steps = [r["step"] for r in rows]
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.semilogy(steps, [r["worst_cost"] for r in rows])
+    for r in result.history:
+        if r["phase"] == "adversary":
+            ax.axvline(r["step"], color="0.8", lw=0.8, zorder=0)
+    ax.set(xlabel="controller step", ylabel="worst-case cost", title="Tuning history")
+    fig.tight_layout()
+    fig.savefig(out / "cost_history.png", dpi=120)
+    plt.close(fig)
+
+    names = [k for k in rows[0] if k not in HISTORY_KEYS] if rows else []
+    fig, ax = plt.subplots(figsize=(4.5, 4))
+    if len(names) == 2:
+        a, b = names
+        ax.loglog([r[a] for r in rows], [r[b] for r in rows], "-", color="k")
+        ax.plot(rows[0][a], rows[0][b], "o", color="tab:blue", label="start")
+        ax.plot(rows[-1][a], rows[-1][b], "*", color="tab:red", ms=12, label="tuned")
+        ax.set(xlabel=a, ylabel=b, title="Parameter trajectory")
+        ax.legend()
+    else:
+        for n in names:
+            ax.semilogy(steps, [r[n] for r in rows], label=n)
+        ax.set(xlabel="controller step", ylabel="value", title="Parameters")
+        ax.legend(fontsize="small")
+    fig.tight_layout()
+    fig.savefig(out / "parameters.png", dpi=120)
+    plt.close(fig)
+
+
+def run(config: Config, config_dict: dict, out: Path) -> dict:
+    """Build everything from ``config`` (validating against the system), tune, write the outputs.
+
+    Returns:
+        The ``tuned_params.json`` document.
+    """
+    torch.set_num_threads(config.threads)
+    system = build_system(config.system)
+    scenarios = build_scenarios(config.scenarios, system, config.seed)
+    metric = build_metric(config.metric, system)
+    check_against_system(config, system)
+    fingerprint = {k: v for k, v in config_dict.items() if k not in RUNTIME_KEYS}
+    result = tune(
+        system,
+        scenarios,
+        metric,
+        config.integrator,
+        config.tuner,
+        seed=config.seed,
+        checkpoint=out / "checkpoint.pt",
+        resume=config.resume,
+        fingerprint=fingerprint,
+        progress=config.progress,
+    )
+    write_history_csv(result.history, out / "history.csv")
+    torch.save(result.signals.to_dict(), out / "scenarios.pt")
+    doc = save_tuned_params(
+        out / "tuned_params.json",
+        system,
+        result.cost,
+        result.signals.batch,
+        config_dict,
+        extra={"name": config.name, "stop_reason": result.stop_reason, "steps": result.history[-1]["step"]},
+    )
+    if config.figures:
+        write_figures(result, out)
+    return doc
+
+
+@hydra.main(version_base=None, config_path="configs", config_name="config")
+def main(cfg: DictConfig) -> float:
+    out = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        config_dict = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
+        config = parse_config(config_dict)
+        doc = run(config, config_dict, out)
+    except ConfigError as exc:
+        print(f"config error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except DivergenceError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(3)
+    params = ", ".join(f"{n} = {p['value']:.6g} {p['unit']}" for n, p in doc["parameters"].items())
+    log.info("cost %.6g over %d scenarios; %s; written to %s", doc["cost"], doc["scenarios"], params, out)
+    return doc["cost"]
+
+
+if __name__ == "__main__":
+    main()
