@@ -20,6 +20,7 @@ from torchvm.metrics import Metric
 from torchvm.rollout import Integrator
 from torchvm.signals import Sines, random_sine_parameters, sine_bank, sines_from_parameters, sum_of_sines
 from torchvm.systems import PDCart
+from torchvm.systems.cart import pd_cart_closed_loop
 from torchvm.tuning import AdversarySettings, TunerSettings
 
 __all__ = [
@@ -36,8 +37,11 @@ __all__ = [
     "check_against_system",
 ]
 
-#: Systems by config name.
-SYSTEMS: dict[str, type[nn.Module]] = {"pd_cart": PDCart}
+#: Systems by config name. ``pd_cart`` is the cart built with the framework (a 1-DOF prismatic
+#: robot, a virtual spring and damper); ``pd_cart_closed_form`` is the same closed loop written out
+#: by hand, ~15x faster per step and vectorised over parameter sets (tests/test_cart_framework.py
+#: checks that both give the same dynamics, outputs and gradients); the long paper reproductions use it.
+SYSTEMS: dict[str, Any] = {"pd_cart": pd_cart_closed_loop, "pd_cart_closed_form": PDCart}
 
 SCENARIO_KINDS = ("sine_bank", "sum_of_sines", "random_sines")
 

@@ -1,7 +1,7 @@
 # @package _global_
 # Paper Sec. VI.A, Fig. 10 / Table I: L2 cost, adversarial scenarios starting from 3 random signals.
 defaults:
-  - override /system: pd_cart
+  - override /system: pd_cart_closed_form
   - override /scenarios: random_sines
   - override /metric: l2
   - override /integrator: rk4

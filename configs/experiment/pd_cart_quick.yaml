@@ -1,5 +1,5 @@
 # @package _global_
-# Short default run (`python train.py`): sampled L2 tuning of the PD cart on 12 sinusoids, 2 s horizon.
+# Short default run (`python train.py`): sampled L2 tuning of the framework-built PD cart on 12 sinusoids, 1 s horizon.
 defaults:
   - override /system: pd_cart
   - override /scenarios: sine_bank
@@ -11,7 +11,7 @@ name: pd_cart_quick
 scenarios:
   count: 12
 integrator:
-  horizon: 2.0
+  horizon: 1.0
 tuner:
   lr: 0.15
-  steps: 25
+  steps: 10

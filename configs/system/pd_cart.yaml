@@ -1,4 +1,4 @@
-# PD-controlled cart (paper Sec. VI.A): initial gains and mass.
+# PD-controlled cart (paper Sec. VI.A) built with the framework: a 1-DOF prismatic robot with a virtual spring k and damper b.
 name: pd_cart
 k: 50.0      # [N/m]
 b: 5.0       # [N s/m]
