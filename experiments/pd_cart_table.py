@@ -29,7 +29,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from torchvm.baselines import pd_cart_hinf, pd_cart_hinf_landscape, pd_cart_hinf_optimum  # noqa: E402
-from torchvm.config import build_metric, build_system, parse_config  # noqa: E402
+from torchvm.config import build_metric, parse_config  # noqa: E402
+from torchvm.systems import PDCart  # noqa: E402
 from torchvm.rollout import parameter_sweep  # noqa: E402
 from torchvm.signals import Sines  # noqa: E402
 
@@ -154,7 +155,9 @@ def grid(quick: bool, n: int | None = None) -> tuple[np.ndarray, np.ndarray]:
 def estimated_landscape(r: RunResult, ks: np.ndarray, bs: np.ndarray) -> np.ndarray:
     """Worst case over the run's final scenario set at every grid point, shape ``(len(ks), len(bs))``."""
     cfg = parse_config(r.config)
-    system = build_system(cfg.system)
+    # the vectorised closed form of the cart evaluates every grid point in one batch; it equals the
+    # framework-built cart (tests/test_cart_framework.py)
+    system = PDCart()
     metric = build_metric(cfg.metric, system)
     K, B = np.meshgrid(ks, bs, indexing="ij")
     thetas = {
