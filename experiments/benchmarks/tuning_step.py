@@ -22,13 +22,17 @@ from torchvm.metrics import Metric  # noqa: E402
 from torchvm.rollout import Integrator  # noqa: E402
 from torchvm.signals import sine_bank  # noqa: E402
 from torchvm.systems import PDCart  # noqa: E402
+from torchvm.systems.cart import pd_cart_closed_loop  # noqa: E402
 from torchvm.tuning import TunerSettings, tune  # noqa: E402
 
 
-def step_time(count: int, horizon: float, steps: int) -> float:
+SYSTEMS = {"pd_cart (framework)": pd_cart_closed_loop, "pd_cart_closed_form": PDCart}
+
+
+def step_time(count: int, horizon: float, steps: int, system=PDCart) -> float:
     """Median wall time [s] of one sampled tuning step with ``count`` scenarios."""
     bank = sine_bank(count, 3, generator=torch.Generator().manual_seed(0))
-    res = tune(PDCart(50.0, 5.0), bank, Metric(), Integrator(horizon=horizon), TunerSettings(steps=steps + 1),
+    res = tune(system(50.0, 5.0), bank, Metric(), Integrator(horizon=horizon), TunerSettings(steps=steps + 1),
                progress=False)
     t = [r["elapsed_s"] for r in res.history]
     return statistics.median(b - a for a, b in zip(t[1:-1], t[2:]))
@@ -42,11 +46,12 @@ def main(argv: list[str] | None = None) -> str:
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    times = {n: step_time(n, args.horizon, args.steps) for n in args.counts}
-    base = times[args.counts[0]]
     lines = [f"PD cart, RK4 dt = 4 ms, T = {args.horizon:g} s, {args.threads} thread(s)", "",
-             f"| scenarios | time per step [s] | ratio vs {args.counts[0]} |", "|---:|---:|---:|"]
-    lines += [f"| {n} | {t:.3f} | {t / base:.2f} |" for n, t in times.items()]
+             f"| system | scenarios | time per step [s] | ratio vs {args.counts[0]} |", "|---|---:|---:|---:|"]
+    for name, system in SYSTEMS.items():
+        times = {n: step_time(n, args.horizon, args.steps, system) for n in args.counts}
+        base = times[args.counts[0]]
+        lines += [f"| {name} | {n} | {t:.3f} | {t / base:.2f} |" for n, t in times.items()]
     text = "\n".join(lines)
     print(text)
     return text
