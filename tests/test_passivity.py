@@ -98,3 +98,21 @@ def test_audit_detects_an_active_component(tmp_path):
     spring.force = lambda z: 1.5 * original(z)
     dE, supplied, dissipated = audited(cl, 0.5)
     assert (dE - (supplied - dissipated)).abs().max() > 1e-3
+
+
+def test_rollout_passes_the_reference_rate(tmp_path):
+    """Tuning rollouts feed dw/dt to closed loops with a reference channel (dampers on r(t))."""
+    from torchvm.metrics import Metric
+    from torchvm.rollout import ClosedLoopODE
+    from torchvm.signals import sine_bank
+
+    cl = random_closed_loop(tmp_path, 1)
+    assert cl.uses_input_rate
+    bank = sine_bank(2, cl.n_w, 0.5, 5.0, torch.Generator().manual_seed(0), torch.float64)
+    ode = ClosedLoopODE(cl, bank, Metric())
+    t = torch.tensor(0.3)
+    z = ode.initial()
+    expected, _ = cl.dynamics(t, z[:, : cl.n_x], bank(t), bank.rate(t))
+    assert torch.allclose(ode(t, z)[:, : cl.n_x], expected, rtol=0, atol=0)
+    without, _ = cl.dynamics(t, z[:, : cl.n_x], bank(t))
+    assert not torch.allclose(without, expected)  # the rate matters here

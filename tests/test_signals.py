@@ -96,3 +96,15 @@ def test_round_trip_through_dict():
 def test_bad_count_rejected(n):
     with pytest.raises(ValueError, match="number of scenarios"):
         sine_bank(n, 3)
+
+
+def test_rate_is_the_time_derivative():
+    import torch
+
+    from torchvm.signals import sum_of_sines
+
+    g = torch.Generator().manual_seed(0)
+    bank = sum_of_sines(5, 3, {"a": slice(0, 3)}, {"a": (0.5, 5.0)}, 3, 1.0, g, torch.float64)
+    t, h = torch.tensor(0.7, dtype=torch.float64), 1e-6
+    fd = (bank(t + h) - bank(t - h)) / (2 * h)
+    assert torch.allclose(bank.rate(t), fd, rtol=1e-7, atol=1e-9)

@@ -135,6 +135,8 @@ class ClosedLoop(nn.Module):
             self.channels[name] = slice(start, start + dim)
             start += dim
         self.n_w = start
+        #: the rollout passes dw/dt to :meth:`dynamics` (references move with the signal)
+        self.uses_input_rate = any(c.kind == "reference" for c in self.channel_specs.values())
         self.output_specs = dict(outputs or {})
         self.outputs_slices: dict[str, slice] = {}
         self.output_coordinates = nn.ModuleDict()

@@ -146,7 +146,10 @@ class ClosedLoopODE(nn.Module):
         if (self._calls - 1) % self.check_every == 0:
             self.check(t, x)
         w = self.signals(t)
-        xdot, y = self.system.dynamics(t, x, w)
+        if getattr(self.system, "uses_input_rate", False):  # e.g. dampers on a moving reference
+            xdot, y = self.system.dynamics(t, x, w, self.signals.rate(t))
+        else:
+            xdot, y = self.system.dynamics(t, x, w)
         return torch.cat([xdot, self.metric.derivative(c, w, y)], -1)
 
     def adjoint_params(self) -> tuple[Tensor, ...]:

@@ -83,6 +83,11 @@ class Sines:
             return s * self._single
         return torch.bmm(s.unsqueeze(1), self.amplitude).squeeze(1)
 
+    def rate(self, t: Tensor | float) -> Tensor:
+        """Exact time derivative of the signals at ``t``, shape ``(B, n_w)``."""
+        c = self.frequency * torch.cos(self.frequency * t + self.phase)  # (B, J)
+        return torch.bmm(c.unsqueeze(1), self.amplitude).squeeze(1)
+
     def tensors(self) -> tuple[Tensor, Tensor, Tensor]:
         """``(amplitude, frequency, phase)``."""
         return self.amplitude, self.frequency, self.phase
