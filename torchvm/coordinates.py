@@ -99,6 +99,15 @@ def _zeros_jac(z: Tensor, n: int) -> Tensor:
     return z.new_zeros(*z.shape, n)
 
 
+def _value(z: Tensor, J: Tensor, s: MechanismState, on_robot: bool) -> CoordinateValue:
+    """The value of a coordinate with no explicit time dependence whose Jacobian ``J`` acts on the
+    robot (``on_robot``) or on the virtual structure."""
+    other = _zeros_jac(z, (s.qc if on_robot else s.q).shape[-1])
+    J_r, J_c = (J, other) if on_robot else (other, J)
+    z_t = torch.zeros_like(z)
+    return CoordinateValue(z, _velocity(J_r, J_c, s, z_t), J_r, J_c, z_t)
+
+
 class Coordinate(nn.Module):
     """Base class. Subclasses implement :meth:`evaluate`; ``dim`` is the size d of ``z``;
     ``uses_robot``/``uses_structure`` tell which Jacobians can be non-zero."""
@@ -146,10 +155,7 @@ class _LinkPoint(Coordinate):
         point = self.point.to(s.q)
         z = _point_position(model, kin, self.link, point)
         J = _point_jacobian(model, kin, self.link, point)[..., :3, :]
-        other = _zeros_jac(z, s.qc.shape[-1] if self.uses_robot else s.q.shape[-1])
-        J_r, J_c = (J, other) if self.uses_robot else (other, J)
-        z_t = torch.zeros_like(z)
-        return CoordinateValue(z, _velocity(J_r, J_c, s, z_t), J_r, J_c, z_t)
+        return _value(z, J, s, self.uses_robot)
 
 
 class RobotPoint(_LinkPoint):
@@ -250,10 +256,7 @@ class _Joints(Coordinate):
         idx = self._indices(model)
         z = q[..., idx]
         sel = torch.eye(q.shape[-1], dtype=q.dtype, device=q.device)[idx].expand(*z.shape, q.shape[-1])
-        other = _zeros_jac(z, (s.qc if self.uses_robot else s.q).shape[-1])
-        J_r, J_c = (sel, other) if self.uses_robot else (other, sel)
-        z_t = torch.zeros_like(z)
-        return CoordinateValue(z, _velocity(J_r, J_c, s, z_t), J_r, J_c, z_t)
+        return _value(z, sel, s, self.uses_robot)
 
 
 class RobotJoints(_Joints):
@@ -310,10 +313,7 @@ class RCMError(Coordinate):
         Rl, pl = _link_pose(s.robot, s.kin, self.link)
         point_in_link = (Rl.transpose(-1, -2) @ (x - pl).unsqueeze(-1)).squeeze(-1)
         Jv = _point_jacobian(s.robot, s.kin, self.link, point_in_link)[..., :3, :]
-        J_r = -(R.transpose(-1, -2) @ Jv)[..., :2, :]
-        z_t = torch.zeros_like(z)
-        J_c = _zeros_jac(z, s.qc.shape[-1])
-        return CoordinateValue(z, _velocity(J_r, J_c, s, z_t), J_r, J_c, z_t)
+        return _value(z, -(R.transpose(-1, -2) @ Jv)[..., :2, :], s, on_robot=True)
 
 
 class AxisPointNearest(Coordinate):
@@ -340,10 +340,7 @@ class AxisPointNearest(Coordinate):
         x = p + ((self.target.to(s.q) - p) * axis).sum(-1, keepdim=True) * axis
         Rl, pl = _link_pose(s.robot, s.kin, self.link)
         point_in_link = (Rl.transpose(-1, -2) @ (x - pl).unsqueeze(-1)).squeeze(-1)
-        J_r = _point_jacobian(s.robot, s.kin, self.link, point_in_link)[..., :3, :]
-        z_t = torch.zeros_like(x)
-        J_c = _zeros_jac(x, s.qc.shape[-1])
-        return CoordinateValue(x, _velocity(J_r, J_c, s, z_t), J_r, J_c, z_t)
+        return _value(x, _point_jacobian(s.robot, s.kin, self.link, point_in_link)[..., :3, :], s, on_robot=True)
 
 
 class Projection(Coordinate):
