@@ -36,6 +36,8 @@ from torchvm.signals import Sines  # noqa: E402
 
 #: Paper Table I: (cost, k, b).
 PAPER_TRUE_GAIN = (5.5362, 237.68, 50.0)
+#: The cart's parameter names (``torchvm.systems.cart``).
+K, B = "spring.stiffness", "damper.damping"
 
 
 @dataclass(frozen=True)
@@ -64,23 +66,37 @@ RUNS = (
     Run("linf_adversarial", "Adversarial (L-inf cost)", "pd_cart_linf_adversarial", (), None),
 )
 
-QUICK = ("integrator.horizon=0.5", "tuner.steps=3", "tuner.lr=0.2")
+QUICK = ("integrator.horizon=0.3", "tuner.steps=2", "tuner.lr=0.2")
 QUICK_ADVERSARY = ("tuner.adversary.rounds=1", "tuner.adversary.iterations=2", "tuner.adversary.candidates=4",
                    "tuner.adversary.restarts=1")
+
+
+def _commands(out: Path, runs: list[Run], quick: bool) -> list[tuple[str, list[str]]]:
+    """``train.py`` command lines for ``runs``; runs of one experiment that differ in a single
+    ``key=value`` override (the sampled sweep) share one hydra multirun (one process)."""
+    train = [sys.executable, str(ROOT / "train.py")]
+    common = ["progress=false", "resume=true"]
+    cmds, sweeps = [], {}
+    for r in runs:
+        extra = [*QUICK, *(QUICK_ADVERSARY if r.adversarial else ())] if quick else []
+        if len(r.overrides) == 1 and r.name.endswith(r.overrides[0].split("=")[1]):
+            key, value = r.overrides[0].split("=")
+            sweeps.setdefault((r.experiment, key, r.name[: -len(value)], tuple(extra)), []).append((r.name, value))
+        else:
+            args = [f"experiment={r.experiment}", *r.overrides, f"hydra.run.dir={out / 'runs' / r.name}", *common, *extra]
+            cmds.append((r.name, train + args))
+    for (experiment, key, prefix, extra), members in sweeps.items():
+        args = ["-m", f"experiment={experiment}", f"{key}={','.join(v for _, v in members)}",
+                f"hydra.sweep.dir={out / 'runs'}", f"hydra.sweep.subdir={prefix}${{{key}}}", *common, *extra]
+        cmds.insert(0, (", ".join(n for n, _ in members), train + args))
+    return cmds
 
 
 def run_all(out: Path, quick: bool = False, jobs: int = 2, names: list[str] | None = None) -> dict[str, Path]:
     """Run (or reuse, or resume) the experiments; returns ``{name: run directory}``."""
     runs = [r for r in RUNS if names is None or r.name in names]
-    pending, dirs = [], {}
-    for r in runs:
-        d = out / "runs" / r.name
-        dirs[r.name] = d
-        if not (d / "tuned_params.json").exists():
-            args = [f"experiment={r.experiment}", *r.overrides, f"hydra.run.dir={d}", "progress=false", "resume=true"]
-            if quick:
-                args += [*QUICK, *(QUICK_ADVERSARY if r.adversarial else ())]
-            pending.append((r.name, [sys.executable, str(ROOT / "train.py"), *args]))
+    dirs = {r.name: out / "runs" / r.name for r in runs}
+    pending = _commands(out, [r for r in runs if not (dirs[r.name] / "tuned_params.json").exists()], quick)
     active: list[tuple[str, subprocess.Popen]] = []
     while pending or active:
         while pending and len(active) < jobs:
@@ -110,8 +126,8 @@ def load_run(run: Run, d: Path) -> RunResult:
     rows = [r for r in csv.DictReader((d / "history.csv").open()) if r["phase"] in ("controller", "final")]
     signals = Sines.from_dict(torch.load(d / "scenarios.pt", weights_only=True))
     p = doc["parameters"]
-    return RunResult(run, doc["cost"], p["k"]["value"], p["b"]["value"], doc["scenarios"],
-                     [(float(r["k"]), float(r["b"])) for r in rows], doc["config"], signals)
+    return RunResult(run, doc["cost"], p[K]["value"], p[B]["value"], doc["scenarios"],
+                     [(float(r[K]), float(r[B])) for r in rows], doc["config"], signals)
 
 
 def table(results: list[RunResult], optimum: tuple[float, float, float]) -> str:
@@ -159,13 +175,13 @@ def estimated_landscape(r: RunResult, ks: np.ndarray, bs: np.ndarray) -> np.ndar
     # framework-built cart (tests/test_cart_framework.py)
     system = PDCart()
     metric = build_metric(cfg.metric, system)
-    K, B = np.meshgrid(ks, bs, indexing="ij")
+    kk, bb = np.meshgrid(ks, bs, indexing="ij")
     thetas = {
-        "k": torch.log(torch.as_tensor(K.ravel()) / system.tunable["k"].scale),
-        "b": torch.log(torch.as_tensor(B.ravel()) / system.tunable["b"].scale),
+        K: torch.log(torch.as_tensor(kk.ravel()) / system.tunable[K].scale),
+        B: torch.log(torch.as_tensor(bb.ravel()) / system.tunable[B].scale),
     }
     costs = parameter_sweep(system, r.signals, metric, cfg.integrator, thetas)
-    return costs.max(1).values.reshape(K.shape).numpy()
+    return costs.max(1).values.reshape(kk.shape).numpy()
 
 
 def cached_landscape(path: Path, run_dir: Path, r: RunResult, ks: np.ndarray, bs: np.ndarray) -> np.ndarray:

@@ -6,14 +6,13 @@ import torch
 from torchvm.systems.cart import pd_cart_closed_loop
 from torchvm.systems.pd_cart import PDCart
 
-torch.set_default_dtype(torch.float64)
 
 
 def test_framework_cart_matches_hand_written_cart():
     g = torch.Generator().manual_seed(0)
     vm, plain = pd_cart_closed_loop(237.0, 50.0), PDCart(237.0, 50.0)
-    assert list(vm.tunable) == ["k", "b"]
-    for name in ("k", "b"):
+    assert list(vm.tunable) == list(plain.tunable) == ["spring.stiffness", "damper.damping"]
+    for name in vm.tunable:
         assert torch.equal(vm.tunable[name].theta, plain.tunable[name].theta)
     x, w = torch.randn(16, 2, generator=g), torch.randn(16, 3, generator=g)
     xd_vm, y_vm = vm.dynamics(torch.tensor(0.3), x, w)
@@ -21,8 +20,8 @@ def test_framework_cart_matches_hand_written_cart():
     assert torch.allclose(xd_vm, xd, rtol=1e-13, atol=1e-12)
     assert torch.allclose(y_vm, y, rtol=1e-13, atol=1e-12)
     # and the gradients with respect to θ agree
-    (gvm,) = torch.autograd.grad(y_vm.square().sum(), [vm.tunable["b"].theta])
-    (gpl,) = torch.autograd.grad(y.square().sum(), [plain.tunable["b"].theta])
+    (gvm,) = torch.autograd.grad(y_vm.square().sum(), [vm.tunable["damper.damping"].theta])
+    (gpl,) = torch.autograd.grad(y.square().sum(), [plain.tunable["damper.damping"].theta])
     assert torch.allclose(gvm, gpl, rtol=1e-12)
 
 

@@ -25,7 +25,6 @@ from torchvm.rigid import load_robot
 from torchvm.rigid.kinematics import link_pose
 from torchvm.structures import Body, rigid_tree
 
-torch.set_default_dtype(torch.float64)
 
 
 @pytest.fixture(scope="module")

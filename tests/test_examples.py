@@ -7,7 +7,6 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-torch.set_default_dtype(torch.float64)
 
 
 def test_virtual_cart_trends(tmp_path):

@@ -16,6 +16,7 @@ class StaticGain(nn.Module):
 
     n_w, n_y = 2, 2
     channels = {"a": slice(0, 1), "b": slice(1, 2)}
+    uses_input_rate = False
 
     def __init__(self, gain=(2.0, 3.0)):
         super().__init__()
@@ -53,13 +54,36 @@ def test_l2_and_linf_parts_of_a_static_gain():
     torch.testing.assert_close(both.cost(z[:, 1:]), parts["l2"] + parts["linf"])
 
 
-def test_linf_tracker_is_monotone_and_below_peak():
-    m = Metric(l2_inputs=(), l2_outputs=(), linf_inputs=None, linf_outputs=None, tau=0.01)
-    c = torch.tensor([[0.5, 0.5]], dtype=torch.float64)
-    w = torch.tensor([[0.3, 0.0]], dtype=torch.float64)
-    y = torch.tensor([[2.0, 0.0]], dtype=torch.float64)
-    d = m.derivative(c, w, y)
-    assert d[0, 0] == 0 and d[0, 1] == pytest.approx((2.0 - 0.5) / 0.01)
+def _track(derivative, y, T=3.0, dt=1e-3):
+    """Integrate ``dc/dt = derivative(c, w, y(t))`` (w = sin t) with RK4; returns c_y on the grid."""
+    from torchdiffeq import odeint
+
+    ts = torch.arange(0.0, T + dt / 2, dt, dtype=torch.float64)
+    w = lambda t: torch.sin(t).reshape(1, 1)  # noqa: E731
+    cs = odeint(lambda t, c: derivative(c, w(t), y(t).reshape(1, 1)), torch.zeros(1, 2, dtype=torch.float64), ts,
+                method="rk4", options={"step_size": dt})
+    return ts, cs[:, 0, 1]
+
+
+def test_linf_tracker_is_monotone_and_converges_to_the_peak():
+    """``τ ċ = max(c, |y|) − c`` never decreases, stays below sup |y| and ends near it; a tracker
+    that follows |y| both ways (``τ ċ = |y| − c``) fails the same checks."""
+    tau = 0.01
+    m = Metric(l2_inputs=(), l2_outputs=(), linf_inputs=None, linf_outputs=None, tau=tau)
+    y = lambda t: 2.0 * torch.sin(3.0 * t) * torch.exp(-0.5 * t)  # noqa: E731
+    fine = torch.linspace(0.0, 3.0, 300001, dtype=torch.float64)
+    peak = float(y(fine).abs().max())
+
+    def checks(c):
+        return bool((c.diff() >= -1e-12).all()), float(c.max()) <= peak * (1 + 1e-9), float(c[-1]) >= 0.97 * peak
+
+    ts, c = _track(m.derivative, y)
+    assert checks(c) == (True, True, True), (float(c[-1]), peak)
+
+    both_ways = lambda c, w, y: (torch.cat([w, y], -1).abs() - c) / tau  # noqa: E731
+    _, c_bad = _track(both_ways, y)
+    monotone, below, near = checks(c_bad)
+    assert not monotone and not near
 
 
 def test_zero_input_gives_zero_cost_with_finite_gradient():
@@ -105,28 +129,30 @@ def test_parameter_sweep_matches_individual_rollouts():
     sig = sine_bank(3, 3, 1.0, 100.0, torch.Generator().manual_seed(0))
     integ = Integrator(horizon=0.3)
     points = [(50.0, 5.0), (300.0, 40.0)]
-    thetas = {"k": torch.log(torch.tensor([k for k, _ in points], dtype=torch.float64)),
-              "b": torch.log(torch.tensor([100 * b for _, b in points], dtype=torch.float64))}
-    swept = parameter_sweep(PDCart(), sig, Metric(), integ, thetas, chunk=4)  # 2 chunks
+    thetas = {"spring.stiffness": torch.log(torch.tensor([k for k, _ in points], dtype=torch.float64)),
+              "damper.damping": torch.log(torch.tensor([100 * b for _, b in points], dtype=torch.float64))}
+    system = PDCart(7.0, 3.0)
+    swept = parameter_sweep(system, sig, Metric(), integ, thetas)
     for row, (k, b) in zip(swept, points):
         torch.testing.assert_close(row, rollout_costs(PDCart(k, b), sig, Metric(), integ).detach())
+    assert system.tunable["spring.stiffness"].value.item() == pytest.approx(7.0)  # left unchanged
 
 
-def test_parameter_sweep_falls_back_to_one_set_at_a_time():
-    from torchvm.rollout import parameter_sweep
+def test_parameter_sweep_does_not_swallow_errors():
+    """A diverging rollout or a bug in the dynamics surfaces (and the system is restored)."""
+    from torchvm.rollout import DivergenceError, parameter_sweep
     from torchvm.signals import sine_bank
 
-    class ScalarOnly(PDCart):
-        def dynamics(self, t, x, w):
-            if self.tunable["k"].value.ndim != 0:
-                raise RuntimeError("batched parameters are not supported")
-            return super().dynamics(t, x, w)
+    class Broken(PDCart):
+        def dynamics(self, t, x, w, w_dot=None):
+            raise RuntimeError("a bug in the dynamics")
 
     sig = sine_bank(2, 3, 1.0, 10.0, torch.Generator().manual_seed(0))
-    integ = Integrator(horizon=0.1)
-    thetas = {"k": torch.log(torch.tensor([50.0, 80.0], dtype=torch.float64)),
-              "b": torch.log(torch.tensor([500.0, 900.0], dtype=torch.float64))}
-    system = ScalarOnly(7.0, 3.0)
-    swept = parameter_sweep(system, sig, Metric(), integ, thetas)
-    torch.testing.assert_close(swept[1], rollout_costs(PDCart(80.0, 9.0), sig, Metric(), integ).detach())
-    assert system.tunable["k"].value.item() == pytest.approx(7.0)
+    thetas = {"spring.stiffness": torch.log(torch.tensor([50.0, 1e6], dtype=torch.float64)),
+              "damper.damping": torch.log(torch.tensor([500.0, 900.0], dtype=torch.float64))}
+    with pytest.raises(RuntimeError, match="a bug in the dynamics"):
+        parameter_sweep(Broken(), sig, Metric(), Integrator(horizon=0.1), thetas)
+    system = PDCart(7.0, 3.0)
+    with pytest.raises(DivergenceError):  # k = 1e6 with dt = 0.05: RK4 is unstable
+        parameter_sweep(system, sig, Metric(), Integrator(horizon=2.0, dt=0.05), thetas)
+    assert system.tunable["spring.stiffness"].value.item() == pytest.approx(7.0)

@@ -9,7 +9,6 @@ from torchdiffeq import odeint
 from mechanisms import Sines, random_closed_loop, without_dampers
 from torchvm.systems.laparoscopy import laparoscopy_closed_loop
 
-torch.set_default_dtype(torch.float64)
 TOL = dict(method="dopri5", rtol=1e-9, atol=1e-10)
 
 

@@ -8,7 +8,6 @@ import torchvm
 from torchvm.rigid.kinematics import body_kinematics
 from urdf_factory import write_random_urdf
 
-torch.set_default_dtype(torch.float64)
 
 
 def models(tmp_path_factory):

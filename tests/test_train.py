@@ -37,8 +37,8 @@ def test_default_run_end_to_end(tmp_path):
     assert rc == 0, err
     (run,) = (tmp_path / "outputs" / "pd_cart_quick").iterdir()
     doc = json.loads((run / "tuned_params.json").read_text())
-    assert set(doc["parameters"]) == {"k", "b"}
-    assert doc["parameters"]["k"]["unit"] == "N/m" and "theta" in doc["parameters"]["b"]
+    assert set(doc["parameters"]) == {"spring.stiffness", "damper.damping"}
+    assert doc["parameters"]["spring.stiffness"]["unit"] == "N/m" and "theta" in doc["parameters"]["damper.damping"]
     assert doc["scenarios"] == 12 and doc["config"]["name"] == "pd_cart_quick"
     assert doc["torchvm_version"] and doc["cost"] > 0
     rows = list(csv.DictReader((run / "history.csv").open()))
@@ -47,7 +47,7 @@ def test_default_run_end_to_end(tmp_path):
     assert (run / "cost_history.png").stat().st_size > 0 and (run / "parameters.png").stat().st_size > 0
     system = pd_cart_closed_loop()  # the default system is the framework-built cart
     load_tuned_params(run / "tuned_params.json", system)
-    assert system.tunable["k"].value.item() == pytest.approx(doc["parameters"]["k"]["value"])
+    assert system.tunable["spring.stiffness"].value.item() == pytest.approx(doc["parameters"]["spring.stiffness"]["value"])
 
 
 BROKEN = {

@@ -60,7 +60,7 @@ def test_linf_rollout_gradient_matches_central_differences():
         return rollout_costs(system, sig, metric, SHORT).sum()
 
     f().backward()
-    p = system.tunable["k"].theta
+    p = system.tunable["spring.stiffness"].theta
     g = p.grad.item()
     h = 1e-5
     with torch.no_grad():
@@ -113,6 +113,7 @@ class Unstable(nn.Module):
 
     n_w, n_y = 1, 1
     channels = {"w": slice(0, 1)}
+    uses_input_rate = False
 
     def __init__(self):
         super().__init__()
@@ -157,7 +158,7 @@ def test_non_finite_state_is_divergence():
 
 def test_soft_limit_penalty_and_worst_case():
     system = PDCart(200.0, 10.0)
-    pen = soft_limit_penalty(system.tunable, {"k": 100.0, "b": 20.0}, 3.0)
+    pen = soft_limit_penalty(system.tunable, {"spring.stiffness": 100.0, "damper.damping": 20.0}, 3.0)
     assert pen.item() == pytest.approx(3.0 * (200 / 100 - 1) ** 2)
     c = torch.tensor([1.0, 2.0, 1.5], dtype=torch.float64)
     assert worst_case(c).item() == 2.0
@@ -166,8 +167,8 @@ def test_soft_limit_penalty_and_worst_case():
 
 
 def test_settings_validation_names_fields():
-    with pytest.raises(ValueError, match="tuner.limits.k: must be a finite number > 0"):
-        TunerSettings(limits={"k": -1.0})
+    with pytest.raises(ValueError, match="tuner.limits.spring.stiffness: must be a finite number > 0"):
+        TunerSettings(limits={"spring.stiffness": -1.0})
     with pytest.raises(ValueError, match="tuner.adversary: required"):
         TunerSettings(kind="adversarial")
     with pytest.raises(ValueError, match="tuner.adversary.restarts"):
@@ -182,26 +183,47 @@ def test_sampled_tuner_reduces_worst_case():
     first = res.history[0]["worst_cost"]
     assert res.cost < first
     assert [r["phase"] for r in res.history] == ["controller"] * 8 + ["final"]
-    assert res.history[-1]["k"] == pytest.approx(system.tunable["k"].value.item())
+    assert res.history[-1]["spring.stiffness"] == pytest.approx(system.tunable["spring.stiffness"].value.item())
 
 
-def test_logsumexp_tuner_runs():
-    res = tune(PDCart(), bank(), Metric(), TINY, TunerSettings(lr=0.1, steps=3, max="logsumexp"), progress=False)
-    assert math.isfinite(res.cost)
+def test_logsumexp_tuner_reduces_the_smooth_worst_case():
+    """Each step lowers T·logsumexp(L/T) (a broken or sign-flipped update would not), and the
+    smooth maximum brackets the hard one: max ≤ T·lse ≤ max + T ln B."""
+    temperature = 0.05
+    res = tune(PDCart(), bank(), Metric(), TINY, TunerSettings(lr=0.1, steps=6, max="logsumexp", temperature=temperature),
+               progress=False)
+    losses = [r["loss"] for r in res.history if r["phase"] == "controller"]
+    worst = [r["worst_cost"] for r in res.history if r["phase"] == "controller"]
+    assert all(b < a for a, b in zip(losses, losses[1:])), losses
+    assert worst[-1] < 0.95 * worst[0]
+    for loss, hard in zip(losses, worst):
+        assert hard <= loss <= hard + temperature * math.log(4) + 1e-12
 
 
-def test_worst_signal_search_increases_cost_and_keeps_controller_fixed():
-    system = PDCart(100.0, 10.0)
+def test_worst_signal_search_approaches_the_true_gain_and_keeps_controller_fixed():
+    """The ascent climbs from its random start towards the true H∞ norm of the linear loop (the
+    L2 gain over any finite horizon is below it); a search that does not climb stays far below."""
+    from torchvm.baselines import pd_cart_hinf
+
+    k, b = 100.0, 10.0
+    gain = pd_cart_hinf(k, b)
+    horizon = Integrator(dt=4e-3, horizon=2.0)
+    system = PDCart(k, b)
     before = [p.detach().clone() for p in thetas(system)]
-    s = AdversarySettings(iterations=4, lr=0.5, candidates=8, restarts=2, frequency_max=50.0)
-    g = torch.Generator().manual_seed(0)
-    omega, found = find_worst_signal(system, Metric(), SHORT, s, g)
-    g = torch.Generator().manual_seed(0)
-    start = random_sine_parameters(8, 3, 50.0, g)
+
+    def search(lr):
+        s = AdversarySettings(iterations=25, lr=lr, candidates=1, restarts=1, frequency_max=50.0)
+        return find_worst_signal(system, Metric(), horizon, s, torch.Generator().manual_seed(5))
+
+    start = random_sine_parameters(1, 3, 50.0, torch.Generator().manual_seed(5))
     with torch.no_grad():
-        initial_best = rollout_costs(system, sines_from_parameters(start), Metric(), SHORT).max().item()
-    assert found >= initial_best
+        initial = rollout_costs(system, sines_from_parameters(start), Metric(), horizon).item()
+    omega, found = search(lr=0.5)
+    assert found <= gain * (1 + 1e-6)
+    assert found > 0.85 * gain and found > 1.2 * initial, (initial, found, gain)
     assert 0.01 <= omega[0, 0] <= 50.0
+    _, stuck = search(lr=1e-6)  # the same search without climbing fails the check above
+    assert not stuck > 0.85 * gain
     assert all(torch.equal(a, p) for a, p in zip(before, thetas(system)))
     assert all(p.requires_grad for p in thetas(system))
 
@@ -311,4 +333,4 @@ def test_divergence_during_tuning_saves_last_good_state(tmp_path, monkeypatch):
              progress=False)
     saved = torch.load(ck, weights_only=False)
     assert saved["step"] == 2
-    torch.testing.assert_close(saved["tunable"]["k.theta"], system.tunable["k"].theta.detach())
+    torch.testing.assert_close(saved["tunable"]["spring.stiffness"], system.tunable["spring.stiffness"].theta.detach())

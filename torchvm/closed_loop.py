@@ -26,7 +26,7 @@ from torch import Tensor, nn
 from .components import PositiveParameter
 from .controller import Controller
 from .coordinates import Coordinate, MechanismState, mechanism_state
-from .rigid.dynamics import _forward_dynamics, _kinetic_energy
+from .rigid.dynamics import forward_dynamics, kinetic_energy
 
 __all__ = ["Channel", "Output", "ClosedLoop", "CHANNEL_KINDS"]
 
@@ -77,16 +77,19 @@ class ClosedLoop(nn.Module):
         q0: initial robot configuration (n_r,) or per-scenario (B, n_r).
         channels: ``{name: Channel}``; the raw input w concatenates them in this order.
         outputs: ``{name: Output}``; y concatenates them in this order.
-        qd0, qc0, qcd0: initial robot velocity and virtual-structure state (default zero).
-        tunable: ``{name: PositiveParameter}`` exported by the tuner (default: every positive
-            parameter of the controller, named ``component.parameter``).
+        qd0, qc0, qcd0: initial robot velocity and virtual-structure state (default zero); the
+            initial states are copied.
+        tunable: names (``component.parameter``, see
+            :meth:`Controller.parameters_by_name`) of the parameters the tuner adjusts and
+            exports (default: every positive parameter of the controller).
         plant_gravity: gravity acting on the robot (default (0, 0, −9.81)).
         environment: passive springs and dampers acting on the *true* robot state (walls,
             tissue), given as a :class:`Controller` without structure or gravity compensation;
             they enter the storage and the dissipation.
 
     Attributes: ``n_w``, ``n_y``, ``channels`` (name → slice of w), ``outputs_slices``,
-    ``tunable`` (ModuleDict), ``n_r``, ``n_c``.
+    ``tunable`` (``{name: PositiveParameter}``, a view of the controller's parameters),
+    ``uses_input_rate``, ``n_r``, ``n_c``.
     """
 
     def __init__(
@@ -98,7 +101,7 @@ class ClosedLoop(nn.Module):
         qd0: Sequence[float] | Tensor | None = None,
         qc0: Sequence[float] | Tensor | None = None,
         qcd0: Sequence[float] | Tensor | None = None,
-        tunable: Mapping[str, PositiveParameter] | None = None,
+        tunable: Sequence[str] | None = None,
         plant_gravity: Tensor | None = None,
         environment: Controller | None = None,
     ):
@@ -158,13 +161,22 @@ class ClosedLoop(nn.Module):
         self.register_buffer("qd0", self._initial("qd0", qd0, self.n_r))
         self.register_buffer("qc0", self._initial("qc0", qc0, self.n_c))
         self.register_buffer("qcd0", self._initial("qcd0", qcd0, self.n_c))
-        self.tunable = nn.ModuleDict(dict(tunable) if tunable is not None else {
-            k.replace(".", "/"): v for k, v in controller.tunable().items()
-        })
+        available = controller.parameters_by_name()
+        names = list(available) if tunable is None else list(tunable)
+        unknown = [n for n in names if n not in available]
+        if unknown or len(set(names)) != len(names):
+            raise ValueError(f"tunable: unknown or repeated parameters {unknown or names} (parameters: {', '.join(available)})")
+        self._tunable_names = tuple(names)
+
+    @property
+    def tunable(self) -> dict[str, PositiveParameter]:
+        """The tuned parameters by name (a view: the modules live in the controller)."""
+        available = self.controller.parameters_by_name()
+        return {n: available[n] for n in self._tunable_names}
 
     @staticmethod
     def _initial(name: str, value, n: int) -> Tensor:
-        t = torch.zeros(n, dtype=torch.float64) if value is None else torch.as_tensor(value, dtype=torch.float64)
+        t = torch.zeros(n, dtype=torch.float64) if value is None else torch.as_tensor(value, dtype=torch.float64).clone()
         if t.shape[-1:] != (n,) or t.ndim > 2:
             raise ValueError(f"{name} must have shape ({n},) or (batch, {n}), got {tuple(t.shape)}")
         if not bool(torch.isfinite(t).all()):
@@ -193,7 +205,7 @@ class ClosedLoop(nn.Module):
         r, c = self.n_r, self.n_c
         return x[..., :r], x[..., r : r + c], x[..., r + c : 2 * r + c], x[..., 2 * r + c :]
 
-    def _inputs(self, w: Tensor | None, w_dot: Tensor | None, x: Tensor) -> dict[str, Tensor]:
+    def _inputs(self, w: Tensor | None, w_dot: Tensor | None) -> dict[str, Tensor]:
         if w is None:  # no exogenous input: every channel is zero
             return {}
         if w.shape[-1] != self.n_w:
@@ -215,15 +227,16 @@ class ClosedLoop(nn.Module):
 
     def _states(self, x: Tensor, inputs: dict[str, Tensor]) -> tuple[MechanismState, MechanismState]:
         q, qc, qd, qcd = self.split(x)
-        structure = self.controller.structure_model()
+        c = self.controller
         ref, ref_rate = self._kind(inputs, "reference"), inputs.get("reference_rate")
-        true = mechanism_state(self.robot, q, qd, structure, qc, qcd, ref, ref_rate)
+        structure = dict(structure_origin=c.structure_origin, structure_inertias=c.structure_inertias())
+        true = mechanism_state(self.robot, q, qd, c.structure, qc, qcd, ref, ref_rate, **structure)
         nq, nqd = self._kind(inputs, "q_noise"), self._kind(inputs, "qd_noise")
         if nq is None and nqd is None:
             return true, true
         qm = q if nq is None else q + nq
         qdm = qd if nqd is None else qd + nqd
-        return true, mechanism_state(self.robot, qm, qdm, structure, qc, qcd, ref, ref_rate)
+        return true, mechanism_state(self.robot, qm, qdm, c.structure, qc, qcd, ref, ref_rate, **structure)
 
     def _port_forces(self, s: MechanismState, inputs: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
         """Generalized forces of the exogenous forces on robot (..., n_r) and virtual structure
@@ -256,17 +269,18 @@ class ClosedLoop(nn.Module):
         channels zero) and, when a
         reference channel exists, its time derivative ``w_dot`` (needed by components on
         references that use velocities; zero if omitted)."""
-        inputs = self._inputs(w, w_dot, x)
+        inputs = self._inputs(w, w_dot)
         true, meas = self._states(x, inputs)
         u_r, u_c, u_vm = self.controller.forces(meas)
         tau_d, tau_dc, _ = self._port_forces(true, inputs)
         if self.environment is not None:
             tau_d = tau_d + self.environment.forces(true)[0]
-        qdd = _forward_dynamics(self.robot, true.kin, true.qd, u_r + tau_d, gravity=self.plant_gravity)
+        qdd = forward_dynamics(self.robot, true.kin, true.qd, u_r + tau_d, gravity=self.plant_gravity)
         batch = qdd.shape[:-1]
         if self.n_c:
             zero_g = true.qc.new_tensor(_ZERO_GRAVITY)
-            qcdd = _forward_dynamics(true.structure, true.kin_c, true.qcd, (u_c + tau_dc).expand(*batch, self.n_c), gravity=zero_g)
+            qcdd = forward_dynamics(true.structure, true.kin_c, true.qcd, (u_c + tau_dc).expand(*batch, self.n_c),
+                                    gravity=zero_g, inertias=true.inertias_c)
         else:
             qcdd = qdd.new_zeros(*batch, 0)
         xdot = torch.cat((true.qd.expand(*batch, self.n_r), true.qcd.expand(*batch, self.n_c), qdd, qcdd), -1)
@@ -278,18 +292,18 @@ class ClosedLoop(nn.Module):
     def storage(self, t: Tensor, x: Tensor, w: Tensor | None = None) -> Tensor:
         """Closed-loop storage ``E`` (...,): robot and virtual-structure kinetic energy plus
         spring energies (gravity is compensated, so the robot's potential does not enter)."""
-        inputs = self._inputs(w, None, x)
+        inputs = self._inputs(w, None)
         true, _ = self._states(x, inputs)
-        E = _kinetic_energy(self.robot, true.kin, true.qd) + self.controller.storage(true)
+        E = kinetic_energy(self.robot, true.kin, true.qd) + self.controller.storage(true)
         if self.environment is not None:
             E = E + self.environment.storage(true)
         if self.n_c:
-            E = E + _kinetic_energy(true.structure, true.kin_c, true.qcd)
+            E = E + kinetic_energy(true.structure, true.kin_c, true.qcd, inertias=true.inertias_c)
         return E
 
     def power_balance(self, t: Tensor, x: Tensor, w: Tensor | None = None, w_dot: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """``(P_supplied, P_dissipated)`` (...,) at time ``t``; see the module docstring."""
-        inputs = self._inputs(w, w_dot, x)
+        inputs = self._inputs(w, w_dot)
         true, meas = self._states(x, inputs)
         _, _, power = self._port_forces(true, inputs)
         if meas is not true:

@@ -101,7 +101,8 @@ class ScenarioConfig:
 
 @dataclass(frozen=True)
 class MetricConfig:
-    """Split of ``w`` (channel names) and ``y`` (output indices) into the L2 and L-infinity parts."""
+    """Split of ``w`` (channel names) and ``y`` (output indices) into the L2 and L-infinity parts
+    (validated by :class:`~torchvm.metrics.Metric` when built against the system)."""
 
     l2_inputs: str | tuple[str, ...] = "all"
     l2_outputs: str | tuple[int, ...] = "all"
@@ -109,15 +110,6 @@ class MetricConfig:
     linf_outputs: str | tuple[int, ...] = ()
     eps: float = 1e-6
     tau: float = 0.01
-
-    def __post_init__(self) -> None:
-        for name in ("eps", "tau"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"metric.{name}: must be > 0, got {getattr(self, name)}")
-        for name in ("l2_inputs", "l2_outputs", "linf_inputs", "linf_outputs"):
-            v = getattr(self, name)
-            if isinstance(v, str) and v != "all":
-                raise ConfigError(f"metric.{name}: must be 'all' or a list, got {v!r}")
 
 
 @dataclass(frozen=True)

@@ -24,9 +24,9 @@ from torch import Tensor, nn
 
 from .components import Damper, Inerter, PositiveParameter, Spring
 from .coordinates import Coordinate, CoordinateValue, Difference, MechanismState, StructurePoint, WorldPoint
-from .rigid.dynamics import _rnea
+from .rigid.dynamics import BodyInertias, crba, gravity_torque
 from .rigid.model import RigidBodyModel
-from .structures import with_point_masses
+from .structures import point_mass_inertias
 
 __all__ = ["Controller"]
 
@@ -57,8 +57,14 @@ class Controller(nn.Module):
             several components (it is then evaluated once per call).
         structure: the virtual structure (or ``None``); its inertia matrix, with the inerters
             folded in, must be positive definite.
+        structure_origin: world position (3,) or per-scenario (B, 3) of the structure's root
+            frame (default: the world origin), e.g. a virtual instrument whose pivot differs
+            between scenarios.
         gravity_compensation: add ``g(q)`` of the robot model to ``u_r``.
         gravity: gravity vector used for the compensation (default (0, 0, −9.81)).
+
+    Parameters are named ``component.parameter`` (e.g. ``"spring.stiffness"``); see
+    :meth:`parameters_by_name`.
 
     Raises ``ValueError``/``TypeError`` naming the component for unknown links or joints, an
     inerter attached to the robot, a per-axis parameter whose size is not the coordinate's, an
@@ -72,10 +78,20 @@ class Controller(nn.Module):
         structure: RigidBodyModel | None = None,
         gravity_compensation: bool = True,
         gravity: Tensor | None = None,
+        structure_origin: Tensor | None = None,
     ):
         super().__init__()
         self.robot = robot
         self.structure = structure
+        if structure_origin is not None:
+            if structure is None:
+                raise ValueError("structure_origin: the controller has no virtual structure")
+            origin = torch.as_tensor(structure_origin, dtype=torch.float64).clone()
+            if origin.shape[-1:] != (3,) or origin.ndim > 2 or not bool(torch.isfinite(origin).all()):
+                raise ValueError(f"structure_origin: must be a finite (3,) or (B, 3) tensor, got {origin.tolist()}")
+            self.register_buffer("structure_origin", origin)
+        else:
+            self.structure_origin = None
         self.gravity_compensation = gravity_compensation
         self.gravity = gravity
         self.components = nn.ModuleDict()
@@ -112,29 +128,26 @@ class Controller(nn.Module):
                 )
 
     def _check_structure(self) -> Tensor:
-        from .rigid.dynamics import crba
-
-        model = self.structure_model()
+        inertias = self.structure_inertias()
         with torch.no_grad():
-            return crba(model, model.mass.new_zeros(model.nq))
+            return crba(self.structure, inertias.mass.new_zeros(self.structure.nq), inertias=inertias)
 
     # ------------------------------------------------------------------------------------
-    def structure_model(self) -> RigidBodyModel | None:
-        """The virtual structure with its inerters folded in as point masses (differentiable in
-        the inertances)."""
+    def structure_inertias(self) -> BodyInertias | None:
+        """Mass properties of the virtual structure's bodies with the inerters folded in as point
+        masses (differentiable in the inertances); ``None`` without a structure."""
         if self.structure is None:
             return None
         masses = []
         for name, point in self._inerters:
-            body = self.structure.link_body[self.structure.link_index(point.link)]
-            offset_R = self.structure.link_R[self.structure.link_index(point.link)]
-            offset_p = self.structure.link_p[self.structure.link_index(point.link)]
-            local = offset_p + offset_R @ point.point.to(offset_p)
+            link = self.structure.link_index(point.link)
+            body = self.structure.link_body[link]
+            local = self.structure.link_p[link] + self.structure.link_R[link] @ point.point.to(self.structure.link_p)
             masses.append((body, local, self.components[name].parameters_physical()["inertance"].value))
-        return with_point_masses(self.structure, masses)
+        return point_mass_inertias(self.structure, masses)
 
-    def tunable(self) -> dict[str, PositiveParameter]:
-        """Every positive parameter, named ``component.parameter``."""
+    def parameters_by_name(self) -> dict[str, PositiveParameter]:
+        """Every positive parameter, named ``component.parameter`` (in component order)."""
         return {
             f"{name}.{pname}": p
             for name, comp in self.components.items()
@@ -175,7 +188,7 @@ class Controller(nn.Module):
                 u_c = u_c - (v.J_c.transpose(-1, -2) @ F.unsqueeze(-1)).squeeze(-1)
         u_r = u_vm
         if self.gravity_compensation:
-            u_r = u_vm + _rnea(s.robot, s.kin, torch.zeros_like(s.qd), None, self.gravity, None)
+            u_r = u_vm + gravity_torque(s.robot, s.kin, gravity=self.gravity)
         return u_r, u_c, u_vm
 
     def storage(self, s: MechanismState) -> Tensor:

@@ -19,7 +19,8 @@ from typing import NamedTuple, Sequence
 import torch
 from torch import Tensor, nn
 
-from .rigid.kinematics import BodyKinematics, _link_pose, _point_jacobian, _point_position, body_kinematics
+from .rigid.dynamics import BodyInertias, model_inertias
+from .rigid.kinematics import BodyKinematics, body_kinematics, link_pose, point_jacobian, point_position
 from .rigid.model import RigidBodyModel
 
 __all__ = [
@@ -44,8 +45,10 @@ class MechanismState(NamedTuple):
     """Everything a coordinate may read, at one instant, for a batch (...,).
 
     ``robot``/``structure`` are the models (``structure`` may be ``None``); ``q``, ``qd`` (..., n_r);
-    ``qc``, ``qcd`` (..., n_c); ``kin``/``kin_c`` their body kinematics; ``reference`` (..., k)
-    the reference displacement r(t) and ``reference_rate`` its time derivative.
+    ``qc``, ``qcd`` (..., n_c); ``kin``/``kin_c`` their body kinematics (the structure's placed at
+    the controller's structure origin); ``inertias_c`` the structure's mass properties with the
+    inerters folded in; ``reference`` (..., k) the reference displacement r(t) and
+    ``reference_rate`` its time derivative.
     """
 
     robot: RigidBodyModel
@@ -56,6 +59,7 @@ class MechanismState(NamedTuple):
     qc: Tensor
     qcd: Tensor
     kin_c: BodyKinematics | None
+    inertias_c: BodyInertias | None
     reference: Tensor | None
     reference_rate: Tensor | None
 
@@ -69,13 +73,24 @@ def mechanism_state(
     qcd: Tensor | None = None,
     reference: Tensor | None = None,
     reference_rate: Tensor | None = None,
+    *,
+    structure_origin: Tensor | None = None,
+    structure_inertias: BodyInertias | None = None,
 ) -> MechanismState:
-    """Build a :class:`MechanismState`, computing the body kinematics once."""
+    """Build a :class:`MechanismState`, computing the body kinematics once.
+
+    ``structure_origin`` (3,) or (..., 3) is the world position of the structure's root frame
+    (default: the world origin); ``structure_inertias`` its mass properties (default: the
+    structure model's own)."""
     if qc is None:
         qc = q.new_zeros(*q.shape[:-1], 0)
         qcd = qc
-    kin_c = body_kinematics(structure, qc) if structure is not None else None
-    return MechanismState(robot, q, qd, body_kinematics(robot, q), structure, qc, qcd, kin_c, reference, reference_rate)
+    kin_c = inertias_c = None
+    if structure is not None:
+        kin_c = body_kinematics(structure, qc, structure_origin)
+        inertias_c = model_inertias(structure) if structure_inertias is None else structure_inertias
+    return MechanismState(robot, q, qd, body_kinematics(robot, q), structure, qc, qcd, kin_c, inertias_c, reference,
+                          reference_rate)
 
 
 class CoordinateValue(NamedTuple):
@@ -153,8 +168,8 @@ class _LinkPoint(Coordinate):
     def evaluate(self, s: MechanismState) -> CoordinateValue:
         model, kin = (s.robot, s.kin) if self.uses_robot else (s.structure, s.kin_c)
         point = self.point.to(s.q)
-        z = _point_position(model, kin, self.link, point)
-        J = _point_jacobian(model, kin, self.link, point)[..., :3, :]
+        z = point_position(model, kin, self.link, point)
+        J = point_jacobian(model, kin, self.link, point)[..., :3, :]
         return _value(z, J, s, self.uses_robot)
 
 
@@ -273,7 +288,7 @@ class StructureJoints(_Joints):
 
 def _frame(module: nn.Module, s: MechanismState) -> tuple[Tensor, Tensor]:
     """World pose of ``link ∘ (frame_R, frame_p)`` on the robot."""
-    R, p = _link_pose(s.robot, s.kin, module.link)
+    R, p = link_pose(s.robot, s.kin, module.link)
     fR, fp = module.frame_R.to(s.q), module.frame_p.to(s.q)
     return R @ fR, p + (R @ fp.unsqueeze(-1)).squeeze(-1)
 
@@ -310,9 +325,9 @@ class RCMError(Coordinate):
         x = self.rcm.to(s.q)
         local = (R.transpose(-1, -2) @ (x - p).unsqueeze(-1)).squeeze(-1)
         z = local[..., :2]
-        Rl, pl = _link_pose(s.robot, s.kin, self.link)
+        Rl, pl = link_pose(s.robot, s.kin, self.link)
         point_in_link = (Rl.transpose(-1, -2) @ (x - pl).unsqueeze(-1)).squeeze(-1)
-        Jv = _point_jacobian(s.robot, s.kin, self.link, point_in_link)[..., :3, :]
+        Jv = point_jacobian(s.robot, s.kin, self.link, point_in_link)[..., :3, :]
         return _value(z, -(R.transpose(-1, -2) @ Jv)[..., :2, :], s, on_robot=True)
 
 
@@ -338,9 +353,9 @@ class AxisPointNearest(Coordinate):
         R, p = _frame(self, s)
         axis = R[..., :, 2]
         x = p + ((self.target.to(s.q) - p) * axis).sum(-1, keepdim=True) * axis
-        Rl, pl = _link_pose(s.robot, s.kin, self.link)
+        Rl, pl = link_pose(s.robot, s.kin, self.link)
         point_in_link = (Rl.transpose(-1, -2) @ (x - pl).unsqueeze(-1)).squeeze(-1)
-        return _value(x, _point_jacobian(s.robot, s.kin, self.link, point_in_link)[..., :3, :], s, on_robot=True)
+        return _value(x, point_jacobian(s.robot, s.kin, self.link, point_in_link)[..., :3, :], s, on_robot=True)
 
 
 class Projection(Coordinate):

@@ -20,10 +20,10 @@ from dataclasses import dataclass
 import torch
 import torchdiffeq
 from torch import Tensor, nn
-from torch.func import functional_call
 
 from torchvm.metrics import Metric
 from torchvm.signals import Sines
+from torchvm.system import check_system
 
 __all__ = [
     "DivergenceError",
@@ -32,6 +32,7 @@ __all__ = [
     "final_state",
     "rollout_costs",
     "parameter_sweep",
+    "tunable_thetas",
 ]
 
 FIXED_STEP_METHODS = ("euler", "midpoint", "heun2", "heun3", "rk4", "explicit_adams", "implicit_adams", "fixed_adams")
@@ -109,15 +110,22 @@ class ClosedLoopODE(nn.Module):
     """Right-hand side ``f(t, z)`` of the augmented ODE ``z = [x, c]`` for one signal bank.
 
     Args:
-        system: closed-loop system (protocol in ``docs/INTERFACES.md``).
+        system: closed-loop system (:class:`~torchvm.system.ClosedLoopSystem`).
         signals: bank of ``B`` raw performance inputs.
         metric: the cost states.
         bound: divergence bound on ``|x|``.
         check_every: the state is checked on every ``check_every``-th evaluation (RK4: once per step).
+
+    Raises ``TypeError`` if ``system`` lacks a member of the protocol, ``ValueError`` if the
+    signals or the metric do not fit its sizes.
     """
 
     def __init__(self, system: nn.Module, signals: Sines, metric: Metric, bound: float = 1e6, check_every: int = 4):
         super().__init__()
+        check_system(system)
+        if signals.n_w != system.n_w:
+            raise ValueError(f"signals have n_w = {signals.n_w} but the system takes n_w = {system.n_w}")
+        metric.check_sizes(system.n_w, system.n_y)
         self.system = system
         self.signals = signals
         self.metric = metric
@@ -146,7 +154,7 @@ class ClosedLoopODE(nn.Module):
         if (self._calls - 1) % self.check_every == 0:
             self.check(t, x)
         w = self.signals(t)
-        if getattr(self.system, "uses_input_rate", False):  # e.g. dampers on a moving reference
+        if self.system.uses_input_rate:  # e.g. dampers on a moving reference
             xdot, y = self.system.dynamics(t, x, w, self.signals.rate(t))
         else:
             xdot, y = self.system.dynamics(t, x, w)
@@ -181,6 +189,11 @@ def rollout_costs(system: nn.Module, signals: Sines, metric: Metric, integrator:
     return metric.cost(z[:, -metric.n_states :])
 
 
+def tunable_thetas(system: nn.Module) -> dict[str, Tensor]:
+    """``{name: theta}`` of ``system.tunable`` (the ``nn.Parameter`` tensors themselves)."""
+    return {n: p.theta for n, p in system.tunable.items()}
+
+
 @torch.no_grad()
 def parameter_sweep(
     system: nn.Module,
@@ -188,17 +201,11 @@ def parameter_sweep(
     metric: Metric,
     integrator: Integrator,
     thetas: dict[str, Tensor],
-    chunk: int = 100_000,
 ) -> Tensor:
     """Costs of every scenario for ``G`` parameter sets (no gradients; ``system`` is left unchanged).
 
-    Parameter sets are batched into one rollout (``functional_call`` with ``(G_chunk * B,)`` thetas)
-    when the system's dynamics broadcast such parameter values against its states (true for
-    :class:`~torchvm.systems.PDCart`); otherwise the sets are simulated one after the other.
-
     Args:
-        thetas: ``{name: (G,) raw theta}`` for every entry of ``system.tunable``.
-        chunk: largest batch ``G_chunk * B`` per rollout.
+        thetas: ``{name: (G,) or (G, d) raw theta}`` for every entry of ``system.tunable``.
 
     Returns:
         ``(G, B)`` costs.
@@ -207,35 +214,15 @@ def parameter_sweep(
     missing = set(names) ^ set(thetas)
     if missing:
         raise ValueError(f"parameter_sweep: thetas must give exactly {names}, mismatch on {sorted(missing)}")
-    G = next(iter(thetas.values())).shape[0]
-    B = signals.batch
-    per = max(1, chunk // B)
-    try:
-        return torch.cat([_batched_sweep(system, signals, metric, integrator, thetas, g, min(G, g + per))
-                          for g in range(0, G, per)])
-    except (RuntimeError, ValueError, IndexError):  # dynamics do not broadcast batched parameters
-        return _looped_sweep(system, signals, metric, integrator, thetas)
-
-
-def _batched_sweep(system, signals, metric, integrator, thetas, g0, g1) -> Tensor:
-    B = signals.batch
-    func = ClosedLoopODE(system, signals.repeat(g1 - g0), metric, integrator.bound)
-    params = {f"system.tunable.{n}.theta": thetas[n][g0:g1].repeat_interleave(B) for n in system.tunable}
-    z0 = func.initial()
-    t = torch.tensor([0.0, integrator.horizon], dtype=z0.dtype, device=z0.device)
-    z = torchdiffeq.odeint(lambda t_, z_: functional_call(func, params, (t_, z_)), z0, t, **integrator.solver_kwargs())
-    return metric.cost(z[-1][:, -metric.n_states :]).reshape(g1 - g0, B)
-
-
-def _looped_sweep(system, signals, metric, integrator, thetas) -> Tensor:
-    saved = {n: p.theta.detach().clone() for n, p in system.tunable.items()}
+    current = tunable_thetas(system)
+    saved = {n: t.detach().clone() for n, t in current.items()}
     rows = []
     try:
         for g in range(next(iter(thetas.values())).shape[0]):
-            for n, p in system.tunable.items():
-                p.theta.copy_(thetas[n][g])
+            for n, t in current.items():
+                t.copy_(thetas[n][g])
             rows.append(rollout_costs(system, signals, metric, integrator))
     finally:
-        for n, p in system.tunable.items():
-            p.theta.copy_(saved[n])
+        for n, t in current.items():
+            t.copy_(saved[n])
     return torch.stack(rows)

@@ -58,9 +58,8 @@ class Sines:
             raise ValueError(
                 f"Sines: frequency {tuple(f.shape)} and phase {tuple(p.shape)} must have shape (B, J) = {tuple(a.shape[:2])}"
             )
-        # evaluation shortcuts (one term; zero phases), fixed at construction
+        # evaluation shortcut (one term), fixed at construction
         object.__setattr__(self, "_single", a[:, 0] if a.shape[1] == 1 else None)
-        object.__setattr__(self, "_zero_phase", not bool(p.detach().any()))
 
     @property
     def batch(self) -> int:
@@ -77,8 +76,7 @@ class Sines:
 
     def __call__(self, t: Tensor | float) -> Tensor:
         """Signal values at time ``t`` (scalar), shape ``(B, n_w)``."""
-        arg = self.frequency * t
-        s = torch.sin(arg if self._zero_phase else arg + self.phase)  # (B, J)
+        s = torch.sin(self.frequency * t + self.phase)  # (B, J)
         if self._single is not None:
             return s * self._single
         return torch.bmm(s.unsqueeze(1), self.amplitude).squeeze(1)

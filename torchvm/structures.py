@@ -3,7 +3,7 @@
 A virtual structure is a :class:`~torchvm.rigid.RigidBodyModel` like the robot, so the same
 algorithms simulate it (``M_c(q_c) q̈_c + C_c(q_c, q̇_c) q̇_c = u_c``, no gravity). Its root link is
 ``"ground"`` (the world frame). Inerters between one of its points and ground add inertance;
-:func:`with_point_masses` folds them into the body inertias (an inerter of inertance m from a
+:func:`point_mass_inertias` folds them into the body inertias (an inerter of inertance m from a
 point to ground is a point mass m that gravity does not act on).
 """
 
@@ -17,9 +17,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .rigid.dynamics import BodyInertias, model_inertias
 from .rigid.model import Inertial, Joint, RigidBodyModel, build_model, origin_matrix
 
-__all__ = ["Body", "rigid_tree", "with_point_masses", "GROUND"]
+__all__ = ["Body", "rigid_tree", "point_mass_inertias", "GROUND"]
 
 GROUND = "ground"
 
@@ -71,14 +72,15 @@ def rigid_tree(bodies: Sequence[Body], name: str = "virtual structure") -> Rigid
     return build_model(GROUND, joints, inertials, joint_order=[b.name for b in bodies], name=name, source=name)
 
 
-def with_point_masses(model: RigidBodyModel, masses: Sequence[tuple[int, Tensor, Tensor]]) -> RigidBodyModel:
-    """A copy of ``model`` with point masses added: each entry is ``(body index, point (3,) in
-    the body frame, mass ())``. Differentiable in the masses and points."""
+def point_mass_inertias(model: RigidBodyModel, masses: Sequence[tuple[int, Tensor, Tensor]]) -> BodyInertias:
+    """The mass properties of ``model``'s bodies with point masses added: each entry is
+    ``(body index, point (3,) in the body frame, mass ())``. Pure tensor arithmetic on the model's
+    buffers, differentiable in the masses and points (no model is copied)."""
+    inertias = model_inertias(model)
     if not masses:
-        return model
-    m, c, I = model.mass, model.com, model.inertia
+        return inertias
     dtype = masses[0][2].dtype
-    m, c, I = m.to(dtype), c.to(dtype), I.to(dtype)
+    m, c, I = (x.to(dtype) for x in inertias)
     eye = torch.eye(3, dtype=dtype, device=m.device)
 
     def shift(mass: Tensor, d: Tensor) -> Tensor:  # inertia of a point mass at offset d
@@ -91,4 +93,4 @@ def with_point_masses(model: RigidBodyModel, masses: Sequence[tuple[int, Tensor,
         com = (mb * cb + mass * point) / total
         new_I[body] = Ib + shift(mb, cb - com) + shift(mass, point - com)
         new_m[body], new_c[body] = total, com
-    return model.with_inertials(mass=torch.stack(new_m), com=torch.stack(new_c), inertia=torch.stack(new_I))
+    return BodyInertias(torch.stack(new_m), torch.stack(new_c), torch.stack(new_I))

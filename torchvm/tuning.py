@@ -33,8 +33,10 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
+from torchvm.components import PositiveParameter
+from torchvm.io import write_atomic
 from torchvm.metrics import Metric
-from torchvm.rollout import DivergenceError, Integrator, rollout_costs
+from torchvm.rollout import DivergenceError, Integrator, rollout_costs, tunable_thetas
 from torchvm.signals import Sines, random_sine_parameters, sines_from_parameters
 
 __all__ = [
@@ -173,7 +175,7 @@ class TuningResult:
     stop_reason: str
 
 
-def soft_limit_penalty(tunable: nn.ModuleDict, limits: Mapping[str, float], weight: float) -> Tensor:
+def soft_limit_penalty(tunable: Mapping[str, PositiveParameter], limits: Mapping[str, float], weight: float) -> Tensor:
     """``weight * sum_p sum relu(value_p / limit_p - 1)^2`` over the limited parameters (scalar)."""
     some = next(iter(tunable.values())).theta
     total = some.new_zeros(())
@@ -240,19 +242,11 @@ def find_worst_signal(
     return best_omega[i : i + 1], float(best_cost[i])
 
 
-def save_atomic(obj: object, path: str | os.PathLike, writer: Callable[[object, io.BufferedWriter], None] | None = None) -> None:
-    """Write ``obj`` to ``path`` via a temporary file in the same folder and ``os.replace``.
-
-    ``writer(obj, file)`` defaults to ``torch.save``.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        (writer or torch.save)(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+def save_atomic(obj: object, path: str | os.PathLike) -> None:
+    """``torch.save(obj)`` to ``path`` atomically (see :func:`torchvm.io.write_atomic`)."""
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    write_atomic(path, buf.getvalue())
 
 
 def write_history_csv(rows: list[dict], path: str | os.PathLike) -> None:
@@ -264,7 +258,7 @@ def write_history_csv(rows: list[dict], path: str | os.PathLike) -> None:
     w = csv.DictWriter(buf, fieldnames=columns)
     w.writeheader()
     w.writerows(rows)
-    save_atomic(buf.getvalue().encode(), path, lambda data, f: f.write(data))
+    write_atomic(path, buf.getvalue().encode())
 
 
 @dataclass
@@ -302,7 +296,12 @@ def _load_checkpoint(path: Path, system: nn.Module, opt: torch.optim.Optimizer, 
         old = ck.get("fingerprint") or {}
         keys = sorted(k for k in set(old) | set(fingerprint) if old.get(k) != fingerprint.get(k))
         raise ValueError(f"{path}: checkpoint was written with different settings (differ: {', '.join(keys)})")
-    system.tunable.load_state_dict(ck["tunable"])
+    saved = ck["tunable"]
+    if sorted(saved) != sorted(system.tunable):
+        raise ValueError(f"{path}: checkpoint has parameters {sorted(saved)}, the system {sorted(system.tunable)}")
+    with torch.no_grad():
+        for name, theta in tunable_thetas(system).items():
+            theta.copy_(saved[name])
     opt.load_state_dict(ck["optimizer"])
     fields = {k: ck[k] for k in ("round", "phase_step", "step", "history", "done", "stop_reason", "elapsed", "stale")}
     return _State(signals=Sines.from_dict(ck["signals"]), **fields)
@@ -335,7 +334,7 @@ class _Run:
         save_atomic(
             {
                 "version": CHECKPOINT_VERSION,
-                "tunable": self.system.tunable.state_dict(),
+                "tunable": {n: t.detach().clone() for n, t in tunable_thetas(self.system).items()},
                 "optimizer": self.opt.state_dict(),
                 "signals": st.signals.to_dict(),
                 **{k: getattr(st, k) for k in ("round", "phase_step", "step", "history", "done", "stop_reason",
@@ -440,7 +439,7 @@ def tune(
     if unknown:
         raise ValueError(f"tuner.limits.{unknown[0]}: unknown parameter (tunable: {', '.join(system.tunable)})")
     ck_path = Path(checkpoint) if checkpoint is not None else None
-    opt = torch.optim.Adam(system.tunable.parameters(), lr=settings.lr)
+    opt = torch.optim.Adam(list(tunable_thetas(system).values()), lr=settings.lr)
     if resume and ck_path is not None and ck_path.exists():
         state = _load_checkpoint(ck_path, system, opt, fingerprint)
     else:

@@ -1,11 +1,21 @@
-"""Rigid-body trees and their batched algorithms (kinematics, RNEA, CRBA, forward dynamics)."""
+"""Rigid-body trees and their batched algorithms.
+
+Pipeline stages (Pinocchio's Model/Data split): a :class:`RigidBodyModel` is the immutable model;
+:func:`body_kinematics` computes the :class:`BodyKinematics` of a batch of configurations once;
+the stages :func:`link_pose`, :func:`point_position`, :func:`point_jacobian`,
+:func:`forward_kinematics`, :func:`rnea`, :func:`crba`, :func:`forward_dynamics`,
+:func:`gravity_torque`, :func:`kinetic_energy` and :func:`potential_energy` take that object (or
+``q`` itself, as a convenience).
+"""
 
 from .dynamics import (
     DEFAULT_GRAVITY,
+    BodyInertias,
     crba,
     forward_dynamics,
     gravity_torque,
     kinetic_energy,
+    model_inertias,
     potential_energy,
     rnea,
 )
@@ -13,6 +23,7 @@ from .kinematics import (
     BodyKinematics,
     body_kinematics,
     forward_kinematics,
+    kinematics_of,
     link_pose,
     point_jacobian,
     point_position,
@@ -22,6 +33,7 @@ from .urdf import UrdfTree, bundled_urdf, load_robot, read_urdf
 
 __all__ = [
     "DEFAULT_GRAVITY",
+    "BodyInertias",
     "BodyKinematics",
     "Inertial",
     "Joint",
@@ -33,9 +45,11 @@ __all__ = [
     "forward_dynamics",
     "forward_kinematics",
     "gravity_torque",
+    "kinematics_of",
     "kinetic_energy",
     "link_pose",
     "load_robot",
+    "model_inertias",
     "origin_matrix",
     "point_jacobian",
     "point_position",

@@ -5,34 +5,34 @@ frame: after :func:`~torchvm.rigid.kinematics.body_kinematics`, the outward and 
 RNEA and the composite inertias of CRBA are sums over ``model.ancestors``, i.e. batched matrix
 products instead of a recursion over the tree.
 
-Conventions: gravity is a (3,) or (..., 3) acceleration in the root frame, default
-(0, 0, −9.81) as in Pinocchio; joint forces ``tau`` are torques (N·m) for revolute joints and
-forces (N) for prismatic ones; external wrenches ``f_ext`` (..., n, 6) act *on* each moving body
-(order of ``q``) and are ``[force; torque]`` in world axes, with the torque about the body-frame
-origin.
+Every function takes the configuration as ``q`` (..., n) or as its precomputed
+:class:`~torchvm.rigid.kinematics.BodyKinematics` (then the kinematics are not recomputed), and
+the keyword arguments
+
+* ``gravity``: a (3,) or (..., 3) acceleration in the root frame, default (0, 0, −9.81) as in
+  Pinocchio;
+* ``f_ext``: external wrenches (..., n, 6) acting *on* each moving body (order of ``q``),
+  ``[force; torque]`` in world axes, with the torque about the body-frame origin;
+* ``inertias``: :class:`BodyInertias` replacing the model's mass properties (e.g. a virtual
+  structure with inerters folded in; differentiable).
+
+Joint forces ``tau`` are torques (N·m) for revolute joints and forces (N) for prismatic ones.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 from torch import Tensor
 
-import math
-
-from ..spatial import bl_basis, bl_linear, bl_matmul, bl_matvec
-from .kinematics import (
-    BodyKinematics,
-    _buf,
-    _check_q,
-    _from_batch_last,
-    _kinematics_bl,
-    _per_block,
-    _to_batch_last,
-    body_kinematics,
-)
+from ._layout import batch_last_call, batch_of, crm, hat, matmul, matvec, to_batch_last
+from .kinematics import BodyKinematics, check_q, kinematics_of
 from .model import RigidBodyModel
 
 __all__ = [
+    "BodyInertias",
+    "model_inertias",
     "rnea",
     "crba",
     "forward_dynamics",
@@ -45,23 +45,37 @@ __all__ = [
 DEFAULT_GRAVITY = (0.0, 0.0, -9.81)
 
 
+class BodyInertias(NamedTuple):
+    """Mass properties of the moving bodies: ``mass`` (n,), centre of mass ``com`` (n, 3) in the
+    body frame and rotational inertia ``inertia`` (n, 3, 3) about the com in body axes."""
+
+    mass: Tensor
+    com: Tensor
+    inertia: Tensor
+
+
+def model_inertias(model: RigidBodyModel) -> BodyInertias:
+    """The mass properties stored in ``model``."""
+    return BodyInertias(model.mass, model.com, model.inertia)
+
+
 class _WorldInertia:
     """Body spatial inertias about the world origin, batch-last: mass (n,), first moment
     ``h = m c`` (n, 3, B), rotational inertia about the origin ``I`` (n, 3, 3, B) and the 6×6
     spatial inertia ``I6 = [[I, h×], [−h×, m 1]]`` (n, 6, 6, B) acting on ``[ω; v]``."""
 
-    def __init__(self, model: RigidBodyModel, kin: BodyKinematics):
-        R, p = kin.R, kin.p
-        self.mass = _buf(model, "mass", p)
-        m = self.mass[:, None, None]
-        c = p + bl_matvec(R, _buf(model, "com", p)[..., None])  # world centres of mass
-        Ic = bl_matmul(bl_matmul(R, _buf(model, "inertia", p)[..., None]), R.transpose(-3, -2))
-        cx = bl_linear(bl_basis("hat", p), c).unflatten(-2, (3, 3))  # c×
+    def __init__(self, inertias: BodyInertias, R: Tensor, p: Tensor):
+        m = inertias.mass.to(p)
+        self.mass = m
+        m = m[:, None, None]
+        c = p + matvec(R, inertias.com.to(p)[..., None])  # world centres of mass
+        Ic = matmul(matmul(R, inertias.inertia.to(p)[..., None]), R.transpose(-3, -2))
+        cx = hat(c)
         self.h = m * c
-        self.I = torch.addcmul(Ic, m[..., None], bl_matmul(cx, cx), value=-1.0)  # parallel axes
+        self.I = torch.addcmul(Ic, m[..., None], matmul(cx, cx), value=-1.0)  # parallel axes
         hx = m[..., None] * cx
         m1 = m[..., None] * torch.eye(3, dtype=p.dtype, device=p.device)[..., None]
-        m1 = m1.expand(*hx.shape[:-1], m1.shape[-1] if hx.shape[-1] == 1 else hx.shape[-1])
+        m1 = m1.expand(*hx.shape[:-1], hx.shape[-1])
         self.I6 = torch.cat((torch.cat((self.I, hx), -2), torch.cat((-hx, m1), -2)), -3)
 
 
@@ -79,48 +93,57 @@ def _check_f_ext(model: RigidBodyModel, f_ext: Tensor | None) -> None:
         raise ValueError(f"f_ext must have shape (..., {model.nq}, 6), got {tuple(f_ext.shape)}")
 
 
+def _check_inertias(model: RigidBodyModel, inertias: BodyInertias | None) -> BodyInertias:
+    if inertias is None:
+        return model_inertias(model)
+    n = model.nq
+    for field, value, shape in zip(BodyInertias._fields, inertias, ((n,), (n, 3), (n, 3, 3))):
+        if tuple(value.shape) != shape:
+            raise ValueError(f"inertias.{field} must have shape {shape}, got {tuple(value.shape)}")
+    return inertias
+
+
 def _subtree_sum(model: RigidBodyModel, x: Tensor) -> Tensor:
     """Sum of ``x`` (n, ..., B) over each body's subtree (the body and its descendants): one
     matrix product with ``ancestorsᵀ``."""
-    anc = _buf(model, "ancestors", x)
+    anc = model.ancestors.to(x)
     return (anc.T @ x.reshape(x.shape[0], -1)).view(x.shape)
 
 
 def _path_sum(model: RigidBodyModel, x: Tensor) -> Tensor:
     """Sum of ``x`` (n, ..., B) along each body's path from the root (ancestors and itself)."""
-    anc = _buf(model, "ancestors", x)
+    anc = model.ancestors.to(x)
     return (anc @ x.reshape(x.shape[0], -1)).view(x.shape)
 
 
 # ---------------------------------------------------------------------------------------------
-# The algorithms in the batch-last layout (see torchvm.spatial): kin fields (n, 3, 3, B),
-# (n, 3, B), (n, 6, B); joint vectors (n, B); gravity (3, B); f_ext (n, 6, B). Any B may be 1.
+# The algorithms in the batch-last layout: poses (n, 3, 3, B), (n, 3, B), subspaces (n, 6, B);
+# joint vectors (n, B); gravity (3, B); f_ext (n, 6, B). Any B may be 1 (it broadcasts).
 # ---------------------------------------------------------------------------------------------
 
 
-def _rnea_bl(model, kin, inertia, qd, qdd, g, f_ext):
-    Sqd = kin.S * qd.unsqueeze(-2)
+def _rnea_bl(model, inertia: _WorldInertia, p, S, qd, qdd, g, f_ext):
+    Sqd = S * qd.unsqueeze(-2)
     V = _path_sum(model, Sqd)  # body velocities
-    crm = bl_linear(bl_basis("crm", V), V).unflatten(-2, (6, 6))  # V× (n, 6, 6, B)
-    acc = bl_matvec(crm, Sqd)  # V × S q̇
+    Vx = crm(V)  # V× (n, 6, 6, B)
+    acc = matvec(Vx, Sqd)  # V × S q̇
     if qdd is not None:
-        acc = torch.addcmul(acc, kin.S, qdd.unsqueeze(-2))
-    a0 = torch.cat((torch.zeros_like(g), -g), -2)  # base accelerates against gravity
+        acc = torch.addcmul(acc, S, qdd.unsqueeze(-2))
+    a0 = torch.cat((torch.zeros_like(g), -g), -2)  # the base accelerates against gravity
     A = a0 + _path_sum(model, acc)
-    IA, IV = bl_matvec(inertia.I6, torch.stack((A, V))).unbind(0)
-    F = IA - bl_matvec(crm.transpose(-3, -2), IV)  # I A + V ×* I V
+    IA, IV = matvec(inertia.I6, torch.stack((A, V))).unbind(0)
+    F = IA - matvec(Vx.transpose(-3, -2), IV)  # I A + V ×* I V
     if f_ext is not None:
         force, torque = f_ext[..., :3, :], f_ext[..., 3:, :]
-        p_x_f = bl_matvec(bl_linear(bl_basis("hat", kin.p), kin.p).unflatten(-2, (3, 3)), force)
-        F = F - torch.cat((torque + p_x_f, force), -2)
-    return (kin.S * _subtree_sum(model, F)).sum(-2)
+        F = F - torch.cat((torque + matvec(hat(p), force), force), -2)
+    return (S * _subtree_sum(model, F)).sum(-2)
 
 
-def _crba_bl(model, kin, inertia):
+def _crba_bl(model, inertia: _WorldInertia, S):
     comp = _subtree_sum(model, inertia.I6)  # composite inertias
-    F = bl_matvec(comp, kin.S)
-    G = (kin.S.unsqueeze(1) * F.unsqueeze(0)).sum(-2)  # G[j, i] = S_j · (Ic_i S_i)   (n, n, B)
-    anc = _buf(model, "ancestors", F)
+    F = matvec(comp, S)
+    G = (S.unsqueeze(1) * F.unsqueeze(0)).sum(-2)  # G[j, i] = S_j · (Ic_i S_i)   (n, n, B)
+    anc = model.ancestors.to(F)
     strict = anc - torch.eye(model.nq, dtype=F.dtype, device=F.device)
     return anc[..., None] * G.transpose(0, 1) + strict.T[..., None] * G
 
@@ -152,167 +175,98 @@ def _spd_solve_bl(M: Tensor, b: Tensor) -> Tensor:
     return x
 
 
-def _fd_bl(model, kin, qd, tau, g, f_ext):
-    inertia = _WorldInertia(model, kin)
-    h = _rnea_bl(model, kin, inertia, qd, None, g, f_ext)
-    return _spd_solve_bl(_crba_bl(model, kin, inertia), tau - h)
-
-
-def _batch_of(*xs: tuple[Tensor | None, int]) -> torch.Size:
-    return torch.broadcast_shapes(*(x.shape[: x.dim() - k] for x, k in xs if x is not None))
-
-
-def _kin_bl(kin: BodyKinematics, batch: torch.Size) -> BodyKinematics:
-    return BodyKinematics(
-        _to_batch_last(kin.R, batch, 3), _to_batch_last(kin.p, batch, 2), _to_batch_last(kin.S, batch, 2)
-    )
-
-
-def _bl_or_none(x: Tensor | None, batch: torch.Size, inner: int) -> Tensor | None:
-    return None if x is None else _to_batch_last(x, batch, inner)
-
-
-def _out(x: Tensor, batch: torch.Size) -> Tensor:
-    return _from_batch_last(x, batch).contiguous()
-
-
-def _rnea(
-    model: RigidBodyModel,
-    kin: BodyKinematics,
-    qd: Tensor,
-    qdd: Tensor | None,
-    gravity: Tensor | None,
-    f_ext: Tensor | None,
-) -> Tensor:
-    _check_f_ext(model, f_ext)
-    g = _gravity(gravity, kin.p)
-    batch = _batch_of((kin.p, 2), (qd, 1), (qdd, 1), (g, 1), (f_ext, 2))
-    args = (*_kin_bl(kin, batch), _to_batch_last(qd, batch, 1), _bl_or_none(qdd, batch, 1))
-    args += (_to_batch_last(g, batch, 1), _bl_or_none(f_ext, batch, 2))
-    B = math.prod(batch)
-
-    def run(R, p, S, qd, qdd, g, f_ext):
-        kin = BodyKinematics(R, p, S)
-        return _rnea_bl(model, kin, _WorldInertia(model, kin), qd, qdd, g, f_ext)
-
-    return _out(_per_block(run, B, *args), batch)
+def _setup(model, q, inertias, *extra: tuple[Tensor | None, int]):
+    """Kinematics, checked inertias, the batch of the call and the batch-last kinematics."""
+    kin = kinematics_of(model, q)
+    inertias = _check_inertias(model, inertias)
+    batch = torch.broadcast_shapes(kin.batch, batch_of(*extra))
+    return kin, inertias, batch, kin.batch_last(batch)
 
 
 def rnea(
     model: RigidBodyModel,
-    q: Tensor,
+    q: Tensor | BodyKinematics,
     qd: Tensor,
     qdd: Tensor,
+    *,
     gravity: Tensor | None = None,
     f_ext: Tensor | None = None,
+    inertias: BodyInertias | None = None,
 ) -> Tensor:
     """Inverse dynamics ``τ = M(q) q̈ + C(q, q̇) q̇ + g(q) − Σ Jᵢᵀ f_ext,i``; all (..., n)."""
-    _check_q(model, q)
-    _check_q(model, qd, "qd")
-    _check_q(model, qdd, "qdd")
+    check_q(model, qd, "qd")
+    check_q(model, qdd, "qdd")
     _check_f_ext(model, f_ext)
-    g = _gravity(gravity, q)
-    batch = _batch_of((q, 1), (qd, 1), (qdd, 1), (g, 1), (f_ext, 2))
-    args = [_to_batch_last(x, batch, 1) for x in (q, qd, qdd, g)] + [_bl_or_none(f_ext, batch, 2)]
+    kin, inertias, batch, (R, p, S) = _setup(model, q, inertias, (qd, 1), (qdd, 1), (gravity, 1), (f_ext, 2))
+    g = _gravity(gravity, kin.like)
+    args = [R, p, S] + [to_batch_last(x, batch, k) for x, k in ((qd, 1), (qdd, 1), (g, 1))]
+    args.append(None if f_ext is None else to_batch_last(f_ext, batch, 2))
 
-    def run(q, qd, qdd, g, f_ext):
-        kin = _kinematics_bl(model, q)
-        return _rnea_bl(model, kin, _WorldInertia(model, kin), qd, qdd, g, f_ext)
+    def run(R, p, S, qd, qdd, g, f_ext):
+        return _rnea_bl(model, _WorldInertia(inertias, R, p), p, S, qd, qdd, g, f_ext)
 
-    return _out(_per_block(run, math.prod(batch), *args), batch)
-
-
-def _crba(model: RigidBodyModel, kin: BodyKinematics) -> Tensor:
-    batch = kin.p.shape[:-2]
-
-    def run(R, p, S):
-        kin = BodyKinematics(R, p, S)
-        return _crba_bl(model, kin, _WorldInertia(model, kin))
-
-    return _out(_per_block(run, math.prod(batch), *_kin_bl(kin, batch)), batch)
+    return batch_last_call(run, batch, args)
 
 
-def crba(model: RigidBodyModel, q: Tensor) -> Tensor:
-    """Joint-space inertia matrix M(q) (..., n, n), symmetric positive definite; ``q`` (..., n)."""
-    _check_q(model, q)
-    batch = q.shape[:-1]
-
-    def run(q):
-        kin = _kinematics_bl(model, q)
-        return _crba_bl(model, kin, _WorldInertia(model, kin))
-
-    return _out(_per_block(run, math.prod(batch), _to_batch_last(q, batch, 1)), batch)
+def crba(model: RigidBodyModel, q: Tensor | BodyKinematics, *, inertias: BodyInertias | None = None) -> Tensor:
+    """Joint-space inertia matrix M(q) (..., n, n), symmetric positive definite."""
+    kin, inertias, batch, args = _setup(model, q, inertias)
+    return batch_last_call(lambda R, p, S: _crba_bl(model, _WorldInertia(inertias, R, p), S), batch, args)
 
 
 def forward_dynamics(
     model: RigidBodyModel,
-    q: Tensor,
+    q: Tensor | BodyKinematics,
     qd: Tensor,
     tau: Tensor,
-    f_ext: Tensor | None = None,
+    *,
     gravity: Tensor | None = None,
+    f_ext: Tensor | None = None,
+    inertias: BodyInertias | None = None,
 ) -> Tensor:
     """Joint accelerations q̈ (..., n) solving ``M(q) q̈ = τ − h(q, q̇)`` by Cholesky, where
     ``h = rnea(q, q̇, 0)`` includes gravity and the external wrenches."""
-    _check_q(model, q)
-    _check_q(model, qd, "qd")
-    _check_q(model, tau, "tau")
+    check_q(model, qd, "qd")
+    check_q(model, tau, "tau")
     _check_f_ext(model, f_ext)
-    g = _gravity(gravity, q)
-    batch = _batch_of((q, 1), (qd, 1), (tau, 1), (g, 1), (f_ext, 2))
-    args = [_to_batch_last(x, batch, 1) for x in (q, qd, tau, g)] + [_bl_or_none(f_ext, batch, 2)]
-
-    def run(q, qd, tau, g, f_ext):
-        return _fd_bl(model, _kinematics_bl(model, q), qd, tau, g, f_ext)
-
-    return _out(_per_block(run, math.prod(batch), *args), batch)
-
-
-def _forward_dynamics(
-    model: RigidBodyModel,
-    kin: BodyKinematics,
-    qd: Tensor,
-    tau: Tensor,
-    f_ext: Tensor | None = None,
-    gravity: Tensor | None = None,
-) -> Tensor:
-    _check_f_ext(model, f_ext)
-    g = _gravity(gravity, kin.p)
-    batch = _batch_of((kin.p, 2), (qd, 1), (tau, 1), (g, 1), (f_ext, 2))
-    args = (*_kin_bl(kin, batch), _to_batch_last(qd, batch, 1), _to_batch_last(tau, batch, 1))
-    args += (_to_batch_last(g, batch, 1), _bl_or_none(f_ext, batch, 2))
+    kin, inertias, batch, (R, p, S) = _setup(model, q, inertias, (qd, 1), (tau, 1), (gravity, 1), (f_ext, 2))
+    g = _gravity(gravity, kin.like)
+    args = [R, p, S] + [to_batch_last(x, batch, k) for x, k in ((qd, 1), (tau, 1), (g, 1))]
+    args.append(None if f_ext is None else to_batch_last(f_ext, batch, 2))
 
     def run(R, p, S, qd, tau, g, f_ext):
-        return _fd_bl(model, BodyKinematics(R, p, S), qd, tau, g, f_ext)
+        inertia = _WorldInertia(inertias, R, p)
+        h = _rnea_bl(model, inertia, p, S, qd, None, g, f_ext)
+        return _spd_solve_bl(_crba_bl(model, inertia, S), tau - h)
 
-    return _out(_per_block(run, math.prod(batch), *args), batch)
+    return batch_last_call(run, batch, args)
 
 
-def gravity_torque(model: RigidBodyModel, q: Tensor, gravity: Tensor | None = None) -> Tensor:
+def gravity_torque(model: RigidBodyModel, q: Tensor | BodyKinematics, *, gravity: Tensor | None = None) -> Tensor:
     """Generalized gravity force g(q) (..., n): the τ that holds the robot still at ``q``."""
-    _check_q(model, q)
-    return rnea(model, q, torch.zeros_like(q), torch.zeros_like(q), gravity)
+    kin = kinematics_of(model, q)
+    zero = kin.like.new_zeros(*kin.batch, model.nq)
+    return rnea(model, kin, zero, zero, gravity=gravity)
 
 
-def _kinetic_energy(model: RigidBodyModel, kin: BodyKinematics, qd: Tensor) -> Tensor:
-    batch = _batch_of((kin.p, 2), (qd, 1))
-    kin = _kin_bl(kin, batch)
-    V = _path_sum(model, kin.S * _to_batch_last(qd, batch, 1).unsqueeze(-2))
-    T = 0.5 * (V * bl_matvec(_WorldInertia(model, kin).I6, V)).sum((0, 1))
-    return T.reshape(batch)
-
-
-def kinetic_energy(model: RigidBodyModel, q: Tensor, qd: Tensor) -> Tensor:
+def kinetic_energy(
+    model: RigidBodyModel, q: Tensor | BodyKinematics, qd: Tensor, *, inertias: BodyInertias | None = None
+) -> Tensor:
     """Kinetic energy ½ q̇ᵀ M(q) q̇ (...,)."""
-    _check_q(model, q)
-    _check_q(model, qd, "qd")
-    return _kinetic_energy(model, body_kinematics(model, q), qd)
+    check_q(model, qd, "qd")
+    kin, inertias, batch, (R, p, S) = _setup(model, q, inertias, (qd, 1))
+
+    def run(R, p, S, qd):
+        V = _path_sum(model, S * qd.unsqueeze(-2))
+        return 0.5 * (V * matvec(_WorldInertia(inertias, R, p).I6, V)).sum((0, 1))
+
+    return batch_last_call(run, batch, [R, p, S, to_batch_last(qd, batch, 1)])
 
 
-def potential_energy(model: RigidBodyModel, q: Tensor, gravity: Tensor | None = None) -> Tensor:
+def potential_energy(model: RigidBodyModel, q: Tensor | BodyKinematics, *, gravity: Tensor | None = None) -> Tensor:
     """Gravitational potential energy −Σ mᵢ g·cᵢ (...,), zero at the world origin."""
-    _check_q(model, q)
-    kin = body_kinematics(model, q)
-    c = kin.p + (kin.R @ _buf(model, "com", q).unsqueeze(-1)).squeeze(-1)
-    h = (_buf(model, "mass", q).unsqueeze(-1) * c).sum(-2)
-    return -(h * _gravity(gravity, q)).sum(-1)
+    kin = kinematics_of(model, q)
+    like = kin.like
+    c = kin.p + (kin.R @ model.com.to(like).unsqueeze(-1)).squeeze(-1)
+    h = (model.mass.to(like).unsqueeze(-1) * c).sum(-2)
+    return -(h * _gravity(gravity, like)).sum(-1)

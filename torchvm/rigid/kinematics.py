@@ -1,5 +1,11 @@
 """Forward kinematics and point Jacobians (batched, differentiable).
 
+The kinematics of a batch of configurations is computed once, by :func:`body_kinematics`, into a
+:class:`BodyKinematics` — the "data" of that state, in the sense of Pinocchio's Model/Data split.
+Every other stage (:func:`link_pose`, :func:`point_position`, :func:`point_jacobian`, and the
+dynamics of :mod:`torchvm.rigid.dynamics`) takes either that object or the configuration ``q``
+itself (then it computes the kinematics first).
+
 All results are in the root (world) frame. Public Jacobians have rows ``[v; ω]``: the linear
 velocity of the point and the angular velocity of its link, both in world axes.
 """
@@ -7,38 +13,70 @@ velocity of the point and the angular velocity of its link, both in world axes.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from ..spatial import bl_basis, bl_linear, bl_matmul, bl_matvec
+from ._layout import BLOCK, from_batch_last, hat, matmul, matvec, to_batch_last
 from .model import RigidBodyModel
 
 __all__ = [
     "BodyKinematics",
     "body_kinematics",
+    "kinematics_of",
     "forward_kinematics",
     "link_pose",
     "point_position",
     "point_jacobian",
+    "check_q",
 ]
 
 
-class BodyKinematics(NamedTuple):
-    """World-frame kinematics of the moving bodies at one configuration.
+@dataclass(frozen=True)
+class BodyKinematics:
+    """World-frame kinematics of the moving bodies of a model at a batch of configurations.
 
-    ``R`` (..., n, 3, 3) and ``p`` (..., n, 3): body poses; ``S`` (..., n, 6): joint motion
-    subspaces as spatial motion vectors ``[ω; v]`` about the world origin (a revolute joint with
-    world axis ``a`` through ``p`` gives ``[a; p × a]``, a prismatic one ``[0; a]``).
+    Stored batch-last (see :mod:`torchvm.rigid._layout`), as the dynamics consume it: ``R_bl``
+    (n, 3, 3, B), ``p_bl`` (n, 3, B), ``S_bl`` (n, 6, B) with ``B = prod(batch)``; ``batch`` is the
+    batch shape of the configurations. The batch-first views are :attr:`R` (..., n, 3, 3) and
+    :attr:`p` (..., n, 3), the body poses, and :attr:`S` (..., n, 6), the joint motion subspaces
+    as spatial motion vectors ``[ω; v]`` about the world origin (a revolute joint with world axis
+    ``a`` through ``p`` gives ``[a; p × a]``, a prismatic one ``[0; a]``).
     """
 
-    R: Tensor
-    p: Tensor
-    S: Tensor
+    R_bl: Tensor
+    p_bl: Tensor
+    S_bl: Tensor
+    batch: torch.Size
+
+    @property
+    def R(self) -> Tensor:
+        return from_batch_last(self.R_bl, self.batch)
+
+    @property
+    def p(self) -> Tensor:
+        return from_batch_last(self.p_bl, self.batch)
+
+    @property
+    def S(self) -> Tensor:
+        return from_batch_last(self.S_bl, self.batch)
+
+    @property
+    def like(self) -> Tensor:
+        """A tensor with the dtype and device of the kinematics."""
+        return self.p_bl
+
+    def batch_last(self, batch: torch.Size) -> tuple[Tensor, Tensor, Tensor]:
+        """``(R_bl, p_bl, S_bl)`` for a computation over ``batch`` (which ``self.batch`` must
+        broadcast to): the stored tensors when the batches agree or ``self`` has a single state."""
+        if self.batch == batch or math.prod(self.batch) == 1:
+            return self.R_bl, self.p_bl, self.S_bl
+        return to_batch_last(self.R, batch, 3), to_batch_last(self.p, batch, 2), to_batch_last(self.S, batch, 2)
 
 
-def _check_q(model: RigidBodyModel, q: Tensor, name: str = "q") -> None:
+def check_q(model: RigidBodyModel, q: Tensor, name: str = "q") -> None:
+    """Raise ``ValueError`` unless ``q`` has shape ``(..., model.nq)``."""
     if q.shape[-1:] != (model.nq,):
         raise ValueError(
             f"{name} must have shape (..., {model.nq}) for model {model.name!r} "
@@ -46,128 +84,99 @@ def _check_q(model: RigidBodyModel, q: Tensor, name: str = "q") -> None:
         )
 
 
-def _buf(model: RigidBodyModel, key: str, like: Tensor) -> Tensor:
-    return getattr(model, key).to(dtype=like.dtype, device=like.device)
-
-
-def _to_batch_last(x: Tensor, batch: torch.Size, inner: int) -> Tensor:
-    """(*x_batch, *inner dims) -> (*inner dims, B) with B = prod(batch), x_batch broadcast to
-    ``batch``. A tensor without batch dims keeps a size-1 batch axis (broadcast); no copy is made
-    when ``x`` came from :func:`_from_batch_last`."""
-    shape = x.shape[x.dim() - inner :]
-    if x.dim() == inner:
-        return x.unsqueeze(-1)
-    x = x.expand(*batch, *shape).reshape(math.prod(batch), *shape).movedim(0, -1)
-    return x if x.stride(-1) == 1 else x.contiguous()
-
-
-def _from_batch_last(x: Tensor, batch: torch.Size) -> Tensor:
-    """Inverse of :func:`_to_batch_last`: (*inner dims, B) -> (*batch, *inner dims) (a view)."""
-    return x.movedim(-1, 0).reshape(*batch, *x.shape[:-1])
-
-
-# Batch columns processed per block by the batched algorithms: small enough for the working set
-# (a few hundred numbers per sample) to stay in the CPU caches, large enough to amortise the
-# per-operation overhead.
-_BLOCK = 2048
-
-
-def _per_block(fn, size: int, *xs: Tensor | None):
-    """``fn(*xs)`` on blocks of at most ``_BLOCK`` batch columns (the last axis of every batch-last
-    tensor of batch size ``size``; size-1 axes broadcast), concatenated along that axis.
-    ``fn`` returns a tensor or a tuple of tensors."""
-    if size <= _BLOCK:
-        return fn(*xs)
-    parts = [
-        fn(*(x[..., s : s + _BLOCK] if x is not None and x.shape[-1] == size else x for x in xs))
-        for s in range(0, size, _BLOCK)
-    ]
-    if isinstance(parts[0], tuple):
-        return type(parts[0])(*(torch.cat(p, -1) for p in zip(*parts)))
-    return torch.cat(parts, -1)
-
-
-def _kinematics_bl(model: RigidBodyModel, q: Tensor) -> BodyKinematics:
-    """:func:`body_kinematics` in the batch-last layout: ``q`` (n, B) -> ``R`` (n, 3, 3, B),
-    ``p`` (n, 3, B), ``S`` (n, 6, B)."""
+def _kinematics_bl(model: RigidBodyModel, q: Tensor, origin: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+    """The tree recursion in the batch-last layout: ``q`` (n, B), ``origin`` (3, B) or ``None`` ->
+    ``R`` (n, 3, 3, B), ``p`` (n, 3, B), ``S`` (n, 6, B)."""
     n, B = q.shape
     if n == 0:
-        return BodyKinematics(q.new_zeros(0, 3, 3, B), q.new_zeros(0, 3, B), q.new_zeros(0, 6, B))
+        return q.new_zeros(0, 3, 3, B), q.new_zeros(0, 3, B), q.new_zeros(0, 6, B)
+    buf = lambda key: getattr(model, key).to(q)[..., None]  # noqa: E731
     # Local 4×4 transforms of all bodies at once (affine in sin q, 1 − cos q and q).
-    Tl = torch.addcmul(_buf(model, "joint_T0", q)[..., None], q.sin()[:, None, None], _buf(model, "joint_Tsin", q)[..., None])
-    Tl = torch.addcmul(Tl, (1.0 - q.cos())[:, None, None], _buf(model, "joint_Tvers", q)[..., None])
+    Tl = torch.addcmul(buf("joint_T0"), q.sin()[:, None, None], buf("joint_Tsin"))
+    Tl = torch.addcmul(Tl, (1.0 - q.cos())[:, None, None], buf("joint_Tvers"))
     if "prismatic" in model.joint_types:
-        Tl = torch.addcmul(Tl, q[:, None, None], _buf(model, "joint_Tlin", q)[..., None])
-    # The recursion: world pose [R | p] (3, 4, B) of a body = parent pose @ local transform.
+        Tl = torch.addcmul(Tl, q[:, None, None], buf("joint_Tlin"))
+    # World pose [R | p] (3, 4, B) of a body = parent pose @ local transform.
     T: list[Tensor | None] = [None] * n
     for i in model.order:
         parent = model.parents[i]
-        T[i] = Tl[i, :3] if parent < 0 else bl_matmul(T[parent], Tl[i])
+        T[i] = Tl[i, :3] if parent < 0 else matmul(T[parent], Tl[i])
     Ts = torch.stack(T)  # (n, 3, 4, B)
     R, p = Ts[:, :, :3], Ts[:, :, 3]
-    a = bl_matvec(R, _buf(model, "axis", q)[..., None])  # world joint axes (n, 3, B)
-    p_x_a = bl_matvec(bl_linear(bl_basis("hat", q), p).unflatten(-2, (3, 3)), a)
+    if origin is not None:
+        p = p + origin
+    a = matvec(R, buf("axis"))  # world joint axes (n, 3, B)
+    p_x_a = matvec(hat(p), a)
     if "prismatic" in model.joint_types:
-        rev = _buf(model, "revolute", q)[:, None, None]
+        rev = buf("revolute")[:, None]
         S = torch.cat((rev * a, rev * p_x_a + (1.0 - rev) * a), -2)
     else:
         S = torch.cat((a, p_x_a), -2)
-    return BodyKinematics(R, p, S)
+    return R, p, S
 
 
-def body_kinematics(model: RigidBodyModel, q: Tensor) -> BodyKinematics:
-    """Poses and motion subspaces of every body; ``q`` (..., n). This is the one tree recursion
+def body_kinematics(model: RigidBodyModel, q: Tensor, origin: Tensor | None = None) -> BodyKinematics:
+    """Poses and motion subspaces of every body at ``q`` (..., n). This is the one tree recursion
     of torchvm: every other algorithm sums over ``model.ancestors`` instead of recursing.
 
-    Computed in the batch-last layout (see :mod:`torchvm.spatial`); the results are views of it."""
-    _check_q(model, q)
-    batch = q.shape[:-1]
-    qb = _to_batch_last(q, batch, 1)
-    kin = _per_block(lambda x: _kinematics_bl(model, x), qb.shape[-1], qb)
-    if q.dim() == 1:
-        return BodyKinematics(*(x.squeeze(-1) for x in kin))
-    return BodyKinematics(*(_from_batch_last(x, batch) for x in kin))
+    ``origin`` (3,) or (..., 3) places the root frame at that world position (default: the world
+    origin), e.g. a virtual structure anchored at a different point in each scenario."""
+    check_q(model, q)
+    if origin is not None and origin.shape[-1:] != (3,):
+        raise ValueError(f"origin must have shape (..., 3), got {tuple(origin.shape)}")
+    batch = q.shape[:-1] if origin is None else torch.broadcast_shapes(q.shape[:-1], origin.shape[:-1])
+    qb = to_batch_last(q, batch, 1)
+    ob = None if origin is None else to_batch_last(origin.to(q), batch, 1)
+    B = qb.shape[-1]
+    if B <= BLOCK:
+        R, p, S = _kinematics_bl(model, qb, ob)
+    else:
+        parts = [_kinematics_bl(model, qb[:, s : s + BLOCK], None if ob is None else ob[:, s : s + BLOCK])
+                 for s in range(0, B, BLOCK)]
+        R, p, S = (torch.cat(x, -1) for x in zip(*parts))
+    return BodyKinematics(R, p, S, batch)
 
 
-def _link_pose(model: RigidBodyModel, kin: BodyKinematics, link: str) -> tuple[Tensor, Tensor]:
+def kinematics_of(model: RigidBodyModel, q: Tensor | BodyKinematics) -> BodyKinematics:
+    """``q`` itself if it already is a :class:`BodyKinematics`, else ``body_kinematics(model, q)``."""
+    return q if isinstance(q, BodyKinematics) else body_kinematics(model, q)
+
+
+def _buf(model: RigidBodyModel, key: str, like: Tensor) -> Tensor:
+    return getattr(model, key).to(like)
+
+
+def link_pose(model: RigidBodyModel, q: Tensor | BodyKinematics, link: str) -> tuple[Tensor, Tensor]:
+    """World pose ``(R (..., 3, 3), p (..., 3))`` of ``link`` at ``q`` (..., n) or its kinematics."""
+    kin = kinematics_of(model, q)
     i = model.link_index(link)
     b = model.link_body[i]
-    lR, lp = _buf(model, "link_R", kin.p)[i], _buf(model, "link_p", kin.p)[i]
+    lR, lp = _buf(model, "link_R", kin.like)[i], _buf(model, "link_p", kin.like)[i]
     if b < 0:
-        batch = kin.p.shape[:-2]
-        return lR.expand(*batch, 3, 3), lp.expand(*batch, 3)
+        return lR.expand(*kin.batch, 3, 3), lp.expand(*kin.batch, 3)
     Rb, pb = kin.R[..., b, :, :], kin.p[..., b, :]
     return Rb @ lR, pb + (Rb @ lp.unsqueeze(-1)).squeeze(-1)
 
 
-def link_pose(model: RigidBodyModel, q: Tensor, link: str) -> tuple[Tensor, Tensor]:
-    """World pose ``(R (..., 3, 3), p (..., 3))`` of ``link`` at ``q`` (..., n)."""
-    return _link_pose(model, body_kinematics(model, q), link)
-
-
-def forward_kinematics(model: RigidBodyModel, q: Tensor) -> Tensor:
+def forward_kinematics(model: RigidBodyModel, q: Tensor | BodyKinematics) -> Tensor:
     """World poses of all links as homogeneous transforms (..., L, 4, 4), in the order of
-    ``model.link_names`` (root first). ``q`` (..., n)."""
-    kin = body_kinematics(model, q)
-    batch = q.shape[:-1]
-    lR, lp = _buf(model, "link_R", q), _buf(model, "link_p", q)
-    index = torch.tensor([max(b, 0) for b in model.link_body], device=q.device)
-    fixed = torch.tensor([b < 0 for b in model.link_body], device=q.device)
+    ``model.link_names`` (root first). ``q`` (..., n) or its kinematics."""
+    kin = kinematics_of(model, q)
+    like, batch, L = kin.like, kin.batch, len(model.link_names)
+    lR, lp = _buf(model, "link_R", like), _buf(model, "link_p", like)
+    eye = torch.eye(3, dtype=like.dtype, device=like.device)
     if model.nq:
-        Rb, pb = kin.R[..., index, :, :], kin.p[..., index, :]
-        eye = torch.eye(3, dtype=q.dtype, device=q.device)
-        Rb = torch.where(fixed[:, None, None], eye, Rb)
-        pb = torch.where(fixed[:, None], torch.zeros_like(pb), pb)
+        index = torch.tensor([max(b, 0) for b in model.link_body], device=like.device)
+        fixed = torch.tensor([b < 0 for b in model.link_body], device=like.device)
+        Rb = torch.where(fixed[:, None, None], eye, kin.R[..., index, :, :])
+        pb = torch.where(fixed[:, None], 0.0, kin.p[..., index, :])
     else:
-        Rb = torch.eye(3, dtype=q.dtype, device=q.device).expand(*batch, len(model.link_names), 3, 3)
-        pb = q.new_zeros(*batch, len(model.link_names), 3)
+        Rb = eye.expand(*batch, L, 3, 3)
+        pb = like.new_zeros(*batch, L, 3)
     R = Rb @ lR
     p = pb + (Rb @ lp.unsqueeze(-1)).squeeze(-1)
-    T = q.new_zeros(*batch, len(model.link_names), 4, 4)
-    T[..., :3, :3] = R
-    T[..., :3, 3] = p
-    T[..., 3, 3] = 1.0
-    return T
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=like.dtype, device=like.device).expand(*batch, L, 1, 4)
+    return torch.cat((torch.cat((R, p.unsqueeze(-1)), -1), bottom), -2)
 
 
 def _as_point(point: Tensor | None, like: Tensor) -> Tensor:
@@ -179,34 +188,30 @@ def _as_point(point: Tensor | None, like: Tensor) -> Tensor:
     return point
 
 
-def _point_position(model: RigidBodyModel, kin: BodyKinematics, link: str, point: Tensor | None) -> Tensor:
-    R, p = _link_pose(model, kin, link)
+def point_position(model: RigidBodyModel, q: Tensor | BodyKinematics, link: str, point: Tensor | None = None) -> Tensor:
+    """World position (..., 3) of ``point`` (3,) or (..., 3), given in the frame of ``link``, at
+    ``q`` (..., n) or its kinematics."""
+    R, p = link_pose(model, q, link)
     return p + (R @ _as_point(point, p).unsqueeze(-1)).squeeze(-1)
 
 
-def point_position(model: RigidBodyModel, q: Tensor, link: str, point: Tensor | None = None) -> Tensor:
-    """World position (..., 3) of ``point`` (3,) or (..., 3), given in the frame of ``link``."""
-    return _point_position(model, body_kinematics(model, q), link, point)
+def point_jacobian(model: RigidBodyModel, q: Tensor | BodyKinematics, link: str, point: Tensor | None = None) -> Tensor:
+    """Jacobian (..., 6, n) of a point fixed on ``link``: rows ``[v; ω]`` in world axes, where
+    ``v`` is the velocity of the point and ``ω`` the angular velocity of the link.
 
-
-def _point_jacobian(model: RigidBodyModel, kin: BodyKinematics, link: str, point: Tensor | None) -> Tensor:
-    x = _point_position(model, kin, link, point)
+    ``point`` (3,) or (..., 3) is given in the ``link`` frame (default: the link origin); ``q``
+    (..., n) or its kinematics.
+    """
+    kin = kinematics_of(model, q)
+    x = point_position(model, kin, link, point)
     b = model.link_body[model.link_index(link)]
-    batch = torch.broadcast_shapes(x.shape[:-1], kin.S.shape[:-2])
+    batch = torch.broadcast_shapes(x.shape[:-1], kin.batch)
     if b < 0:
         return x.new_zeros(*batch, 6, model.nq)
     mask = _buf(model, "ancestors", x)[b]  # (n,)
-    w, v0 = kin.S[..., :3], kin.S[..., 3:]
+    S = kin.S
+    w, v0 = S[..., :3], S[..., 3:]
     w, x = torch.broadcast_tensors(w, x.unsqueeze(-2))
     v = v0 + torch.linalg.cross(w, x)
     J = torch.cat((v, w), -1) * mask.unsqueeze(-1)  # (..., n, 6)
     return J.transpose(-1, -2).expand(*batch, 6, model.nq)
-
-
-def point_jacobian(model: RigidBodyModel, q: Tensor, link: str, point: Tensor | None = None) -> Tensor:
-    """Jacobian (..., 6, n) of a point fixed on ``link``: rows ``[v; ω]`` in world axes, where
-    ``v`` is the velocity of the point and ``ω`` the angular velocity of the link.
-
-    ``point`` (3,) or (..., 3) is given in the ``link`` frame (default: the link origin).
-    """
-    return _point_jacobian(model, body_kinematics(model, q), link, point)

@@ -18,7 +18,6 @@ Frames and conventions
 
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
@@ -85,8 +84,7 @@ class RigidBodyModel(nn.Module):
     -1 for the root), ``link_names`` (every link), ``link_body`` (body index carrying each link,
     -1 for links fixed to the root). ``nq`` = number of joints.
 
-    Buffers (per body i, n = nq): ``tree_R`` (n,3,3), ``tree_p`` (n,3) pose of the joint frame in
-    the parent body frame at q = 0; ``axis`` (n,3) unit joint axis in the joint frame;
+    Buffers (per body i, n = nq): ``axis`` (n,3) unit joint axis in the joint frame;
     ``revolute`` (n,) 1 for revolute/continuous, 0 for prismatic; ``mass`` (n,), ``com`` (n,3)
     (body frame), ``inertia`` (n,3,3) about the com in body axes, fixed children merged;
     ``link_R`` (L,3,3), ``link_p`` (L,3) pose of every link frame in its body frame;
@@ -109,7 +107,7 @@ class RigidBodyModel(nn.Module):
         parents: Sequence[int],
         link_names: Sequence[str],
         link_body: Sequence[int],
-        arrays: Mapping[str, np.ndarray],
+        arrays: Mapping[str, np.ndarray | Tensor],
     ):
         super().__init__()
         self.name = name
@@ -129,7 +127,7 @@ class RigidBodyModel(nn.Module):
                     seen.add(i)
         self.order = tuple(order)
         for key, value in arrays.items():
-            self.register_buffer(key, torch.as_tensor(np.asarray(value, dtype=np.float64)))
+            self.register_buffer(key, value if isinstance(value, Tensor) else torch.as_tensor(np.asarray(value, dtype=np.float64)))
 
     @property
     def nq(self) -> int:
@@ -147,10 +145,10 @@ class RigidBodyModel(nn.Module):
     def with_inertials(
         self, mass: Tensor | None = None, com: Tensor | None = None, inertia: Tensor | None = None
     ) -> "RigidBodyModel":
-        """A copy of this model with the per-body mass (n,), com (n,3) (body frame) and inertia
-        about the com (n,3,3) replaced. Differentiable: the tensors are used as given."""
-        new = copy.copy(self)
-        new._buffers = dict(self._buffers)
+        """A new model with the per-body mass (n,), com (n,3) (body frame) and inertia about the
+        com (n,3,3) replaced (e.g. a perturbed plant). Differentiable: the tensors are used as
+        given. Raises ``ValueError`` for a wrong shape or a negative mass."""
+        arrays = dict(self._buffers)
         for key, value, shape in (("mass", mass, (self.nq,)), ("com", com, (self.nq, 3)), ("inertia", inertia, (self.nq, 3, 3))):
             if value is None:
                 continue
@@ -158,8 +156,11 @@ class RigidBodyModel(nn.Module):
                 raise ValueError(f"with_inertials: {key} must have shape {shape}, got {tuple(value.shape)}")
             if key == "mass" and bool((value < 0).any()):
                 raise ValueError(f"with_inertials: mass must be non-negative, got {value.tolist()}")
-            new._buffers[key] = value
-        return new
+            arrays[key] = value
+        return RigidBodyModel(
+            name=self.name, joint_names=self.joint_names, joint_types=self.joint_types, body_names=self.body_names,
+            parents=self.parents, link_names=self.link_names, link_body=self.link_body, arrays=arrays,
+        )
 
     def extra_repr(self) -> str:
         return f"name={self.name!r}, nq={self.nq}, joints={self.joint_names}"
@@ -284,12 +285,7 @@ def build_model(
     Tvers[:, :3, :3] = revolute[:, None, None] * (tree_R @ K @ K)
     Tlin[:, :3, 3] = (1.0 - revolute)[:, None] * np.einsum("nij,nj->ni", tree_R, axis)
     arrays = dict(
-        tree_R=tree_R,
-        tree_p=tree_p,
         axis=axis,
-        rot_B=tree_R @ K,
-        rot_C=tree_R @ K @ K,
-        slide=np.einsum("nij,nj->ni", tree_R, axis),
         revolute=revolute,
         joint_T0=T0,
         joint_Tsin=Tsin,

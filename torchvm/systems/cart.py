@@ -4,8 +4,8 @@ body on a rail, no gravity), a virtual spring ``k`` and damper ``b`` on its join
     m q̈ = u + d,   u = −k (q + n_q) − b (q̇ + n_q̇)
 
 Channels: ``n_q = 0.01 w₁`` (position noise), ``n_qd = 0.1 w₂`` (velocity noise), ``d = 5 w₃``
-(force on the cart). Output ``y = (100 q, u)``. Tuned parameters ``k`` (θ = ln k) and ``b``
-(θ = ln 100 b). :class:`~torchvm.systems.pd_cart.PDCart` is the same system written out by
+(force on the cart). Output ``y = (100 q, u)``. Tuned parameters ``spring.stiffness`` = k
+(θ = ln k) and ``damper.damping`` = b (θ = ln 100 b). :class:`~torchvm.systems.pd_cart.PDCart` is the same system written out by
 hand, vectorised over parameter sets (used for cost landscapes); a test checks they agree.
 """
 
@@ -31,11 +31,11 @@ def pd_cart_closed_loop(k: float = 50.0, b: float = 5.0, mass: float = 1.0) -> C
     position = RobotJoints(["cart"])
     spring = LinearSpring(PositiveParameter(k, STIFFNESS_SCALE, "N/m", "k"))
     damper = LinearDamper(PositiveParameter(b, DAMPING_SCALE, "N*s/m", "b"))
-    controller = Controller(cart, {"k": (position, spring), "b": (position, damper)}, gravity_compensation=False)
+    controller = Controller(cart, {"spring": (position, spring), "damper": (position, damper)}, gravity_compensation=False)
     channels = {
         "n_q": Channel("q_noise", INPUT_WEIGHTS["n_q"]),
         "n_qd": Channel("qd_noise", INPUT_WEIGHTS["n_qd"]),
         "d": Channel("force", INPUT_WEIGHTS["d"], at=position),
     }
     outputs = {"q": Output(position, OUTPUT_WEIGHTS["q"]), "u": Output("control", OUTPUT_WEIGHTS["u"])}
-    return ClosedLoop(controller, [0.0], channels, outputs, tunable={"k": spring.stiffness, "b": damper.damping})
+    return ClosedLoop(controller, [0.0], channels, outputs)

@@ -38,9 +38,7 @@ from ..coordinates import (
     StructurePoint,
     WorldPoint,
 )
-from ..rigid import Inertial, Joint, RigidBodyModel, build_model, load_robot, origin_matrix, point_jacobian
-from ..rigid.kinematics import _link_pose, body_kinematics
-from ..rigid.urdf import read_urdf
+from ..rigid import Inertial, Joint, RigidBodyModel, build_model, link_pose, origin_matrix, point_jacobian, read_urdf
 from ..structures import Body, rigid_tree
 
 __all__ = [
@@ -107,10 +105,6 @@ class LaparoscopyParameters:
     saturation: float | None = None  # tanh springs between robot and VI saturating at this force (N)
 
 
-def _tip_pose(robot: RigidBodyModel, q: Tensor) -> tuple[Tensor, Tensor]:
-    return _link_pose(robot, body_kinematics(robot, q), "tip")
-
-
 def initial_configuration(
     robot: RigidBodyModel,
     rcm=RCM,
@@ -133,7 +127,7 @@ def initial_configuration(
 
     for _ in range(iterations):
         s = mechanism_state(robot, q, torch.zeros_like(q))
-        R, p = _tip_pose(robot, q)
+        R, p = link_pose(robot, q, "tip")
         e = torch.cat((p - ref_t, rcm_err.evaluate(s).z))
         if float(e.norm()) < tol:
             break
@@ -149,7 +143,7 @@ def initial_configuration(
     lower, upper = robot.lower.to(dtype), robot.upper.to(dtype)
     if bool(((q < lower) | (q > upper)).any()):
         raise RuntimeError(f"initial_configuration: solution {q.tolist()} violates the joint limits")
-    R, p = _tip_pose(robot, q)
+    R, p = link_pose(robot, q, "tip")
     u = rcm_t - p  # from the tip towards the RCM: the VI z axis (tip at −z)
     dist = u.norm()
     u = u / dist
@@ -216,14 +210,5 @@ def laparoscopy_closed_loop(
         "tip_error": Output(ee_ref, 1.0),
         "rcm_error": Output(RCMError("tip", rcm), math.sqrt(0.2)),
     }
-    tunable = {
-        "EE-ref stiffness": components["ee_ref_spring"][1].stiffness,
-        "Base-VI stiffness": components["base_vi_spring"][1].stiffness,
-        "EE-VI stiffness": components["ee_vi_spring"][1].stiffness,
-        "EE-ref damping": components["ee_ref_damper"][1].damping,
-        "Base-VI damping": components["base_vi_damper"][1].damping,
-        "EE-VI damping": components["ee_vi_damper"][1].damping,
-        "J1 damping": components["j1_damper"][1].damping,
-        "J4 damping": components["j4_damper"][1].damping,
-    }
+    tunable = [n for n in controller.parameters_by_name() if not n.startswith("vi_inerter")]
     return ClosedLoop(controller, q0, channels, outputs, qc0=qc0, tunable=tunable)

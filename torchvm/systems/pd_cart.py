@@ -25,7 +25,8 @@ class PDCart(nn.Module):
         mass: cart mass [kg] (not tuned).
 
     Attributes:
-        tunable: ``ModuleDict`` ``{"k", "b"}`` of :class:`PositiveParameter`.
+        tunable: ``{"spring.stiffness": k, "damper.damping": b}`` (:class:`PositiveParameter`; the
+            names of the framework-built cart, :func:`~torchvm.systems.cart.pd_cart_closed_loop`).
         input_weights: ``(3,)`` diagonal of ``W_w`` mapping ``w`` to ``(n_q, n_q', d)``.
         output_weights: ``(2,)`` diagonal of ``W_y`` on ``(q, u)``.
         channels: ``{"n_q": w[0:1], "n_qd": w[1:2], "d": w[2:3]}``.
@@ -34,21 +35,22 @@ class PDCart(nn.Module):
     n_w = 3
     n_y = 2
     channels = {"n_q": slice(0, 1), "n_qd": slice(1, 2), "d": slice(2, 3)}
+    uses_input_rate = False
 
     def __init__(self, k: float = 50.0, b: float = 5.0, mass: float = 1.0):
         super().__init__()
         if not mass > 0:
             raise ValueError(f"mass: must be > 0, got {mass}")
         self.mass = float(mass)
-        self.tunable = nn.ModuleDict(
-            {
-                "k": PositiveParameter(k, scale=STIFFNESS_SCALE, unit="N/m", name="k"),
-                "b": PositiveParameter(b, scale=DAMPING_SCALE, unit="N*s/m", name="b"),
-            }
-        )
-        dtype = self.tunable["k"].theta.dtype
+        self.stiffness = PositiveParameter(k, scale=STIFFNESS_SCALE, unit="N/m", name="k")
+        self.damping = PositiveParameter(b, scale=DAMPING_SCALE, unit="N*s/m", name="b")
+        dtype = self.stiffness.theta.dtype
         self.register_buffer("input_weights", torch.tensor([0.01, 0.1, 5.0], dtype=dtype))
         self.register_buffer("output_weights", torch.tensor([100.0, 1.0], dtype=dtype))
+
+    @property
+    def tunable(self) -> dict[str, PositiveParameter]:
+        return {"spring.stiffness": self.stiffness, "damper.damping": self.damping}
 
     def initial_state(self, batch: int) -> Tensor:
         """Cart at rest at the origin, ``(batch, 2)``."""
@@ -59,7 +61,7 @@ class PDCart(nn.Module):
 
         ``k``/``b`` may be scalars or ``(B,)`` (a batch of parameter sets).
         """
-        k, b = self.tunable["k"].value, self.tunable["b"].value
+        k, b = self.stiffness.value, self.damping.value
         n_q, n_qd, d = (w * self.input_weights).unbind(-1)
         q, qd = x.unbind(-1)
         u = -k * (q + n_q) - b * (qd + n_qd)
