@@ -29,7 +29,7 @@ from .kinematics import (
     point_position,
 )
 from .model import Inertial, Joint, RigidBodyModel, build_model, origin_matrix
-from .urdf import UrdfTree, bundled_urdf, load_robot, read_urdf
+from .urdf import UrdfError, UrdfTree, bundled_urdf, load_robot, read_urdf
 
 __all__ = [
     "DEFAULT_GRAVITY",
@@ -56,5 +56,6 @@ __all__ = [
     "potential_energy",
     "read_urdf",
     "rnea",
+    "UrdfError",
     "UrdfTree",
 ]

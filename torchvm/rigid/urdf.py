@@ -1,27 +1,56 @@
 """Loading robot models from URDF.
 
-The file is checked element by element first (with line numbers in every message), then read
-with the libraries the project builds on: the kinematic tree and the order of ``q`` come from a
+The file is first checked element by element in our own lxml pass, with the file, the line and
+the element in every message (:class:`UrdfError`); only a file that passes is read with the
+libraries the project builds on: the kinematic tree and the order of ``q`` come from a
 pytorch-kinematics chain, the numbers (joint origins and inertials, float64) from yourdfpy,
-matched by name. pytorch-kinematics' own joint offsets are float32 and are not used.
+matched by name. pytorch-kinematics' own joint offsets are float32 and are not used. Whatever
+these libraries might still raise is re-raised as a :class:`UrdfError` naming the file. Last, a
+model in which some joint moves no mass (a singular joint-space inertia matrix at q = 0) is
+refused unless the caller allows it.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 from importlib import resources
-from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable, TypeVar
 
 import numpy as np
+import torch
 from lxml import etree
 
+from .dynamics import crba
 from .model import MOVING_JOINTS, Inertial, Joint, RigidBodyModel, build_model
 
-__all__ = ["load_robot", "read_urdf", "UrdfTree", "bundled_urdf", "BUNDLED"]
+__all__ = ["load_robot", "read_urdf", "UrdfTree", "UrdfError", "bundled_urdf", "BUNDLED", "SINGULAR_RTOL"]
 
 BUNDLED = {"panda": "panda.urdf"}
 _UNSUPPORTED = {"floating", "planar"}
+_LIMITED = ("revolute", "prismatic")
+_INERTIA_KEYS = ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")
+#: Optional sub-elements of a joint: their numeric attributes, and whether each is required.
+_JOINT_EXTRAS = {
+    "dynamics": {"damping": False, "friction": False},
+    "calibration": {"rising": False, "falling": False},
+    "safety_controller": {"k_velocity": True, "k_position": False, "soft_lower_limit": False, "soft_upper_limit": False},
+    "mimic": {"multiplier": False, "offset": False},
+}
+#: The shapes a ``<geometry>`` may hold, with their numeric attributes and how many numbers each.
+_SHAPES = {"box": {"size": 3}, "cylinder": {"radius": 1, "length": 1}, "sphere": {"radius": 1}, "mesh": {}}
+#: ``M(0)`` counts as singular when a diagonal entry or an eigenvalue is at most this times the
+#: largest diagonal entry.
+SINGULAR_RTOL = 1e-12
+
+_T = TypeVar("_T")
+
+
+class UrdfError(ValueError):
+    """A malformed URDF file, or one whose model cannot be used. The message names the file and,
+    where one element is the culprit, its line and the element
+    (``robot.urdf:28: joint 'j1' <axis>: zero joint axis``)."""
 
 
 def bundled_urdf(name: str) -> Path:
@@ -33,8 +62,9 @@ def bundled_urdf(name: str) -> Path:
 
 @dataclass(frozen=True)
 class UrdfTree:
-    """What :func:`read_urdf` finds in a file: the root link, every joint, the link inertials
-    and the order of the moving joints (pytorch-kinematics' chain order)."""
+    """What :func:`read_urdf` finds in a file: the root link, every joint, the link inertials,
+    the order of the moving joints (pytorch-kinematics' chain order) and the line of each joint
+    in the file (for error messages)."""
 
     path: Path
     name: str
@@ -42,14 +72,31 @@ class UrdfTree:
     joints: list[Joint]
     inertials: dict[str, Inertial]
     joint_order: list[str]
+    joint_lines: dict[str, int] = field(default_factory=dict)
 
-    def build(self) -> RigidBodyModel:
-        return build_model(self.root, self.joints, self.inertials, self.joint_order, self.name, str(self.path))
+    def build(self, allow_singular: bool = False) -> RigidBodyModel:
+        """Build the :class:`RigidBodyModel`. Raises :class:`UrdfError` naming the joint if the
+        joint-space inertia matrix at q = 0 is not finite or, unless ``allow_singular``, not
+        positive definite (some joint moves no mass)."""
+        try:
+            # Overflow (numbers near 1e300) makes M(0) non-finite, which is refused just below.
+            with np.errstate(over="ignore", invalid="ignore"):
+                model = build_model(self.root, self.joints, self.inertials, self.joint_order, self.name, str(self.path))
+        except ValueError as exc:
+            raise UrdfError(str(exc)) from exc
+        _check_mass_matrix(self, model, allow_singular)
+        return model
+
+    def where_joint(self, name: str) -> str:
+        """``file:line: joint 'name'`` (without the line for a joint not read from the file)."""
+        line = self.joint_lines.get(name)
+        return f"{self.path}{'' if line is None else f':{line}'}: joint {name!r}"
 
 
 def read_urdf(source: str | Path) -> UrdfTree:
     """Check and read a URDF (path or bundled name) without building the model; add joints or
-    inertials to the result (e.g. a payload) and call ``.build()``. Errors as :func:`load_robot`."""
+    inertials to the result (e.g. a payload) and call ``.build()``. Errors as :func:`load_robot`
+    (the mass-matrix check happens in ``.build()``)."""
     if isinstance(source, str) and source in BUNDLED:
         path = bundled_urdf(source)
     else:
@@ -57,23 +104,29 @@ def read_urdf(source: str | Path) -> UrdfTree:
     if not path.is_file():
         raise FileNotFoundError(f"URDF file not found: {path}")
     root, joint_els, link_els, name = _check_urdf(path)
-    joints, inertials = _read_numbers(path, joint_els, link_els)
-    order = _chain_joint_order(path)
+    joints, inertials = _with_parser("yourdfpy", path, lambda: _read_numbers(path, joint_els, link_els))
+    # pytorch-kinematics cannot build a chain without joints; nothing then moves.
+    order = _with_parser("pytorch-kinematics", path, lambda: _chain_joint_order(path)) if joint_els else []
     moving = [j.name for j in joints if j.type != "fixed"]
     if sorted(order) != sorted(moving):
-        raise ValueError(f"{path}: pytorch-kinematics found joints {order}, the file has {moving}")
-    return UrdfTree(path, name, root, joints, inertials, order)
+        raise UrdfError(f"{path}: pytorch-kinematics found joints {order}, the file has {moving}")
+    lines = {el.get("name"): el.sourceline for el in joint_els}
+    return UrdfTree(path, name, root, joints, inertials, order, lines)
 
 
-def load_robot(source: str | Path) -> RigidBodyModel:
+def load_robot(source: str | Path, *, allow_singular: bool = False) -> RigidBodyModel:
     """Load a :class:`RigidBodyModel` from a URDF file path or a bundled name (``"panda"``).
 
-    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` naming the file, the
-    element and its line for malformed XML, unsupported or unknown joint types (floating,
-    planar), cycles or several roots, negative masses, inertias that are not positive
-    semi-definite or violate the triangle inequality, and non-finite numbers.
+    Raises ``FileNotFoundError`` for a missing file and :class:`UrdfError` (a ``ValueError``)
+    naming the file, the line and the element for malformed XML, missing names, elements or
+    attributes, dangling or duplicate names, unsupported or unknown joint types (floating,
+    planar), cycles or several roots, non-numeric or non-finite numbers, zero joint axes,
+    lower > upper limits, negative masses, efforts or velocities, inertias that are not positive
+    semi-definite or violate the triangle inequality, and for a model in which some joint moves
+    no mass (the joint-space inertia matrix at q = 0 is singular; pass ``allow_singular=True``
+    to load such a model anyway).
     """
-    return read_urdf(source).build()
+    return read_urdf(source).build(allow_singular=allow_singular)
 
 
 # --------------------------------------------------------------------------------------------
@@ -91,127 +144,269 @@ def _where(path: Path, owner: etree._Element, el: etree._Element | None = None) 
 def _numbers(
     path: Path, owner: etree._Element, el: etree._Element, attr: str, count: int, default: str | None
 ) -> list[float]:
-    """Parse ``count`` finite numbers from attribute ``attr`` of ``el`` (inside ``owner``)."""
+    """Parse ``count`` finite numbers from attribute ``attr`` of ``el`` (inside ``owner``);
+    ``default`` is used when the attribute is absent (``None``: the attribute is required)."""
     where = _where(path, owner, el)
     text = el.get(attr, default)
     if text is None:
-        raise ValueError(f"{where}: missing attribute {attr!r}")
+        raise UrdfError(f"{where}: missing attribute {attr!r}")
     try:
         values = [float(t) for t in text.split()]
     except ValueError:
-        raise ValueError(f"{where}: attribute {attr}={text!r} is not a list of numbers") from None
+        raise UrdfError(f"{where}: attribute {attr}={text!r} is not a list of numbers") from None
     if len(values) != count:
-        raise ValueError(f"{where}: attribute {attr}={text!r} needs {count} numbers")
+        raise UrdfError(f"{where}: attribute {attr}={text!r} needs {count} number{'s' if count > 1 else ''}")
     if not all(math.isfinite(v) for v in values):
-        raise ValueError(f"{where}: attribute {attr}={text!r} has a non-finite number")
+        raise UrdfError(f"{where}: attribute {attr}={text!r} has a non-finite number")
     return values
 
 
-def _check_inertial(path: Path, link: etree._Element) -> None:
-    inertial = link.find("inertial")
-    if inertial is None:
-        return
-    owner = link
-    origin = inertial.find("origin")
+def _check_origin(path: Path, owner: etree._Element, el: etree._Element) -> None:
+    """The optional ``<origin xyz rpy>`` of ``el``: three finite numbers each."""
+    origin = el.find("origin")
     if origin is not None:
         _numbers(path, owner, origin, "xyz", 3, "0 0 0")
         _numbers(path, owner, origin, "rpy", 3, "0 0 0")
+
+
+def _check_inertial(path: Path, link: etree._Element) -> None:
+    """The optional ``<inertial>`` of a link: origin, a non-negative mass and an inertia that is
+    positive semi-definite and satisfies the triangle inequality."""
+    inertial = link.find("inertial")
+    if inertial is None:
+        return
+    _check_origin(path, link, inertial)
     mass_el = inertial.find("mass")
     if mass_el is None:
-        raise ValueError(f"{_where(path, link)}: <inertial> has no <mass>")
+        raise UrdfError(f"{_where(path, link, inertial)}: <inertial> has no <mass>")
     (mass,) = _numbers(path, link, mass_el, "value", 1, None)
     if mass < 0:
-        raise ValueError(f"{_where(path, link)}: negative mass {mass}")
+        raise UrdfError(f"{_where(path, link, mass_el)}: negative mass {mass}")
     inertia_el = inertial.find("inertia")
     if inertia_el is None:
-        raise ValueError(f"{_where(path, link)}: <inertial> has no <inertia>")
-    v = {k: _numbers(path, link, inertia_el, k, 1, "0")[0] for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")}
+        raise UrdfError(f"{_where(path, link, inertial)}: <inertial> has no <inertia>")
+    v = {k: _numbers(path, link, inertia_el, k, 1, None)[0] for k in _INERTIA_KEYS}
     I = np.array([[v["ixx"], v["ixy"], v["ixz"]], [v["ixy"], v["iyy"], v["iyz"]], [v["ixz"], v["iyz"], v["izz"]]])
-    eig = np.linalg.eigvalsh(I)
+    with np.errstate(all="ignore"):
+        eig = np.linalg.eigvalsh(I)
+    where = _where(path, link, inertia_el)
+    if not np.isfinite(eig).all():
+        raise UrdfError(f"{where}: inertia too large to use (eigenvalues {eig.tolist()})")
     tol = 1e-9 * max(1.0, float(np.abs(eig).max()))
     if eig[0] < -tol:
-        raise ValueError(
-            f"{_where(path, link)}: inertia is not positive semi-definite (eigenvalues {eig.tolist()})"
-        )
+        raise UrdfError(f"{where}: inertia is not positive semi-definite (eigenvalues {eig.tolist()})")
     if eig[0] + eig[1] < eig[2] - tol:
-        raise ValueError(
-            f"{_where(path, link)}: inertia violates the triangle inequality "
+        raise UrdfError(
+            f"{where}: inertia violates the triangle inequality "
             f"(principal moments {eig.tolist()}: {eig[0]:.6g} + {eig[1]:.6g} < {eig[2]:.6g})"
         )
 
 
-def _check_urdf(path: Path) -> tuple[str, list[etree._Element], list[etree._Element], str]:
-    try:
-        tree = etree.parse(str(path))
-    except etree.XMLSyntaxError as e:
-        raise ValueError(f"{path}: malformed XML: {e}") from None
-    robot = tree.getroot()
-    if robot.tag != "robot":
-        raise ValueError(f"{_where(path, robot)}: the root element must be <robot>")
-    links = robot.findall("link")
-    names = [l.get("name") for l in links]
-    for l in links:
-        if not l.get("name"):
-            raise ValueError(f"{_where(path, l)}: link without a name")
-        if names.count(l.get("name")) > 1:
-            raise ValueError(f"{_where(path, l)}: duplicate link name")
-        _check_inertial(path, l)
-    joints = robot.findall("joint")
+def _check_material(path: Path, owner: etree._Element, material: etree._Element) -> None:
+    """A ``<material>``: a name, an optional ``<color rgba>`` and ``<texture filename>``."""
+    if not material.get("name"):
+        raise UrdfError(f"{_where(path, owner, material)}: material without a name")
+    color, texture = material.find("color"), material.find("texture")
+    if color is not None:
+        _numbers(path, owner, color, "rgba", 4, None)
+    if texture is not None and not texture.get("filename"):
+        raise UrdfError(f"{_where(path, owner, texture)}: missing attribute 'filename'")
+
+
+def _check_shape(path: Path, link: etree._Element, el: etree._Element) -> None:
+    """A ``<visual>`` or ``<collision>``: origin, one shape in ``<geometry>``, a material."""
+    _check_origin(path, link, el)
+    geometry = el.find("geometry")
+    if geometry is None:
+        raise UrdfError(f"{_where(path, link, el)}: missing <geometry>")
+    shapes = [s for s in geometry if isinstance(s.tag, str)]
+    if len(shapes) != 1 or shapes[0].tag not in _SHAPES:
+        raise UrdfError(
+            f"{_where(path, link, geometry)}: needs one of <{'>, <'.join(_SHAPES)}>, has {[s.tag for s in shapes]}"
+        )
+    shape = shapes[0]
+    for attr, count in _SHAPES[shape.tag].items():
+        _numbers(path, link, shape, attr, count, None)
+    if shape.tag == "mesh":
+        if not shape.get("filename"):
+            raise UrdfError(f"{_where(path, link, shape)}: missing attribute 'filename'")
+        if shape.get("scale") is not None:
+            _numbers(path, link, shape, "scale", 3, None)
+    material = el.find("material")
+    if material is not None:
+        _check_material(path, link, material)
+
+
+def _check_links(path: Path, robot: etree._Element) -> list[etree._Element]:
+    """Every ``<link>``: a unique name, its inertial, visuals and collisions."""
+    links, seen = robot.findall("link"), set()
+    if not links:
+        raise UrdfError(f"{_where(path, robot)}: the robot has no <link>")
+    for link in links:
+        name = link.get("name")
+        if not name:
+            raise UrdfError(f"{_where(path, link)}: link without a name")
+        if name in seen:
+            raise UrdfError(f"{_where(path, link)}: duplicate link name")
+        seen.add(name)
+        _check_inertial(path, link)
+        for el in link.findall("visual") + link.findall("collision"):
+            _check_shape(path, link, el)
+    return links
+
+
+def _check_joint(path: Path, j: etree._Element, link_names: set[str]) -> None:
+    """One ``<joint>``: its type, parent and child links, origin, axis, limits and the numbers
+    of its optional sub-elements."""
+    jtype = j.get("type")
+    if jtype in _UNSUPPORTED:
+        raise UrdfError(
+            f"{_where(path, j)}: unsupported joint type {jtype!r} (supported: revolute, continuous, prismatic, fixed)"
+        )
+    if jtype not in MOVING_JOINTS + ("fixed",):
+        raise UrdfError(f"{_where(path, j)}: unknown joint type {jtype!r}")
+    for tag in ("parent", "child"):
+        el = j.find(tag)
+        if el is None:
+            raise UrdfError(f"{_where(path, j)}: missing <{tag}>")
+        if el.get("link") is None:
+            raise UrdfError(f"{_where(path, j, el)}: missing attribute 'link'")
+        if el.get("link") not in link_names:
+            raise UrdfError(f"{_where(path, j, el)}: names unknown link {el.get('link')!r}")
+    _check_origin(path, j, j)
+    axis = j.find("axis")
+    if axis is not None:
+        a = _numbers(path, j, axis, "xyz", 3, None)
+        if jtype != "fixed" and math.hypot(*a) < 1e-12:
+            raise UrdfError(f"{_where(path, j, axis)}: zero joint axis")
+    limit = j.find("limit")
+    if limit is None and jtype in _LIMITED:
+        raise UrdfError(f"{_where(path, j)}: a {jtype} joint needs a <limit>")
+    if limit is not None:
+        (lower,), (upper,) = (_numbers(path, j, limit, attr, 1, "0") for attr in ("lower", "upper"))
+        for attr in ("effort", "velocity"):
+            (value,) = _numbers(path, j, limit, attr, 1, None)
+            if value < 0:
+                raise UrdfError(f"{_where(path, j, limit)}: negative {attr} {value}")
+        if jtype in _LIMITED and lower > upper:
+            raise UrdfError(f"{_where(path, j, limit)}: lower limit {lower} > upper limit {upper}")
+    for tag, attrs in _JOINT_EXTRAS.items():
+        el = j.find(tag)
+        for attr, required in attrs.items() if el is not None else ():
+            _numbers(path, j, el, attr, 1, None if required else "0")
+    mimic = j.find("mimic")
+    if mimic is not None and not mimic.get("joint"):
+        raise UrdfError(f"{_where(path, j, mimic)}: missing attribute 'joint'")
+
+
+def _check_tree(path: Path, robot: etree._Element, links: list[etree._Element], joints: list[etree._Element]) -> str:
+    """The links and joints form one tree: one parent per link, one root, no cycle. Returns the
+    root link's name."""
     child_of: dict[str, etree._Element] = {}
     for j in joints:
-        jtype = j.get("type")
-        if jtype in _UNSUPPORTED:
-            raise ValueError(f"{_where(path, j)}: unsupported joint type {jtype!r} (supported: revolute, continuous, prismatic, fixed)")
-        if jtype not in MOVING_JOINTS + ("fixed",):
-            raise ValueError(f"{_where(path, j)}: unknown joint type {jtype!r}")
-        for tag in ("parent", "child"):
-            el = j.find(tag)
-            if el is None or el.get("link") not in names:
-                raise ValueError(
-                    f"{_where(path, j)}: <{tag}> names unknown link {None if el is None else el.get('link')!r}"
-                )
         child = j.find("child").get("link")
         if child in child_of:
-            raise ValueError(f"{_where(path, j)}: link {child!r} already has parent joint {child_of[child].get('name')!r}")
+            raise UrdfError(f"{_where(path, j)}: link {child!r} already has parent joint {child_of[child].get('name')!r}")
         child_of[child] = j
-        origin, owner = j.find("origin"), j
-        if origin is not None:
-            _numbers(path, owner, origin, "xyz", 3, "0 0 0")
-            _numbers(path, owner, origin, "rpy", 3, "0 0 0")
-        axis = j.find("axis")
-        if axis is not None and jtype != "fixed":
-            a = _numbers(path, j, axis, "xyz", 3, "1 0 0")
-            if math.hypot(*a) < 1e-12:
-                raise ValueError(f"{_where(path, j)}: zero joint axis")
-        limit = j.find("limit")
-        if limit is not None and jtype in ("revolute", "prismatic"):
-            for attr in ("lower", "upper"):
-                _numbers(path, j, limit, attr, 1, "0")
-    roots = [n for n in names if n not in child_of]
-    if len(roots) != 1:
-        if not roots:
-            raise ValueError(f"{path}: no root link: every link is a child (a cycle)")
-        raise ValueError(f"{path}: several root links {roots}; a robot must be one tree")
+    roots = [link for link in links if link.get("name") not in child_of]
+    if not roots:
+        raise UrdfError(f"{_where(path, robot)}: no root link: every link is the child of a joint (a cycle)")
+    if len(roots) > 1:
+        names = [r.get("name") for r in roots]
+        raise UrdfError(f"{_where(path, roots[1])}: several root links {names}; a robot must be one tree")
     # With one root and one parent per link, a link unreachable from the root lies on a cycle.
-    reach, stack = {roots[0]}, [roots[0]]
+    root = roots[0].get("name")
     kids: dict[str, list[str]] = {}
-    for c, j in child_of.items():
-        kids.setdefault(j.find("parent").get("link"), []).append(c)
+    for child, j in child_of.items():
+        kids.setdefault(j.find("parent").get("link"), []).append(child)
+    reach, stack = {root}, [root]
     while stack:
-        for c in kids.get(stack.pop(), []):
-            reach.add(c)
-            stack.append(c)
-    if len(reach) != len(names):
-        cyc = sorted(set(names) - reach)
-        raise ValueError(f"{path}: links {cyc} form a cycle (not reachable from the root {roots[0]!r})")
-    return roots[0], joints, links, robot.get("name", path.stem)
+        for child in kids.get(stack.pop(), []):
+            reach.add(child)
+            stack.append(child)
+    cycle = [link.get("name") for link in links if link.get("name") not in reach]
+    if cycle:
+        raise UrdfError(
+            f"{_where(path, child_of[cycle[0]])}: links {sorted(cycle)} form a cycle (not reachable from the root {root!r})"
+        )
+    return root
+
+
+def _check_urdf(path: Path) -> tuple[str, list[etree._Element], list[etree._Element], str]:
+    """Check the whole file before any parser sees it. Returns the root link, the ``<joint>`` and
+    ``<link>`` elements and the robot's name; raises :class:`UrdfError` for the first problem."""
+    try:
+        robot = etree.parse(str(path)).getroot()
+    except etree.XMLSyntaxError as e:
+        raise UrdfError(f"{path}:{e.lineno}: malformed XML: {e.msg}") from None
+    if robot.tag != "robot":
+        raise UrdfError(f"{_where(path, robot)}: the root element must be <robot>")
+    if robot.get("name") is None:
+        raise UrdfError(f"{_where(path, robot)}: missing attribute 'name'")
+    links = _check_links(path, robot)
+    link_names = {link.get("name") for link in links}
+    joints, seen = robot.findall("joint"), set()
+    for j in joints:
+        if not j.get("name"):
+            raise UrdfError(f"{_where(path, j)}: joint without a name")
+        if j.get("name") in seen:
+            raise UrdfError(f"{_where(path, j)}: duplicate joint name")
+        seen.add(j.get("name"))
+        _check_joint(path, j, link_names)
+    for material in robot.findall("material"):
+        _check_material(path, material, material)
+    root = _check_tree(path, robot, links, joints)
+    return root, joints, links, robot.get("name") or path.stem
+
+
+def _check_mass_matrix(tree: UrdfTree, model: RigidBodyModel, allow_singular: bool) -> None:
+    """Refuse a model whose joint-space inertia matrix M at q = 0 is not finite, or (unless
+    ``allow_singular``) not positive definite: a diagonal entry or an eigenvalue at most
+    ``SINGULAR_RTOL`` times the largest diagonal entry. Names the joint that moves no mass (for an
+    eigenvalue, the joint with the largest share of its eigenvector)."""
+    if model.nq == 0:
+        return
+    M = crba(model, torch.zeros(model.nq, dtype=torch.float64))
+    bad_rows = (~torch.isfinite(M).all(dim=1)).nonzero()
+    if len(bad_rows):
+        where = tree.where_joint(model.joint_names[int(bad_rows[0])])
+        raise UrdfError(f"{where}: the joint-space inertia matrix at q = 0 is not finite (numbers too large?)")
+    if allow_singular:
+        return
+    hint = "give the links it moves an <inertial> with mass, or load with allow_singular=True"
+    diag = M.diagonal()
+    tol = SINGULAR_RTOL * float(diag.max())
+    i = int(diag.argmin())
+    if not float(diag[i]) > tol:
+        raise UrdfError(
+            f"{tree.where_joint(model.joint_names[i])}: moves no mass: M[{i},{i}] = {float(diag[i]):.3g} at q = 0 "
+            f"(the joint-space inertia matrix is singular); {hint}"
+        )
+    eigval, eigvec = torch.linalg.eigh(M)
+    if not float(eigval[0]) > tol:
+        i = int(eigvec[:, 0].abs().argmax())
+        raise UrdfError(
+            f"{tree.where_joint(model.joint_names[i])}: the joint-space inertia matrix at q = 0 is not positive "
+            f"definite (smallest eigenvalue {float(eigval[0]):.3g}, largest diagonal entry {float(diag.max()):.3g}): "
+            f"a motion mostly of this joint moves no mass; {hint}"
+        )
 
 
 # --------------------------------------------------------------------------------------------
 # Reading the numbers
 
 
+def _with_parser(library: str, path: Path, read: Callable[[], _T]) -> _T:
+    """``read()``, with anything it raises re-raised as a :class:`UrdfError` naming the file
+    (defensive: the checks above should leave nothing for the parsers to refuse)."""
+    try:
+        return read()
+    except Exception as exc:
+        raise UrdfError(f"{path}: {library} could not read the file: {type(exc).__name__}: {exc}") from exc
+
+
 def _read_numbers(path: Path, joint_els, link_els) -> tuple[list[Joint], dict[str, Inertial]]:
+    """Joints and link inertials (float64) as yourdfpy reads them, in file order."""
     import yourdfpy
 
     urdf = yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False)
@@ -219,10 +414,12 @@ def _read_numbers(path: Path, joint_els, link_els) -> tuple[list[Joint], dict[st
     for el in joint_els:
         j = urdf.joint_map[el.get("name")]
         origin = np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=float)
-        axis = (1.0, 0.0, 0.0) if j.axis is None else tuple(float(a) for a in j.axis)
-        lower = upper = None
-        if j.limit is not None:
-            lower, upper = j.limit.lower, j.limit.upper
+        axis = np.array([1.0, 0.0, 0.0]) if j.axis is None else np.asarray(j.axis, dtype=float)
+        if np.abs(axis).max() > 0:  # scaled so that normalising it cannot overflow
+            axis = axis / np.abs(axis).max()
+        lower, upper = -math.inf, math.inf
+        if j.limit is not None:  # URDF: an absent lower or upper limit is 0
+            lower, upper = float(j.limit.lower or 0.0), float(j.limit.upper or 0.0)
         joints.append(
             Joint(
                 name=j.name,
@@ -230,9 +427,9 @@ def _read_numbers(path: Path, joint_els, link_els) -> tuple[list[Joint], dict[st
                 parent=j.parent,
                 child=j.child,
                 origin=origin,
-                axis=axis,
-                lower=-math.inf if lower is None else float(lower),
-                upper=math.inf if upper is None else float(upper),
+                axis=tuple(float(a) for a in axis),
+                lower=lower,
+                upper=upper,
             )
         )
     inertials = {}
