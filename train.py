@@ -7,21 +7,28 @@
 
 Each run writes into its hydra output directory: ``tuned_params.json``, ``history.csv``,
 ``scenarios.pt`` (final scenario set), ``checkpoint.pt`` and figures (``cost_history.png``,
-``parameters.png``). A broken config fails before any simulation with a message naming the field
-(exit status 2); a diverging rollout stops the run naming the scenario and time, after the last
-good state was checkpointed (exit status 3).
+``parameters.png``). Every job's configuration is composed and validated before hydra starts (and
+before any run folder is made): a broken config — an unknown group option or key, or a bad value —
+fails with a message naming the field and exit status 2; a diverging rollout stops the run naming
+the scenario and time, after the last good state was checkpointed (exit status 3).
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
+import shutil
 import sys
 from pathlib import Path
 
 import hydra
 import torch
+from hydra import compose, initialize_config_dir
 from hydra.core.hydra_config import HydraConfig
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from torchvm.config import (
     Config,
@@ -39,15 +46,24 @@ from torchvm.tuning import TuningResult, tune, write_history_csv
 log = logging.getLogger("train")
 
 #: Keys that do not change the result (not part of the checkpoint fingerprint).
-RUNTIME_KEYS = ("resume", "progress", "figures", "threads")
+RUNTIME_KEYS = ("resume", "progress", "figures", "threads", "note")
+CONFIGS = Path(__file__).resolve().parent / "configs"
+#: Most jobs of a multirun sweep whose configs are validated before hydra starts.
+PREFLIGHT_JOBS = 64
 
 #: History columns that are not parameter values.
 HISTORY_KEYS = {"step", "round", "phase", "scenarios", "worst_cost", "worst_scenario", "penalty", "loss",
                 "elapsed_s", "adversary_cost", "adversary_frequency"}
 
 
-def write_figures(result: TuningResult, out: Path) -> None:
-    """``cost_history.png`` (worst case per controller step) and ``parameters.png`` (parameter paths)."""
+def _label(system, name: str) -> str:
+    p = system.tunable[name]
+    return f"{p.name or name} [{p.unit}]" if p.unit else (p.name or name)
+
+
+def write_figures(result: TuningResult, out: Path, system, optimum: tuple[float, float] | None = None) -> None:
+    """``cost_history.png`` (worst case per controller step) and ``parameters.png`` (parameter
+    paths, with the known optimum ``optimum`` of a two-parameter problem marked)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -72,16 +88,37 @@ def write_figures(result: TuningResult, out: Path) -> None:
         ax.loglog([r[a] for r in rows], [r[b] for r in rows], "-", color="k")
         ax.plot(rows[0][a], rows[0][b], "o", color="tab:blue", label="start")
         ax.plot(rows[-1][a], rows[-1][b], "*", color="tab:red", ms=12, label="tuned")
-        ax.set(xlabel=a, ylabel=b, title="Parameter trajectory")
+        if optimum is not None:
+            ax.plot(*optimum, "x", color="tab:green", ms=10, mew=2, label="H∞ optimum")
+        ax.set(xlabel=_label(system, a), ylabel=_label(system, b), title="Parameter trajectory")
         ax.legend()
     else:
         for n in names:
-            ax.semilogy(steps, [r[n] for r in rows], label=n)
+            ax.semilogy(steps, [r[n] for r in rows], label=_label(system, n))
         ax.set(xlabel="controller step", ylabel="value", title="Parameters")
         ax.legend(fontsize="small")
     fig.tight_layout()
     fig.savefig(out / "parameters.png", dpi=120)
     plt.close(fig)
+
+
+def build(config: Config):
+    """The system, scenarios and metric of ``config``, cross-checked; raises ``ConfigError``."""
+    system = build_system(config.system)
+    scenarios = build_scenarios(config.scenarios, system, config.seed)
+    metric = build_metric(config.metric, system)
+    check_against_system(config, system)
+    return system, scenarios, metric
+
+
+def _hinf_optimum(config: Config) -> tuple[float, float] | None:
+    """``(k, b)`` of the true H∞ optimum for the PD cart systems (python-control), else ``None``."""
+    if config.system.name not in ("pd_cart", "pd_cart_closed_form"):
+        return None
+    from torchvm.baselines import pd_cart_hinf_optimum
+
+    _, k, b = pd_cart_hinf_optimum(float(config.system.params.get("mass", 1.0)))
+    return k, b
 
 
 def run(config: Config, config_dict: dict, out: Path) -> dict:
@@ -91,10 +128,9 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
         The ``tuned_params.json`` document.
     """
     torch.set_num_threads(config.threads)
-    system = build_system(config.system)
-    scenarios = build_scenarios(config.scenarios, system, config.seed)
-    metric = build_metric(config.metric, system)
-    check_against_system(config, system)
+    if config.note:
+        log.info("%s: %s", config.name, config.note)
+    system, scenarios, metric = build(config)
     fingerprint = {k: v for k, v in config_dict.items() if k not in RUNTIME_KEYS}
     result = tune(
         system,
@@ -119,8 +155,40 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
         extra={"name": config.name, "stop_reason": result.stop_reason, "steps": result.history[-1]["step"]},
     )
     if config.figures:
-        write_figures(result, out)
+        write_figures(result, out, system, _hinf_optimum(config))
     return doc
+
+
+def _jobs(overrides: list[str]) -> list[list[str]]:
+    """The override lists of the jobs a (multi)run starts: sweeps (``a=1,2``) expanded."""
+    parsed = OverridesParser.create().parse_overrides(overrides)
+    choices = [[f"{o.get_key_element()}={v}" for v in o.sweep_string_iterator()] if o.is_sweep_override() else [o.input_line]
+               for o in parsed if not o.get_key_element().lstrip("+~").startswith("hydra.")]
+    return [list(job) for job in itertools.islice(itertools.product(*choices), PREFLIGHT_JOBS)]
+
+
+def preflight(argv: list[str]) -> None:
+    """Compose and validate the configuration of every job the way hydra will, before hydra starts
+    (so a broken config leaves no run folder); print ``config error: …`` and exit 2 on the first
+    error. Command lines with hydra flags other than ``-m``/``--multirun`` are left to hydra."""
+    overrides = [a for a in argv if a not in ("-m", "--multirun")]
+    if any(a.startswith("-") for a in overrides):
+        return
+    try:
+        jobs = _jobs(overrides)
+        with initialize_config_dir(config_dir=str(CONFIGS), version_base=None):
+            for job in jobs:
+                config_dict = OmegaConf.to_container(compose("config", overrides=job), resolve=True, throw_on_missing=True)
+                build(parse_config(config_dict))
+    except (ConfigError, HydraException, OmegaConfBaseException) as exc:
+        print(f"config error: {exc}", file=sys.stderr)
+        sys.exit(2)
+
+
+def _remove_if_empty(out: Path) -> None:
+    """Remove a run folder that holds nothing but hydra's own files (a start that failed)."""
+    if out.is_dir() and all(p.name in (".hydra", "train.log") for p in out.iterdir()):
+        shutil.rmtree(out)
 
 
 @hydra.main(version_base=None, config_path="configs", config_name="config")
@@ -132,6 +200,7 @@ def main(cfg: DictConfig) -> float:
         doc = run(config, config_dict, out)
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
+        _remove_if_empty(out)
         sys.exit(2)
     except DivergenceError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -142,4 +211,5 @@ def main(cfg: DictConfig) -> float:
 
 
 if __name__ == "__main__":
+    preflight(sys.argv[1:])
     main()

@@ -15,6 +15,7 @@ resume: false      # continue from checkpoint.pt in the run directory if it exis
 progress: true     # tqdm progress bar
 figures: true      # write PNG figures into the run directory
 threads: 1         # torch intra-op threads (small batches run fastest on one)
+note: ""           # one line printed at the start of the run (set by experiments)
 
 hydra:
   run:

@@ -45,6 +45,7 @@ def test_default_run_end_to_end(tmp_path):
     assert rows[0]["phase"] == "controller" and rows[-1]["phase"] == "final"
     assert float(rows[-1]["worst_cost"]) < float(rows[0]["worst_cost"])
     assert (run / "cost_history.png").stat().st_size > 0 and (run / "parameters.png").stat().st_size > 0
+    assert "a 10-step demo" in out + err  # the default run says what it is
     system = pd_cart_closed_loop()  # the default system is the framework-built cart
     load_tuned_params(run / "tuned_params.json", system)
     assert system.tunable["spring.stiffness"].value.item() == pytest.approx(doc["parameters"]["spring.stiffness"]["value"])
@@ -52,26 +53,29 @@ def test_default_run_end_to_end(tmp_path):
 
 BROKEN = {
     "unknown experiment": (["experiment=nope"], "Could not find 'experiment/nope'"),
-    "negative limit": (["+tuner.limits.k=-1.0"], "tuner.limits.k: must be > 0, got -1.0"),
+    "unknown group option": (["integrator=rk5"], "Could not find 'integrator/rk5'"),
+    "unknown key": (["scenarios.foo=1"], "Could not override 'scenarios.foo'"),
+    "negative limit": (["+tuner.limits.spring.stiffness=-1.0"], "tuner.limits.spring.stiffness: must be > 0, got -1.0"),
     "zero scenarios": (["scenarios.count=0"], "scenarios.count: must be >= 1, got 0"),
     "unknown channel": (["scenarios=sum_of_sines", "+scenarios.ranges.foo=[1.0,2.0]"], "scenarios.ranges.foo: unknown channel"),
     "unknown metric channel": (["metric.l2_inputs=[bar]"], "metric.l2_inputs: unknown channel 'bar'"),
     "unknown limit name": (["+tuner.limits.z=3.0"], "tuner.limits.z: unknown parameter"),
     "bad method": (["integrator.method=rk5"], "integrator.method: unknown method 'rk5'"),
+    "bad value in a sweep": (["-m", "scenarios.count=2,0"], "scenarios.count: must be >= 1, got 0"),
 }
 
 
-def test_broken_configs_fail_before_simulation_naming_the_field(tmp_path):
+def test_broken_configs_exit_2_naming_the_field_and_leave_no_run_folder(tmp_path):
     procs = {}
     for name, (args, _) in BROKEN.items():
-        run = tmp_path / name.replace(" ", "_")
-        procs[name] = (start([*FAST, f"hydra.run.dir={run}", *args], tmp_path), run)
-    for name, (p, run) in procs.items():
+        cwd = tmp_path / name.replace(" ", "_")
+        cwd.mkdir()
+        procs[name] = (start([*FAST, *args], cwd), cwd)
+    for name, (p, cwd) in procs.items():
         out, err = p.communicate(timeout=120)
-        message = BROKEN[name][1]
-        assert p.returncode != 0, name
-        assert message in err, f"{name}: {err[-2000:]}"
-        assert not (run / "checkpoint.pt").exists() and not (run / "history.csv").exists(), name
+        assert p.returncode == 2, f"{name}: exit {p.returncode}: {err[-2000:]}"
+        assert BROKEN[name][1] in err, f"{name}: {err[-2000:]}"
+        assert not list(cwd.iterdir()), f"{name}: left {list(cwd.iterdir())}"  # no outputs/ or multirun/ folder
 
 
 def test_diverging_rollout_stops_naming_scenario_and_time(tmp_path):

@@ -127,6 +127,7 @@ class Config:
     progress: bool = True
     figures: bool = True
     threads: int = 1
+    note: str = ""
 
     def __post_init__(self) -> None:
         if self.threads < 1:
@@ -180,12 +181,17 @@ def _indices_or_all(where: str, value: Any) -> str | tuple:
 
 
 def _limits(where: str, value: Any) -> dict:
+    """``{parameter name: limit}``; nested mappings are joined with dots, so that the command line
+    override ``tuner.limits.spring.stiffness=300`` names the parameter ``spring.stiffness``."""
     if value is None:
         return {}
     if not isinstance(value, Mapping):
         raise ConfigError(f"{where}: must be a mapping {{parameter: limit}}, got {value!r}")
     out = {}
     for k, v in value.items():
+        if isinstance(v, Mapping):
+            out.update({f"{k}.{name}": limit for name, limit in _limits(f"{where}.{k}", v).items()})
+            continue
         out[k] = _convert(f"{where}.{k}", v, float)
         if not out[k] > 0:
             raise ConfigError(f"{where}.{k}: must be > 0, got {out[k]}")
@@ -240,7 +246,7 @@ def parse_config(d: Mapping[str, Any]) -> Config:
     """
     d = dict(d)
     sections = ("system", "scenarios", "metric", "integrator", "tuner")
-    top = {"name": str, "seed": int, "resume": bool, "progress": bool, "figures": bool, "threads": int}
+    top = {"name": str, "seed": int, "resume": bool, "progress": bool, "figures": bool, "threads": int, "note": str}
     for key in d:
         if key not in top and key not in sections:
             raise ConfigError(f"{key}: unknown top-level key (known: {', '.join(list(top) + list(sections))})")
