@@ -1,6 +1,7 @@
 """torchvm: optimal virtual model control of robots in PyTorch.
 
-The public API in one place; see README.md for a worked example.
+The public API in one place; see README.md for a worked example and docs/INTERFACES.md for the
+contracts between the layers.
 """
 
 from .closed_loop import Channel, ClosedLoop, Output
@@ -28,11 +29,16 @@ from .coordinates import (
     StructurePoint,
     WorldPoint,
 )
+from .metrics import Metric
 from .rigid import (
     DEFAULT_GRAVITY,
+    BodyInertias,
+    BodyKinematics,
     Inertial,
     Joint,
     RigidBodyModel,
+    UrdfError,
+    body_kinematics,
     build_model,
     crba,
     forward_dynamics,
@@ -47,6 +53,20 @@ from .rigid import (
     read_urdf,
     rnea,
 )
+from .rollout import DivergenceError, Integrator, rollout_costs
+from .signals import Sines
 from .structures import Body, rigid_tree
+from .system import ClosedLoopSystem, check_system
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
+
+__all__ = [
+    "AxisPointNearest", "Body", "BodyInertias", "BodyKinematics", "Channel", "ClosedLoop", "ClosedLoopSystem",
+    "ContactSpring", "Controller", "DEFAULT_GRAVITY", "Difference", "DivergenceError", "Inertial", "Integrator",
+    "Joint", "LinearDamper", "LinearInerter", "LinearSpring", "LocalisedDamper", "Metric", "Output",
+    "PositiveParameter", "PowerSpring", "Projection", "RCMError", "Reference", "RigidBodyModel", "RobotJoints",
+    "RobotPoint", "Sines", "StructureJoints", "StructurePoint", "TanhDamper", "TanhSpring", "UrdfError",
+    "WorldPoint", "body_kinematics", "build_model", "check_system", "crba", "forward_dynamics",
+    "forward_kinematics", "gravity_torque", "kinetic_energy", "link_pose", "load_robot", "point_jacobian",
+    "point_position", "potential_energy", "read_urdf", "rigid_tree", "rnea", "rollout_costs",
+]
