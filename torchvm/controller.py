@@ -27,6 +27,7 @@ from .coordinates import Coordinate, CoordinateValue, Difference, MechanismState
 from .rigid.dynamics import BodyInertias, crba, gravity_torque
 from .rigid.model import RigidBodyModel
 from .structures import point_mass_inertias
+from .system import register_scenario_buffer
 
 __all__ = ["Controller"]
 
@@ -89,7 +90,10 @@ class Controller(nn.Module):
             origin = torch.as_tensor(structure_origin, dtype=torch.float64).clone()
             if origin.shape[-1:] != (3,) or origin.ndim > 2 or not bool(torch.isfinite(origin).all()):
                 raise ValueError(f"structure_origin: must be a finite (3,) or (B, 3) tensor, got {origin.tolist()}")
-            self.register_buffer("structure_origin", origin)
+            if origin.ndim == 2:
+                register_scenario_buffer(self, "structure_origin", origin)
+            else:
+                self.register_buffer("structure_origin", origin)
         else:
             self.structure_origin = None
         self.gravity_compensation = gravity_compensation

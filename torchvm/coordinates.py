@@ -22,6 +22,7 @@ from torch import Tensor, nn
 from .rigid.dynamics import BodyInertias, model_inertias
 from .rigid.kinematics import BodyKinematics, body_kinematics, link_pose, point_jacobian, point_position
 from .rigid.model import RigidBodyModel
+from .system import register_scenario_buffer
 
 __all__ = [
     "MechanismState",
@@ -139,13 +140,18 @@ class Coordinate(nn.Module):
 
 
 def _as_buffer(module: nn.Module, name: str, value, tail: tuple[int, ...]) -> None:
-    """Register ``value`` (float64 unless already a tensor) as a buffer with trailing shape ``tail``."""
-    t = value if isinstance(value, Tensor) else torch.as_tensor(value, dtype=torch.float64)
-    if t.ndim < len(tail) or tuple(t.shape[t.ndim - len(tail):]) != tail:
-        raise ValueError(f"{type(module).__name__}: {name} must have shape (..., {', '.join(map(str, tail))}), got {tuple(t.shape)}")
+    """Register a copy of ``value`` (float64 unless already a tensor) as a buffer with shape
+    ``tail``, or ``(B, *tail)`` for one row per scenario (a per-scenario buffer)."""
+    t = (value.detach() if isinstance(value, Tensor) else torch.as_tensor(value, dtype=torch.float64)).clone()
+    if t.ndim not in (len(tail), len(tail) + 1) or tuple(t.shape[t.ndim - len(tail):]) != tail:
+        raise ValueError(f"{type(module).__name__}: {name} must have shape ({', '.join(map(str, tail))}) or "
+                         f"(B, {', '.join(map(str, tail))}), got {tuple(t.shape)}")
     if not bool(torch.isfinite(t).all()):
         raise ValueError(f"{type(module).__name__}: {name} must be finite, got {t.tolist()}")
-    module.register_buffer(name, t)
+    if t.ndim > len(tail):
+        register_scenario_buffer(module, name, t)
+    else:
+        module.register_buffer(name, t)
 
 
 class _LinkPoint(Coordinate):

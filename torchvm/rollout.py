@@ -21,6 +21,7 @@ import torch
 import torchdiffeq
 from torch import Tensor, nn
 
+from torchvm.fast import rollout as fast
 from torchvm.metrics import Metric
 from torchvm.signals import Sines
 from torchvm.system import check_system
@@ -70,8 +71,15 @@ class Integrator:
         dt: step [s] of fixed-step methods.
         horizon: simulation interval ``[0, horizon]`` [s].
         rtol, atol: tolerances of adaptive methods.
-        adjoint: gradients by the adjoint method instead of backpropagation through the solver.
+        adjoint: gradients by torchdiffeq's (continuous) adjoint method instead of backpropagation
+            through the solver (eager path only).
         bound: largest admissible magnitude of a system state entry.
+        fast: run ``euler``/``midpoint``/``rk4`` rollouts of float64 CPU systems on the compiled
+            fast path (:mod:`torchvm.fast`; same results and gradients as the eager path, which
+            runs otherwise or with ``fast=False``).
+        gradient: the fast path's gradient route, ``"adjoint"`` (discrete adjoint, reverse mode;
+            stores the step states) or ``"forward"`` (forward sensitivities of the parameters;
+            no storage). See the tuning-step benchmark for which is faster where.
     """
 
     method: str = "rk4"
@@ -81,6 +89,8 @@ class Integrator:
     atol: float = 1e-9
     adjoint: bool = False
     bound: float = 1e6
+    fast: bool = True
+    gradient: str = "adjoint"
 
     def __post_init__(self) -> None:
         if self.method not in FIXED_STEP_METHODS + ADAPTIVE_METHODS:
@@ -94,6 +104,8 @@ class Integrator:
                 raise ValueError(f"integrator.{field}: must be > 0, got {v}")
         if self.fixed_step and self.dt > self.horizon:
             raise ValueError(f"integrator.dt: must be <= horizon ({self.horizon}), got {self.dt}")
+        if self.gradient not in ("adjoint", "forward"):
+            raise ValueError(f"integrator.gradient: must be 'adjoint' or 'forward', got {self.gradient!r}")
 
     @property
     def fixed_step(self) -> bool:
@@ -174,9 +186,15 @@ def _odeint(func: ClosedLoopODE, z0: Tensor, t: Tensor, integrator: Integrator) 
 
 
 def final_state(system: nn.Module, signals: Sines, metric: Metric, integrator: Integrator) -> Tensor:
-    """Augmented state ``z(T) = [x(T), c(T)]``, shape ``(B, n_x + n_c)``; differentiable."""
+    """Augmented state ``z(T) = [x(T), c(T)]``, shape ``(B, n_x + n_c)``; differentiable.
+
+    On the compiled fast path where it applies (``integrator.fast``), else with torchdiffeq."""
     func = ClosedLoopODE(system, signals, metric, integrator.bound)
     z0 = func.initial()
+    if integrator.fast:
+        z = fast.final_state(system, signals, metric, integrator, z0)
+        if z is not None:
+            return z
     t = torch.tensor([0.0, integrator.horizon], dtype=z0.dtype, device=z0.device)
     z = _odeint(func, z0, t, integrator)[-1]
     func.check(t[-1], z[:, : func.n_x])
@@ -204,6 +222,9 @@ def parameter_sweep(
 ) -> Tensor:
     """Costs of every scenario for ``G`` parameter sets (no gradients; ``system`` is left unchanged).
 
+    On the fast path all ``G × B`` rollouts are one batch; otherwise the sets are simulated one
+    after the other.
+
     Args:
         thetas: ``{name: (G,) or (G, d) raw theta}`` for every entry of ``system.tunable``.
 
@@ -214,6 +235,14 @@ def parameter_sweep(
     missing = set(names) ^ set(thetas)
     if missing:
         raise ValueError(f"parameter_sweep: thetas must give exactly {names}, mismatch on {sorted(missing)}")
+    G, B = next(iter(thetas.values())).shape[0], signals.batch
+    func = ClosedLoopODE(system, signals, metric, integrator.bound)
+    if integrator.fast:  # every (parameter set, scenario) pair is one row of a single fast rollout
+        z0 = func.initial().repeat(G, 1)
+        z = fast.final_state(system, signals.repeat(G), metric, integrator, z0,
+                             thetas=fast.parameter_rows(system, thetas).repeat_interleave(B, 0), repeats=G)
+        if z is not None:
+            return metric.cost(z[:, -metric.n_states :]).reshape(G, B)
     current = tunable_thetas(system)
     saved = {n: t.detach().clone() for n, t in current.items()}
     rows = []

@@ -28,6 +28,7 @@ from .positive import (
     physical_parameters,
     require_scalar,
 )
+from ..checks import require
 from .springs import saturating_linear
 
 __all__ = ["Damper", "LinearDamper", "TanhDamper", "LocalisedDamper"]
@@ -121,12 +122,12 @@ class LocalisedDamper(Damper):
         if not isinstance(m, Tensor) or m.shape != z.shape[:-1]:
             shape = tuple(m.shape) if isinstance(m, Tensor) else type(m).__name__
             raise ValueError(f"LocalisedDamper: mu(z) must have shape {tuple(z.shape[:-1])}, got {shape}")
-        bad = (m < 0) | (m > 1) | torch.isnan(m)
-        if bool(bad.any()):
-            raise ValueError(
-                f"LocalisedDamper: mu(z) must lie in [0, 1], got values in "
-                f"[{m.detach().min().item():.6g}, {m.detach().max().item():.6g}] (NaN: {bool(torch.isnan(m).any())})"
-            )
+        require(
+            (m >= 0) & (m <= 1),
+            lambda: f"LocalisedDamper: mu(z) must lie in [0, 1], got values in [{m.detach().min().item():.6g}, "
+            f"{m.detach().max().item():.6g}] (NaN: {bool(torch.isnan(m).any())})",
+            "LocalisedDamper: mu(z) must lie in [0, 1]",
+        )
         return m
 
     def force(self, z: Tensor, zd: Tensor) -> Tensor:
