@@ -248,3 +248,25 @@ def test_factory_trees_have_required_features(seed: int, tmp_path: Path) -> None
         if j.type != "fixed":
             assert np.min(np.abs(j.axis)) > 0.05, f"axis {j.axis} is nearly axis-aligned"
     assert random_urdf(seed, 9) == random_urdf(seed, 9)
+
+
+# -------------------------------------------------------------------------------- compiled
+@pytest.mark.parametrize("name", ["panda", "tree2"])
+def test_compiled_dynamics_match_pinocchio(name: str, tmp_path: Path) -> None:
+    """The compiled kernels (torchvm.rigid.compiled) against Pinocchio, on a batch of 11 states
+    (not a multiple of the SIMD width) with a (11,) batch and an (11, 1) batch."""
+    from torchvm.rigid.compiled import CompiledDynamics
+
+    urdf = PANDA_URDF if name == "panda" else write_random_urdf(tmp_path, 2, n_links=9)
+    model = load_robot(urdf)
+    ref = PinRef(urdf, joint_order=model.joint_names)
+    gen = torch.Generator().manual_seed(7)
+    q, qd, x = (torch.randn(11, model.nq, generator=gen, dtype=torch.float64) for _ in range(3))
+    compiled = CompiledDynamics(model)
+    qdd, tau, M = compiled.forward_dynamics(q, qd, x), compiled.rnea(q, qd, x), compiled.crba(q)
+    for s in range(11):
+        qs, qds, xs = (t[s].numpy() for t in (q, qd, x))
+        assert_close(qdd[s], ref.aba(qs, qds, xs), f"{name} compiled aba state {s}")
+        assert_close(tau[s], ref.rnea(qs, qds, xs), f"{name} compiled rnea state {s}")
+        assert_close(M[s], ref.mass_matrix(qs), f"{name} compiled crba state {s}")
+    assert compiled.rnea(q[:, None], qd[:, None], x[:, None]).shape == (11, 1, model.nq)

@@ -271,7 +271,8 @@ def parse_config(d: Mapping[str, Any]) -> Config:
     )
     integrator = _section(
         "integrator", d["integrator"], Integrator,
-        {"method": str, "dt": float, "horizon": float, "rtol": float, "atol": float, "adjoint": bool, "bound": float},
+        {"method": str, "dt": float, "horizon": float, "rtol": float, "atol": float, "adjoint": bool, "bound": float,
+         "fast": bool, "gradient": str},
     )
     tuner = _section(
         "tuner", d["tuner"], TunerSettings,

@@ -1,15 +1,17 @@
 """Benchmark torchvm's batched rigid-body dynamics against Pinocchio on the bundled Panda.
 
-For batch sizes N (default 1, 64, 1024, 16384) and dtypes float64/float32 this times
+For batch sizes N (default 1, 64, 1024, 16384) this times
 
-- torchvm ``rnea``, ``crba``, ``forward_dynamics`` on a batch of N random states
-  (``torch.no_grad``, default ``torch`` thread count, after warm-up; median of several repeats),
+- torchvm's eager ``rnea``, ``crba``, ``forward_dynamics`` on a batch of N random states
+  (float64 and float32, ``torch.no_grad``, after warm-up; median of several repeats),
+- the same three compiled for the Panda (:class:`torchvm.rigid.compiled.CompiledDynamics`,
+  float64; the compile happens before the timing and is cached),
 - Pinocchio ``rnea``, ``crba``, ``aba`` (float64 numpy, C++) called in a Python loop over the same
   states (for N > ``--pin-subset`` the loop runs over the first ``--pin-subset`` states only; the
   time per sample is reported either way; the Python call overhead is included),
 
-and prints a markdown table of µs per sample and the ratio torchvm / Pinocchio (< 1: torchvm is
-faster per sample). Pinocchio always runs in float64; the float32 rows compare against it.
+and prints a markdown table of µs per sample and the ratios to Pinocchio (< 1: torchvm is faster
+per sample), all measured in the same process. Pinocchio always runs in float64.
 
 Usage::
 
@@ -19,10 +21,9 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import os
 import platform
 import statistics
-import tempfile
+import sys
 import time
 from pathlib import Path
 from typing import Callable
@@ -31,7 +32,11 @@ import numpy as np
 import pinocchio as pin
 import torch
 
-URDF_PATH = Path(__file__).resolve().parents[2] / "torchvm" / "rigid" / "data" / "panda.urdf"
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+URDF_PATH = ROOT / "torchvm" / "rigid" / "data" / "panda.urdf"
+
+from torchvm.io import write_atomic  # noqa: E402
 
 
 def time_per_call(fn: Callable[[], object], repeats: int, min_time: float = 0.02) -> float:
@@ -94,39 +99,29 @@ def pinocchio_times(states: dict[str, np.ndarray], repeats: int) -> dict[str, fl
     }
 
 
-def torchvm_times(states: dict[str, np.ndarray], dtype: torch.dtype, repeats: int) -> dict[str, float]:
-    """µs per sample of torchvm rnea/crba/forward_dynamics on the whole batch of states."""
+def torchvm_times(states: dict[str, np.ndarray], repeats: int) -> dict[tuple[str, str], float]:
+    """µs per sample of torchvm rnea/crba/forward_dynamics on the whole batch of states:
+    ``{(op, variant): µs}`` for the variants eager float64, eager float32 and compiled float64."""
     from torchvm import crba, forward_dynamics, load_robot, rnea
+    from torchvm.rigid.compiled import CompiledDynamics
 
-    model = load_robot("panda").to(dtype)
-    q, qd, qdd, tau = (torch.as_tensor(states[k], dtype=dtype) for k in ("q", "qd", "qdd", "tau"))
-    n_samples = q.shape[0]
-    ops: dict[str, Callable[[], object]] = {
-        "rnea": lambda: rnea(model, q, qd, qdd),
-        "crba": lambda: crba(model, q),
-        "forward_dynamics": lambda: forward_dynamics(model, q, qd, tau),
-    }
     out = {}
-    with torch.no_grad():
-        for name, fn in ops.items():
-            for _ in range(2):  # extra warm-up (allocator, lazy init)
-                fn()
-            out[name] = time_per_call(fn, repeats) / n_samples * 1e6
+    for variant, dtype in (("eager float64", torch.float64), ("eager float32", torch.float32), ("compiled float64", torch.float64)):
+        model = load_robot("panda").to(dtype)
+        q, qd, qdd, tau = (torch.as_tensor(states[k], dtype=dtype) for k in ("q", "qd", "qdd", "tau"))
+        if variant.startswith("compiled"):
+            c = CompiledDynamics(model)
+            ops = {"rnea": lambda: c.rnea(q, qd, qdd), "crba": lambda: c.crba(q),
+                   "forward_dynamics": lambda: c.forward_dynamics(q, qd, tau)}
+        else:
+            ops = {"rnea": lambda: rnea(model, q, qd, qdd), "crba": lambda: crba(model, q),
+                   "forward_dynamics": lambda: forward_dynamics(model, q, qd, tau)}
+        with torch.no_grad():
+            for name, fn in ops.items():
+                for _ in range(2):  # warm-up (compile, allocator, lazy init)
+                    fn()
+                out[(name, variant)] = time_per_call(fn, repeats) / q.shape[0] * 1e6
     return out
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def main(argv: list[str] | None = None) -> str:
@@ -146,17 +141,15 @@ def main(argv: list[str] | None = None) -> str:
     model = pin.buildModelFromUrdf(str(URDF_PATH))
     all_states = random_states(max(sizes), model.lowerPositionLimit, model.upperPositionLimit)
 
+    variants = ("eager float64", "eager float32", "compiled float64")
     rows = []
     for n_samples in sizes:
         states = {k: v[:n_samples] for k, v in all_states.items()}
         n_pin = min(n_samples, args.pin_subset)
         pin_us = pinocchio_times({k: v[:n_pin] for k, v in states.items()}, repeats)
-        for dtype in (torch.float64, torch.float32):
-            tv_us = None if args.skip_torchvm else torchvm_times(states, dtype, repeats)
-            for op in ("rnea", "crba", "forward_dynamics"):
-                tv = float("nan") if tv_us is None else tv_us[op]
-                pin_op = {"rnea": "rnea", "crba": "crba", "forward_dynamics": "aba"}[op]
-                rows.append((op, pin_op, str(dtype).removeprefix("torch."), n_samples, n_pin, tv, pin_us[op]))
+        tv = {} if args.skip_torchvm else torchvm_times(states, repeats)
+        for op in ("rnea", "crba", "forward_dynamics"):
+            rows.append((op, n_samples, n_pin, [tv.get((op, v), float("nan")) for v in variants], pin_us[op]))
         print(f"done N={n_samples}", flush=True)
 
     lines = [
@@ -164,21 +157,21 @@ def main(argv: list[str] | None = None) -> str:
         "",
         f"- machine: {platform.processor() or platform.machine()}, torch {torch.__version__} "
         f"({torch.get_num_threads()} threads), pinocchio {pin.__version__}; CPU; repeats {repeats} (median)",
-        "- torchvm: one batched call on N states (torch.no_grad). Pinocchio: float64, Python loop of "
-        f"single-state calls (loop overhead included) over min(N, {args.pin_subset}) of the same states; "
-        "time per sample = loop time / states looped.",
-        "- ratio = torchvm / Pinocchio (< 1: torchvm faster per sample). Pinocchio is float64 in every row.",
+        "- torchvm: one batched call on N states (eager: the PyTorch functions; compiled: "
+        "torchvm.rigid.compiled.CompiledDynamics, C++ generated from the same functions). Pinocchio: float64, "
+        f"a Python loop of single-state calls (loop overhead included) over min(N, {args.pin_subset}) of the same "
+        "states (rnea, crba, aba); time per sample = loop time / states looped.",
+        "- ratio = torchvm / Pinocchio (< 1: torchvm faster per sample).",
         "",
-        "| op | dtype | N | torchvm µs/sample | pinocchio µs/sample | ratio torchvm/pinocchio |",
-        "|---|---|---:|---:|---:|---:|",
+        "| op | N | eager f64 | eager f32 | compiled f64 | pinocchio | eager f64 / pin | compiled / pin |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for op, pin_op, dtype_name, n_samples, n_pin, tv, pu in rows:
-        pin_note = f" ({pin_op}" + (f", {n_pin} of {n_samples} states)" if n_pin < n_samples else ")")
-        lines.append(f"| {op} | {dtype_name} | {n_samples} | {tv:.3f} | {pu:.3f}{pin_note} | {tv / pu:.3f} |")
+    for op, n_samples, n_pin, (e64, e32, c64), pu in rows:
+        lines.append(f"| {op} | {n_samples} | {e64:.3f} | {e32:.3f} | {c64:.3f} | {pu:.3f} | {e64 / pu:.3f} | {c64 / pu:.3f} |")
     table = "\n".join(lines) + "\n"
     print(table)
     if args.out is not None:
-        write_atomic(args.out, table)
+        write_atomic(args.out, table.encode())
     return table
 
 
