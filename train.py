@@ -104,7 +104,7 @@ def write_figures(result: TuningResult, out: Path, system, optimum: tuple[float,
 
 def build(config: Config):
     """The system, scenarios and metric of ``config``, cross-checked; raises ``ConfigError``."""
-    system = build_system(config.system)
+    system = build_system(config.system, config.scenarios.count, config.seed)
     scenarios = build_scenarios(config.scenarios, system, config.seed)
     metric = build_metric(config.metric, system)
     check_against_system(config, system)
@@ -152,7 +152,8 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
         result.cost,
         result.signals.batch,
         config_dict,
-        extra={"name": config.name, "stop_reason": result.stop_reason, "steps": result.history[-1]["step"]},
+        extra={"name": config.name, "stop_reason": result.stop_reason, "steps": result.history[-1]["step"],
+               "system_info": getattr(system, "build_info", {})},
     )
     if config.figures:
         write_figures(result, out, system, _hinf_optimum(config))

@@ -159,7 +159,7 @@ def test_non_finite_state_is_divergence():
 def test_soft_limit_penalty_and_worst_case():
     system = PDCart(200.0, 10.0)
     pen = soft_limit_penalty(system.tunable, {"spring.stiffness": 100.0, "damper.damping": 20.0}, 3.0)
-    assert pen.item() == pytest.approx(3.0 * (200 / 100 - 1) ** 2)
+    assert pen.item() == pytest.approx(3.0 * math.log(200 / 100) ** 2)  # b = 10 is under its limit
     c = torch.tensor([1.0, 2.0, 1.5], dtype=torch.float64)
     assert worst_case(c).item() == 2.0
     smooth = worst_case(c, "logsumexp", 0.01).item()

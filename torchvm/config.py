@@ -13,14 +13,13 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-import torch
 from torch import nn
 
+from torchvm import registry
 from torchvm.metrics import Metric
 from torchvm.rollout import Integrator
-from torchvm.signals import Sines, random_sine_parameters, sine_bank, sines_from_parameters, sum_of_sines
-from torchvm.systems import PDCart
-from torchvm.systems.cart import pd_cart_closed_loop
+from torchvm.signals import Sines
+from torchvm.system import check_system, scenario_buffers
 from torchvm.tuning import AdversarySettings, TunerSettings
 
 __all__ = [
@@ -29,7 +28,6 @@ __all__ = [
     "ScenarioConfig",
     "MetricConfig",
     "Config",
-    "SYSTEMS",
     "parse_config",
     "build_system",
     "build_scenarios",
@@ -37,13 +35,9 @@ __all__ = [
     "check_against_system",
 ]
 
-#: Systems by config name. ``pd_cart`` is the cart built with the framework (a 1-DOF prismatic
-#: robot, a virtual spring and damper); ``pd_cart_closed_form`` is the same closed loop written out
-#: by hand, ~15x faster per step and vectorised over parameter sets (tests/test_cart_framework.py
-#: checks that both give the same dynamics, outputs and gradients); the long paper reproductions use it.
-SYSTEMS: dict[str, Any] = {"pd_cart": pd_cart_closed_loop, "pd_cart_closed_form": PDCart}
-
-SCENARIO_KINDS = ("sine_bank", "sum_of_sines", "random_sines")
+#: Scenario kinds whose parameters are the typed fields of :class:`ScenarioConfig`.
+GENERIC_KINDS = {"sine_bank": ("f_min", "f_max"), "sum_of_sines": ("ranges", "terms", "amplitude_max"),
+                 "random_sines": ("f_max",)}
 
 
 class ConfigError(ValueError):
@@ -52,14 +46,18 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class SystemConfig:
-    """``name`` selects a class of :data:`SYSTEMS`; ``params`` are its constructor arguments."""
+    """``name`` selects a system factory (:mod:`torchvm.registry`: a built-in name such as
+    ``pd_cart`` or ``laparoscopy``, an installed entry point, or ``"package.module:factory"``);
+    ``params`` are its keyword arguments."""
 
     name: str
     params: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if self.name not in SYSTEMS:
-            raise ConfigError(f"system.name: unknown system {self.name!r} (known: {', '.join(SYSTEMS)})")
+        try:
+            registry.resolve("system", self.name, "system.name")
+        except LookupError as exc:
+            raise ConfigError(str(exc)) from None
 
 
 @dataclass(frozen=True)
@@ -68,8 +66,10 @@ class ScenarioConfig:
 
     Attributes:
         kind: ``sine_bank`` (``eta_i sin(Omega_i t)``, exponential frequencies in ``[f_min, f_max]``),
-            ``sum_of_sines`` (per channel, three sinusoids with frequencies in ``ranges``), or
-            ``random_sines`` (random draws of the adversary's parameterised signal, ``f_max``).
+            ``sum_of_sines`` (per channel, three sinusoids with frequencies in ``ranges``),
+            ``random_sines`` (random draws of the adversary's parameterised signal, ``f_max``),
+            or another scenario builder of :mod:`torchvm.registry` (e.g. ``laparoscopy_table3``,
+            or ``"package.module:builder"``), which gets ``params``.
         count: number of scenarios.
     """
 
@@ -80,10 +80,13 @@ class ScenarioConfig:
     ranges: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     terms: int = 3
     amplitude_max: float = 1.0
+    params: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if self.kind not in SCENARIO_KINDS:
-            raise ConfigError(f"scenarios.kind: unknown kind {self.kind!r} (known: {', '.join(SCENARIO_KINDS)})")
+        try:
+            registry.resolve("scenarios", self.kind, "scenarios.kind")
+        except LookupError as exc:
+            raise ConfigError(str(exc)) from None
         if self.count < 1:
             raise ConfigError(f"scenarios.count: must be >= 1, got {self.count}")
         if not 0 < self.f_min <= self.f_max:
@@ -211,6 +214,14 @@ def _ranges(where: str, value: Any) -> dict:
     return out
 
 
+def _mapping(where: str, value: Any) -> dict:
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{where}: must be a mapping, got {value!r}")
+    return dict(value)
+
+
 def _section(prefix: str, data: Any, cls: type, kinds: Mapping[str, Any]) -> Any:
     """Build dataclass ``cls`` from mapping ``data``, checking keys and types (missing keys: defaults)."""
     if data is None:
@@ -262,7 +273,7 @@ def parse_config(d: Mapping[str, Any]) -> Config:
     scenarios = _section(
         "scenarios", d["scenarios"], ScenarioConfig,
         {"kind": str, "count": int, "f_min": float, "f_max": float, "ranges": _ranges, "terms": int,
-         "amplitude_max": float},
+         "amplitude_max": float, "params": _mapping},
     )
     metric = _section(
         "metric", d["metric"], MetricConfig,
@@ -294,16 +305,23 @@ def parse_config(d: Mapping[str, Any]) -> Config:
 # ---------------------------------------------------------------------------------- builders
 
 
-def build_system(cfg: SystemConfig) -> nn.Module:
-    """Instantiate the system; bad constructor arguments raise ``ConfigError`` naming ``system.<arg>``."""
-    cls = SYSTEMS[cfg.name]
+def build_system(cfg: SystemConfig, scenario_count: int | None = None, seed: int = 0) -> nn.Module:
+    """Instantiate the system (the factory gets ``scenario_count`` and ``seed`` if it takes them);
+    bad arguments raise ``ConfigError`` naming ``system.<arg>``; the result is checked against
+    the closed-loop system protocol."""
+    factory = registry.resolve("system", cfg.name, "system.name")
     try:
-        return cls(**cfg.params)
+        system = registry.call_factory(factory, dict(cfg.params), scenario_count=scenario_count, seed=seed)
     except TypeError as exc:
         raise ConfigError(f"system: bad parameters for {cfg.name!r}: {exc}") from None
     except ValueError as exc:
         msg = str(exc)
         raise ConfigError(msg if msg.startswith("system.") else f"system.{msg}") from None
+    try:
+        check_system(system)
+    except TypeError as exc:
+        raise ConfigError(f"system.name: {cfg.name!r} built {exc}") from None
+    return system
 
 
 def build_scenarios(cfg: ScenarioConfig, system: nn.Module, seed: int) -> Sines:
@@ -311,13 +329,19 @@ def build_scenarios(cfg: ScenarioConfig, system: nn.Module, seed: int) -> Sines:
     for name in cfg.ranges:
         if name not in system.channels:
             raise ConfigError(f"scenarios.ranges.{name}: unknown channel (channels: {', '.join(system.channels)})")
-    dtype = next(system.parameters()).dtype
-    g = torch.Generator().manual_seed(seed)
-    if cfg.kind == "sine_bank":
-        return sine_bank(cfg.count, system.n_w, cfg.f_min, cfg.f_max, g, dtype)
-    if cfg.kind == "sum_of_sines":
-        return sum_of_sines(cfg.count, system.n_w, system.channels, cfg.ranges, cfg.terms, cfg.amplitude_max, g, dtype)
-    return sines_from_parameters(random_sine_parameters(cfg.count, system.n_w, cfg.f_max, g, dtype))
+    builder = registry.resolve("scenarios", cfg.kind, "scenarios.kind")
+    params = {k: getattr(cfg, k) for k in GENERIC_KINDS[cfg.kind]} if cfg.kind in GENERIC_KINDS else dict(cfg.params)
+    try:
+        signals = builder(system, cfg.count, seed, **params)
+    except TypeError as exc:
+        raise ConfigError(f"scenarios.params: bad parameters for {cfg.kind!r}: {exc}") from None
+    except ValueError as exc:
+        msg = str(exc)
+        raise ConfigError(msg if msg.startswith("scenarios.") else f"scenarios.{msg}") from None
+    if signals.batch != cfg.count or signals.n_w != system.n_w:
+        raise ConfigError(f"scenarios.kind: {cfg.kind!r} built {signals.batch} scenarios of size {signals.n_w}, "
+                          f"expected {cfg.count} of size {system.n_w}")
+    return signals
 
 
 def build_metric(cfg: MetricConfig, system: nn.Module) -> Metric:
@@ -332,7 +356,17 @@ def build_metric(cfg: MetricConfig, system: nn.Module) -> Metric:
 
 
 def check_against_system(cfg: Config, system: nn.Module) -> None:
-    """Cross-checks needing the system: names in ``tuner.limits`` must be tunable parameters."""
+    """Cross-checks needing the system: names in ``tuner.limits`` must be tunable parameters; a
+    system with per-scenario data needs exactly ``scenarios.count`` scenarios (so not the
+    adversarial tuner, which adds scenarios)."""
     for name in cfg.tuner.limits:
         if name not in system.tunable:
             raise ConfigError(f"tuner.limits.{name}: unknown parameter (tunable: {', '.join(system.tunable)})")
+    rows = scenario_buffers(system)
+    if rows:
+        if cfg.tuner.kind == "adversarial":
+            raise ConfigError(f"tuner.kind: the adversarial tuner adds scenarios, but {cfg.system.name!r} holds "
+                              f"per-scenario data ({', '.join(rows)})")
+        count = next(iter(rows.values())).shape[0]
+        if count != cfg.scenarios.count:
+            raise ConfigError(f"scenarios.count: the system holds data for {count} scenarios, got {cfg.scenarios.count}")

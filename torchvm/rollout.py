@@ -142,7 +142,7 @@ class ClosedLoopODE(nn.Module):
         self.signals = signals
         self.metric = metric
         self.bound = bound
-        self.n_x = system.initial_state(1).shape[-1]
+        self.n_x = system.initial_state(signals.batch).shape[-1]
         self.check_every = check_every
         self._calls = 0
 

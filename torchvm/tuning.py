@@ -9,7 +9,7 @@
   (relative) in ``patience`` consecutive searches.
 
 The loss is the worst case plus a soft-limit regulariser on the physical values,
-``weight * sum_p relu(value_p / limit_p - 1)^2``. Gradients come from the rollout
+``weight · Σ_p max(0, ln value_p − ln limit_p)²`` (the paper's, in θ). Gradients come from the rollout
 (backpropagation through the solver, or the adjoint method, per the :class:`Integrator`).
 
 A run can be checkpointed (atomic writes) and resumed bit-for-bit: the Adam state, ``theta``,
@@ -176,11 +176,14 @@ class TuningResult:
 
 
 def soft_limit_penalty(tunable: Mapping[str, PositiveParameter], limits: Mapping[str, float], weight: float) -> Tensor:
-    """``weight * sum_p sum relu(value_p / limit_p - 1)^2`` over the limited parameters (scalar)."""
+    """``weight · Σ_p max(0, θ_p − ln(limit_p / scale_p))²`` over the limited parameters (scalar):
+    the paper's regulariser (eq. regularization), quadratic in how far ``ln value`` exceeds
+    ``ln limit``."""
     some = next(iter(tunable.values())).theta
     total = some.new_zeros(())
     for name, limit in limits.items():
-        total = total + (torch.relu(tunable[name].value / limit - 1.0) ** 2).sum()
+        p = tunable[name]
+        total = total + (torch.relu(p.theta - torch.log(limit / p.scale)) ** 2).sum()
     return weight * total
 
 

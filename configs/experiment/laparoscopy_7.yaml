@@ -1,0 +1,31 @@
+# @package _global_
+# paper Sec. VI.B: one parameter set for the seven scenarios of Table III. L2 cost, max over the scenarios, Adam on the eight log-parameters with the paper's soft limits
+# (3000 N/m, 30 N s/m: weight * sum max(0, theta - ln limit)^2). Horizon 2 pi s: two whole periods of the
+# slowest signal of Table III (the 2 rad/s disturbance), three of the reference; RK4 at dt = 2 ms
+# (see experiments/benchmarks/integrator_accuracy.py for the cost error this keeps).
+defaults:
+  - override /system: laparoscopy
+  - override /scenarios: laparoscopy_table3
+  - override /metric: l2
+  - override /integrator: rk4
+  - override /tuner: sampled
+
+name: laparoscopy_7
+
+integrator:
+  dt: 0.002
+  horizon: 6.283185307179586
+tuner:
+  lr: 0.05
+  steps: 400
+  checkpoint_every: 20
+  limit_weight: 1.0
+  limits:
+    ee_ref_spring.stiffness: 3000.0
+    base_vi_spring.stiffness: 3000.0
+    ee_vi_spring.stiffness: 3000.0
+    ee_ref_damper.damping: 30.0
+    base_vi_damper.damping: 30.0
+    ee_vi_damper.damping: 30.0
+    j1_damper.damping: 30.0
+    j4_damper.damping: 30.0
