@@ -27,6 +27,7 @@ from .components import PositiveParameter
 from .controller import Controller
 from .coordinates import Coordinate, MechanismState, mechanism_state
 from .rigid.dynamics import forward_dynamics, kinetic_energy
+from .system import register_scenario_buffer
 
 __all__ = ["Channel", "Output", "ClosedLoop", "CHANNEL_KINDS"]
 
@@ -157,10 +158,14 @@ class ClosedLoop(nn.Module):
             self.outputs_slices[name] = slice(start, start + dim)
             start += dim
         self.n_y = start
-        self.register_buffer("q0", self._initial("q0", q0, self.n_r))
-        self.register_buffer("qd0", self._initial("qd0", qd0, self.n_r))
-        self.register_buffer("qc0", self._initial("qc0", qc0, self.n_c))
-        self.register_buffer("qcd0", self._initial("qcd0", qcd0, self.n_c))
+        for name, value, n in (("q0", q0, self.n_r), ("qd0", qd0, self.n_r), ("qc0", qc0, self.n_c), ("qcd0", qcd0, self.n_c)):
+            t = self._initial(name, value, n)
+            if t.ndim == 2 and t.shape[0] == 1:
+                t = t[0]
+            if t.ndim == 2:  # one initial state per scenario
+                register_scenario_buffer(self, name, t)
+            else:
+                self.register_buffer(name, t)
         available = controller.parameters_by_name()
         names = list(available) if tunable is None else list(tunable)
         unknown = [n for n in names if n not in available]

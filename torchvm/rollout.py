@@ -32,6 +32,7 @@ __all__ = [
     "ClosedLoopODE",
     "final_state",
     "rollout_costs",
+    "trajectory",
     "parameter_sweep",
     "tunable_thetas",
 ]
@@ -199,6 +200,23 @@ def final_state(system: nn.Module, signals: Sines, metric: Metric, integrator: I
     z = _odeint(func, z0, t, integrator)[-1]
     func.check(t[-1], z[:, : func.n_x])
     return z
+
+
+@torch.no_grad()
+def trajectory(system: nn.Module, signals: Sines, integrator: Integrator, every: int = 1) -> tuple[Tensor, Tensor]:
+    """Times ``(K,)`` and system states ``(K, B, n_x)`` of a fixed-step rollout at every
+    ``every``-th point of the integrator's time grid (no gradients; fast path where it applies)."""
+    if not integrator.fixed_step:
+        raise ValueError(f"trajectory: needs a fixed-step method, got {integrator.method!r}")
+    metric = Metric()
+    func = ClosedLoopODE(system, signals, metric, integrator.bound)
+    z0 = func.initial()
+    grid = fast.time_grid(integrator.horizon, integrator.dt, z0.dtype)
+    z = fast.states(system, signals, metric, integrator, z0) if integrator.fast else None
+    if z is None:
+        z = torchdiffeq.odeint(func, z0, grid, **integrator.solver_kwargs())
+        func.check(grid[-1], z[-1][:, : func.n_x])
+    return grid[::every], z[::every, :, : func.n_x]
 
 
 def rollout_costs(system: nn.Module, signals: Sines, metric: Metric, integrator: Integrator) -> Tensor:

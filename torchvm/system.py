@@ -8,6 +8,7 @@ missing or mistyped member is reported by name before anything is simulated.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Mapping
 from typing import Protocol, runtime_checkable
 
@@ -15,7 +16,7 @@ from torch import Tensor, nn
 
 from .components import PositiveParameter
 
-__all__ = ["ClosedLoopSystem", "check_system", "register_scenario_buffer", "scenario_buffers"]
+__all__ = ["ClosedLoopSystem", "check_system", "register_scenario_buffer", "scenario_buffers", "select_scenarios"]
 
 
 @runtime_checkable
@@ -70,6 +71,19 @@ def scenario_buffers(system: nn.Module) -> dict[str, Tensor]:
         raise ValueError(f"per-scenario buffers disagree on the number of scenarios: "
                          + ", ".join(f"{n} has {t.shape[0]}" for n, t in out.items()))
     return out
+
+
+def select_scenarios(system: nn.Module, rows) -> nn.Module:
+    """A copy of ``system`` whose per-scenario buffers keep only ``rows`` (indices, a slice or a
+    boolean mask): the same system for a subset of its scenarios (``system`` itself if it has no
+    per-scenario data)."""
+    if not scenario_buffers(system):
+        return system
+    new = copy.deepcopy(system)
+    for module in new.modules():
+        for name in getattr(module, "_scenario_buffers", ()):
+            module._buffers[name] = module._buffers[name][rows].clone()
+    return new
 
 
 def check_system(system: object) -> None:

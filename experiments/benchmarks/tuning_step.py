@@ -1,59 +1,160 @@
-"""Benchmark (not a test): time per tuning step versus scenario count on the PD cart.
+"""Benchmark (not a test): seconds per optimisation step, eager vs fast path.
 
-    python experiments/benchmarks/tuning_step.py [--horizon 10] [--steps 4] [--counts 7 50 500]
+    python experiments/benchmarks/tuning_step.py [--quick] [--threads 1] [--device cpu] [--out FILE]
 
-One tuning step = batched rollout of all scenarios (RK4, dt = 4 ms) + backpropagation + Adam update,
-measured by the sampled tuner itself (median over steps, first step dropped). Prints a markdown table
-with the ratio to the 7-scenario time.
+One step = rollout of all scenarios + gradient + Adam update, exactly as the tuner does it
+(RK4). Cases:
+
+* the laparoscopy loop (paper Sec. VI.B–C) at T = 5 s, dt = 2 ms: the 7 scenarios of Table III,
+  and 50 and 500 random scenarios with one RCM each (Sec. VI.C);
+* the PD cart (Sec. VI.A), framework-built and hand-written, at T = 10 s, dt = 4 ms, with 7, 50
+  and 500 sampled sinusoids.
+
+Every case runs in its own process (so its peak memory is its own): the fast path once with an
+empty kernel cache (the first step includes tracing and compiling) and once with the cache
+filled; the first and the steady-state step (median of the following ones) are reported with the
+peak resident memory. The eager path is timed at a short horizon and scaled to the full one
+(its cost is linear in the number of steps); that is marked "(scaled)". Ratios are to the
+paper's 0.55 s (7 scenarios) and 3.93 s (50) per step. ``--device cuda`` times the eager path on
+the GPU (the fast path is CPU-only).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import os
+import platform
+import resource
 import statistics
+import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
 
-import torch
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-
-from torchvm.metrics import Metric  # noqa: E402
-from torchvm.rollout import Integrator  # noqa: E402
-from torchvm.signals import sine_bank  # noqa: E402
-from torchvm.systems import PDCart  # noqa: E402
-from torchvm.systems.cart import pd_cart_closed_loop  # noqa: E402
-from torchvm.tuning import TunerSettings, tune  # noqa: E402
+PAPER = {7: 0.55, 50: 3.93}
 
 
-SYSTEMS = {"pd_cart (framework)": pd_cart_closed_loop, "pd_cart_closed_form": PDCart}
+def build(case: str, count: int, device: str):
+    import torch
+
+    from torchvm.signals import sine_bank, sum_of_sines
+
+    if case == "laparoscopy":
+        from torchvm.systems.laparoscopy import RANGES, laparoscopy_system, table3_signals
+
+        if count == 7:
+            system = laparoscopy_system()
+            signals = table3_signals(system.channels, system.n_w)
+        else:
+            system = laparoscopy_system(scenario_count=count, seed=0, rcm_std=0.05)
+            signals = sum_of_sines(count, system.n_w, system.channels, RANGES, generator=torch.Generator().manual_seed(0))
+    else:
+        from torchvm.systems import PDCart
+        from torchvm.systems.cart import pd_cart_closed_loop
+
+        system = (PDCart if case == "pd_cart_closed_form" else pd_cart_closed_loop)(50.0, 5.0)
+        signals = sine_bank(count, 3, generator=torch.Generator().manual_seed(0))
+    return system.to(device), signals.to(device=device)
 
 
-def step_time(count: int, horizon: float, steps: int, system=PDCart) -> float:
-    """Median wall time [s] of one sampled tuning step with ``count`` scenarios."""
-    bank = sine_bank(count, 3, generator=torch.Generator().manual_seed(0))
-    res = tune(system(50.0, 5.0), bank, Metric(), Integrator(horizon=horizon), TunerSettings(steps=steps + 1),
-               progress=False)
-    t = [r["elapsed_s"] for r in res.history]
-    return statistics.median(b - a for a, b in zip(t[1:-1], t[2:]))
+def worker(spec: dict) -> dict:
+    """Run one case in this process; returns step times [s] and the peak memory [MB]."""
+    import torch
+
+    from torchvm import Integrator, Metric
+    from torchvm.rollout import rollout_costs
+
+    torch.set_default_dtype(torch.float64)
+    torch.set_num_threads(spec["threads"])
+    system, signals = build(spec["case"], spec["count"], spec["device"])
+    integrator = Integrator(method="rk4", dt=spec["dt"], horizon=spec["horizon"], fast=spec["fast"], gradient=spec["gradient"])
+    thetas = [p.theta for p in system.tunable.values()]
+    opt = torch.optim.Adam(thetas, lr=1e-3)
+    times = []
+    for _ in range(spec["steps"]):
+        if spec["device"] == "cuda":
+            torch.cuda.synchronize()
+        tic = time.perf_counter()
+        loss = rollout_costs(system, signals, Metric(), integrator).max()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if spec["device"] == "cuda":
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - tic)
+    return {"times": times, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
-def main(argv: list[str] | None = None) -> str:
+def run(spec: dict, cache: str) -> dict:
+    env = dict(os.environ, TORCHVM_CACHE=cache)
+    p = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)], capture_output=True, text=True, env=env)
+    if p.returncode != 0:
+        raise RuntimeError(f"worker {spec} failed:\n{p.stderr[-3000:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None) -> str:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--horizon", type=float, default=10.0, help="simulation horizon T [s]")
-    ap.add_argument("--steps", type=int, default=4, help="timed steps per count")
-    ap.add_argument("--counts", type=int, nargs="+", default=[7, 50, 500])
+    ap.add_argument("--quick", action="store_true", help="short horizons, small counts (a smoke test)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    ap.add_argument("--steps", type=int, default=4, help="steps per case (the first is reported apart)")
+    ap.add_argument("--eager-horizon", type=float, default=0.2, help="horizon [s] of the timed eager steps")
+    ap.add_argument("--gradient", default="adjoint", choices=["adjoint", "forward"])
+    ap.add_argument("--cases", nargs="+", default=["laparoscopy", "pd_cart", "pd_cart_closed_form"])
+    ap.add_argument("--counts", type=int, nargs="+", default=None)
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    lines = [f"PD cart, RK4 dt = 4 ms, T = {args.horizon:g} s, {args.threads} thread(s)", "",
-             f"| system | scenarios | time per step [s] | ratio vs {args.counts[0]} |", "|---|---:|---:|---:|"]
-    for name, system in SYSTEMS.items():
-        times = {n: step_time(n, args.horizon, args.steps, system) for n in args.counts}
-        base = times[args.counts[0]]
-        lines += [f"| {name} | {n} | {t:.3f} | {t / base:.2f} |" for n, t in times.items()]
-    text = "\n".join(lines)
+    if args.worker:
+        print(json.dumps(worker(json.loads(args.worker))))
+        return ""
+    counts = args.counts or ([7, 50] if args.quick else [7, 50, 500])
+    lines = [
+        f"Seconds per optimisation step (rollout + gradient ({args.gradient}) + Adam), RK4; "
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {args.threads} thread(s), device {args.device}",
+        "",
+        "| system | scenarios | T [s] | path | first step, cold cache | first step, warm cache | steady step | peak memory [MB] | vs paper |",
+        "|---|---:|---:|---|---:|---:|---:|---:|---:|",
+    ]
+    warm_cache = tempfile.mkdtemp(prefix="torchvm-bench-")
+    for case in args.cases:
+        horizon, dt = (5.0, 2e-3) if case == "laparoscopy" else (10.0, 4e-3)
+        if args.quick:
+            horizon = 0.5 if case == "laparoscopy" else 1.0
+        for count in counts:
+            base = dict(case=case, count=count, threads=args.threads, device=args.device, dt=dt, gradient=args.gradient)
+            rows = []
+            if args.device == "cpu":
+                with tempfile.TemporaryDirectory(prefix="torchvm-cold-") as cold:
+                    first = run({**base, "fast": True, "horizon": horizon, "steps": 1}, cold)
+                warm = run({**base, "fast": True, "horizon": horizon, "steps": args.steps}, warm_cache)
+                warm = run({**base, "fast": True, "horizon": horizon, "steps": args.steps}, warm_cache)  # cache filled now
+                rows.append(("fast", first["times"][0], warm["times"][0], statistics.median(warm["times"][1:]), warm["peak_mb"], ""))
+            short = min(args.eager_horizon, horizon)
+            eager = run({**base, "fast": False, "horizon": short, "steps": max(2, args.steps // 2)}, warm_cache)
+            scale = horizon / short
+            note = " (scaled)" if scale != 1 else ""
+            rows.append(("eager", eager["times"][0] * scale, None, statistics.median(eager["times"][1:]) * scale,
+                         eager["peak_mb"], note))
+            for path, cold_t, warm_t, steady, peak, note in rows:
+                paper = f"{steady / PAPER[count]:.3f}× of {PAPER[count]} s" if case == "laparoscopy" and count in PAPER else "-"
+                warm_s = "-" if warm_t is None else f"{warm_t:.3f}"
+                lines.append(f"| {case} | {count} | {horizon:g} | {path} | {cold_t:.3f}{note} | {warm_s} | {steady:.3f}{note} | "
+                             f"{peak:.0f} | {paper} |")
+            print(lines[-len(rows):][0], flush=True)
+    text = "\n".join(lines) + "\n"
     print(text)
+    if args.out:
+        from torchvm.io import write_atomic
+
+        write_atomic(args.out, text.encode())
     return text
 
 

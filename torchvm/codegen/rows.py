@@ -77,7 +77,7 @@ def compile_rows(fn: Callable[..., Tensor | tuple[Tensor, ...]], sizes: Sequence
     from torch.fx.experimental.proxy_tensor import make_fx
 
     example = [torch.zeros(1, n, dtype=torch.float64) for n in sizes]
-    gm = make_fx(fn, tracing_mode="fake", _allow_non_fake_inputs=True)(*example)
+    gm = make_fx(lambda *rows: fn(*rows), tracing_mode="fake", _allow_non_fake_inputs=True)(*example)
     program = Program()
     inputs = [np.array([[program.input((a, j)) for j in range(n)]], dtype=object) for a, n in enumerate(sizes)]
     out = lower(gm, inputs, program)

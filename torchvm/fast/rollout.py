@@ -25,6 +25,7 @@ from torch import Tensor, nn
 from ..metrics import Metric
 from ..signals import Sines
 from ..system import scenario_buffers
+from ..codegen.cpp import LANES
 from .kernel import SCHEMES, Kernel, compile_kernel
 from .program import Unavailable, trace_rhs
 
@@ -189,6 +190,29 @@ def final_state(system: nn.Module, signals: Sines, metric: Metric, integrator, z
     theta = _parameter_rows(system, B, thetas)
     return _Rollout.apply(kernel, grid, integrator.bound, integrator.gradient, z0, theta, _signal_rows(signals),
                           _row_constants(system, B, repeats))
+
+
+@torch.no_grad()
+def states(system: nn.Module, signals: Sines, metric: Metric, integrator, z0: Tensor) -> Tensor | None:
+    """The augmented states at every point of the time grid, ``(N + 1, B, n_z)`` (no gradients);
+    ``None`` where the fast path does not apply."""
+    if not applies(system, integrator) or system in _REFUSED:
+        return None
+    n_x = z0.shape[-1] - metric.n_states
+    try:
+        kernel = kernel_for(system, metric, signals.amplitude.shape[1], integrator.method, n_x)
+    except Unavailable as exc:
+        _REFUSED[system] = str(exc)
+        return None
+    B = z0.shape[0]
+    grid = time_grid(integrator.horizon, integrator.dt)
+    theta, sig, rc = _parameter_rows(system, B, None), _signal_rows(signals), _row_constants(system, B, 1)
+    storage = kernel.state_storage(B, grid.shape[0] - 1)
+    _, fail, bad = kernel.forward(grid, z0, theta, sig, rc, integrator.bound, storage, torch.get_num_threads())
+    _raise_for(kernel, grid, integrator.bound, z0, theta, sig, rc, fail, bad)
+    lanes = storage.numel() // (grid.shape[0] * kernel.rhs.n_z * -(-B // LANES))
+    blocks = storage.view(grid.shape[0], -1, kernel.rhs.n_z, lanes)
+    return blocks.permute(0, 1, 3, 2).reshape(grid.shape[0], -1, kernel.rhs.n_z)[:, :B].clone()
 
 
 def parameter_rows(system: nn.Module, thetas: dict[str, Tensor]) -> Tensor:

@@ -52,7 +52,7 @@ class Joint:
 
     ``origin`` is the 4×4 transform from the parent-link frame to the joint frame (at q = 0);
     ``axis`` is expressed in the joint frame. ``type`` is one of revolute, continuous, prismatic,
-    fixed.
+    fixed. ``lower``/``upper`` are the position limits and ``effort`` the largest torque/force.
     """
 
     name: str
@@ -63,6 +63,7 @@ class Joint:
     axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
     lower: float = -math.inf
     upper: float = math.inf
+    effort: float = math.inf
 
 
 @dataclass(frozen=True)
@@ -89,7 +90,8 @@ class RigidBodyModel(nn.Module):
     (body frame), ``inertia`` (n,3,3) about the com in body axes, fixed children merged;
     ``link_R`` (L,3,3), ``link_p`` (L,3) pose of every link frame in its body frame;
     ``ancestors`` (n,n) with ``ancestors[i, j] = 1`` iff body j is body i or one of its ancestors;
-    ``lower``/``upper`` (n,) joint limits (±inf when absent).
+    ``lower``/``upper`` (n,) joint limits (±inf when absent); ``effort`` (n,) the largest joint
+    torque/force (inf when absent).
 
     Precomputed for the batched kinematics: the local transform of body i in its parent body,
     as a 4×4 homogeneous matrix, is ``joint_T0 + sin(q) joint_Tsin + (1 − cos(q)) joint_Tvers
@@ -241,7 +243,7 @@ def build_model(
     tree_R, tree_p = np.zeros((n, 3, 3)), np.zeros((n, 3))
     axis = np.zeros((n, 3))
     parents = [-1] * n
-    lower, upper = np.full(n, -np.inf), np.full(n, np.inf)
+    lower, upper, effort = np.full(n, -np.inf), np.full(n, np.inf), np.full(n, np.inf)
     for j in walk:
         b, Rb, pb = links[j.parent]
         Rj, pj = np.asarray(j.origin, dtype=float)[:3, :3], np.asarray(j.origin, dtype=float)[:3, 3]
@@ -256,6 +258,7 @@ def build_model(
         tree_R[i], tree_p[i], axis[i], parents[i] = R, p, a / np.linalg.norm(a), b
         if j.type != "continuous":
             lower[i], upper[i] = j.lower, j.upper
+        effort[i] = j.effort
         links[j.child] = (i, np.eye(3), np.zeros(3))
 
     parts: list[list[tuple[float, np.ndarray, np.ndarray]]] = [[] for _ in range(n)]
@@ -299,6 +302,7 @@ def build_model(
         ancestors=anc,
         lower=lower,
         upper=upper,
+        effort=effort,
     )
     return RigidBodyModel(
         name=name,

@@ -417,9 +417,10 @@ def _read_numbers(path: Path, joint_els, link_els) -> tuple[list[Joint], dict[st
         axis = np.array([1.0, 0.0, 0.0]) if j.axis is None else np.asarray(j.axis, dtype=float)
         if np.abs(axis).max() > 0:  # scaled so that normalising it cannot overflow
             axis = axis / np.abs(axis).max()
-        lower, upper = -math.inf, math.inf
+        lower, upper, effort = -math.inf, math.inf, math.inf
         if j.limit is not None:  # URDF: an absent lower or upper limit is 0
             lower, upper = float(j.limit.lower or 0.0), float(j.limit.upper or 0.0)
+            effort = float(j.limit.effort) if j.limit.effort is not None else math.inf
         joints.append(
             Joint(
                 name=j.name,
@@ -430,6 +431,7 @@ def _read_numbers(path: Path, joint_els, link_els) -> tuple[list[Joint], dict[st
                 axis=tuple(float(a) for a in axis),
                 lower=lower,
                 upper=upper,
+                effort=effort,
             )
         )
     inertials = {}
