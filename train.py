@@ -17,8 +17,10 @@ from __future__ import annotations
 
 import itertools
 import logging
+import os
 import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import hydra
@@ -30,6 +32,7 @@ from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from torchvm import distributed
 from torchvm.config import (
     Config,
     ConfigError,
@@ -132,6 +135,7 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
         log.info("%s: %s", config.name, config.note)
     system, scenarios, metric = build(config)
     fingerprint = {k: v for k, v in config_dict.items() if k not in RUNTIME_KEYS}
+    out = Path(distributed.broadcast_object(str(out)))  # every rank reads rank 0's checkpoint; only rank 0 writes
     result = tune(
         system,
         scenarios,
@@ -142,8 +146,10 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
         checkpoint=out / "checkpoint.pt",
         resume=config.resume,
         fingerprint=fingerprint,
-        progress=config.progress,
+        progress=config.progress and distributed.is_writer(),
     )
+    if not distributed.is_writer():
+        return {}
     write_history_csv(result.history, out / "history.csv")
     torch.save(result.signals.to_dict(), out / "scenarios.pt")
     doc = save_tuned_params(
@@ -194,6 +200,7 @@ def _remove_if_empty(out: Path) -> None:
 
 @hydra.main(version_base=None, config_path="configs", config_name="config")
 def main(cfg: DictConfig) -> float:
+    distributed.init_from_environment()
     out = Path(HydraConfig.get().runtime.output_dir)
     try:
         config_dict = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
@@ -206,11 +213,23 @@ def main(cfg: DictConfig) -> float:
     except DivergenceError as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(3)
+    if not doc:  # a rank other than 0 of a distributed run
+        return float("nan")
     params = ", ".join(f"{n} = {p['value']:.6g} {p['unit']}" for n, p in doc["parameters"].items())
     log.info("cost %.6g over %d scenarios; %s; written to %s", doc["cost"], doc["scenarios"], params, out)
     return doc["cost"]
 
 
+def _other_rank_arguments(argv: list[str]) -> list[str]:
+    """Under ``torchrun``, ranks other than 0 keep hydra's files out of the run folder (rank 0's)."""
+    if int(os.environ.get("RANK", "0")) == 0:
+        return argv
+    scratch = tempfile.mkdtemp(prefix=f"torchvm-rank{os.environ['RANK']}-")
+    return [a for a in argv if not a.startswith(("hydra.run.dir=", "hydra.sweep.dir="))] + [
+        f"hydra.run.dir={scratch}", "hydra.output_subdir=null", "hydra/job_logging=disabled"]
+
+
 if __name__ == "__main__":
     preflight(sys.argv[1:])
+    sys.argv = [sys.argv[0], *_other_rank_arguments(sys.argv[1:])]
     main()

@@ -76,10 +76,11 @@ def scenario_buffers(system: nn.Module) -> dict[str, Tensor]:
 def select_scenarios(system: nn.Module, rows) -> nn.Module:
     """A copy of ``system`` whose per-scenario buffers keep only ``rows`` (indices, a slice or a
     boolean mask): the same system for a subset of its scenarios (``system`` itself if it has no
-    per-scenario data)."""
+    per-scenario data). The copy shares the parameters (and the other buffers) with ``system``."""
     if not scenario_buffers(system):
         return system
-    new = copy.deepcopy(system)
+    shared = {id(t): t for t in list(system.parameters()) + list(system.buffers())}  # shared, not copied
+    new = copy.deepcopy(system, memo=shared)
     for module in new.modules():
         for name in getattr(module, "_scenario_buffers", ()):
             module._buffers[name] = module._buffers[name][rows].clone()

@@ -33,11 +33,13 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
+from torchvm import distributed
 from torchvm.components import PositiveParameter
 from torchvm.io import write_atomic
 from torchvm.metrics import Metric
 from torchvm.rollout import DivergenceError, Integrator, rollout_costs, tunable_thetas
 from torchvm.signals import Sines, random_sine_parameters, sines_from_parameters
+from torchvm.system import select_scenarios
 
 __all__ = [
     "AdversarySettings",
@@ -45,6 +47,7 @@ __all__ = [
     "TuningResult",
     "soft_limit_penalty",
     "worst_case",
+    "all_costs",
     "find_worst_signal",
     "tune",
     "save_atomic",
@@ -194,6 +197,30 @@ def worst_case(costs: Tensor, kind: str = "hard", temperature: float = 0.01) -> 
     return temperature * torch.logsumexp(costs / temperature, 0)
 
 
+def all_costs(system: nn.Module, signals: Sines, metric: Metric, integrator: Integrator,
+              local_system: nn.Module | None = None) -> Tensor:
+    """Costs ``(B,)`` of every scenario; with a process group each rank simulates its shard
+    (on ``local_system``: ``system`` restricted to the shard's scenarios) and the costs are gathered
+    (this rank's entries differentiable). A divergence in any shard is raised on every rank."""
+    rank, size = distributed.world()
+    if size == 1:
+        return rollout_costs(system, signals, metric, integrator)
+    rows = distributed.shard(signals.batch)
+    local, status = signals.amplitude.new_zeros(0), None
+    if rows.stop > rows.start:
+        try:
+            local = rollout_costs(local_system if local_system is not None else system, signals[rows], metric, integrator)
+        except DivergenceError as e:
+            status = (e.time, e.scenario + rows.start, e.detail)
+    statuses = [None] * size
+    torch.distributed.all_gather_object(statuses, status)
+    failed = sorted(st for st in statuses if st is not None)
+    if failed:
+        t, scenario, detail = failed[0]
+        raise DivergenceError(scenario, t, detail)
+    return torch.cat(distributed.gather(local, signals.batch))
+
+
 @contextlib.contextmanager
 def frozen(module: nn.Module) -> Iterator[None]:
     """Temporarily stop gradients to the parameters of ``module``."""
@@ -225,8 +252,13 @@ def find_worst_signal(
         omega = random_sine_parameters(settings.candidates, n_w, settings.frequency_max, generator, dtype)
         if settings.candidates > settings.restarts:
             with torch.no_grad():
-                costs = rollout_costs(system, sines_from_parameters(omega), metric, integrator)
+                costs = all_costs(system, sines_from_parameters(omega), metric, integrator)
             omega = omega[costs.argsort(descending=True)[: settings.restarts]]
+        rows = distributed.shard(omega.shape[0])  # with a process group, each rank refines its share
+        everyone = omega
+        omega = omega[rows]
+        if omega.shape[0] == 0:
+            omega = everyone[:1]  # a rank without a share keeps the collectives in step
         omega = omega.clone().requires_grad_(True)
         opt = torch.optim.Adam([omega], lr=settings.lr)
         best_cost = torch.full((omega.shape[0],), -math.inf, dtype=dtype)
@@ -241,6 +273,12 @@ def find_worst_signal(
             opt.step()
             with torch.no_grad():
                 omega[:, 0].clamp_(settings.frequency_min, settings.frequency_max)
+    if distributed.world()[1] > 1:
+        count = everyone.shape[0]
+        if rows.stop == rows.start:
+            best_cost, best_omega = best_cost[:0], best_omega[:0]
+        best_cost = torch.cat(distributed.gather(best_cost, count))
+        best_omega = torch.cat(distributed.gather(best_omega, count))
     i = int(best_cost.argmax())
     return best_omega[i : i + 1], float(best_cost[i])
 
@@ -324,13 +362,14 @@ class _Run:
     fingerprint: dict | None
     seed: int
     t_start: float
+    _local: nn.Module | None = None
 
     def elapsed(self) -> float:
         return time.perf_counter() - self.t_start
 
     def save(self) -> None:
-        """Checkpoint the current state (atomic write)."""
-        if self.checkpoint_path is None:
+        """Checkpoint the current state (atomic write; rank 0 only with a process group)."""
+        if self.checkpoint_path is None or not distributed.is_writer():
             return
         st = self.state
         st.elapsed = self.elapsed()
@@ -355,7 +394,15 @@ class _Run:
 
     def costs(self, grad: bool = True) -> Tensor:
         with torch.set_grad_enabled(grad):
-            return rollout_costs(self.system, self.state.signals, self.metric, self.integrator)
+            return all_costs(self.system, self.state.signals, self.metric, self.integrator, self.local_system())
+
+    def local_system(self) -> nn.Module | None:
+        """The system restricted to this rank's scenarios (``None`` without a process group)."""
+        if distributed.world()[1] == 1:
+            return None
+        if self._local is None:
+            self._local = select_scenarios(self.system, distributed.shard(self.state.signals.batch))
+        return self._local
 
     def diverged(self, e: DivergenceError, where: str) -> DivergenceError:
         """Checkpoint the last good state and describe where the rollout diverged."""
@@ -373,11 +420,14 @@ class _Run:
                 raise self.diverged(e, f"controller step {st.step}, round {st.round}") from None
             worst = costs.detach().max()
             penalty = soft_limit_penalty(self.system.tunable, s.limits, s.limit_weight)
-            loss = worst_case(costs, s.max, s.temperature) + penalty
+            smooth = worst_case(costs, s.max, s.temperature)
+            loss = smooth + penalty
             self.row("controller", worst_cost=float(worst), worst_scenario=int(costs.detach().argmax()),
                      penalty=float(penalty.detach()), loss=float(loss.detach()))
             self.opt.zero_grad()
-            loss.backward()
+            # the penalty's gradient enters once: on rank 0 when the gradients are summed over ranks
+            (smooth + penalty if distributed.is_writer() else smooth).backward()
+            distributed.sum_gradients(list(tunable_thetas(self.system).values()))
             self.opt.step()
             st.step += 1
             st.phase_step += 1
