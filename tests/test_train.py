@@ -121,10 +121,11 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
     assert ha == hb and len(ha) == 61
 
 
-def test_multirun_sweep(tmp_path):
+@pytest.mark.parametrize("launcher", [[], ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"]], ids=["basic", "joblib"])
+def test_multirun_sweep(tmp_path, launcher):
     sweep = tmp_path / "sweep"
-    rc, _, err = train(["-m", "scenarios.count=2,3", "tuner.steps=2", f"hydra.sweep.dir={sweep}", "integrator.horizon=0.2",
-                        "progress=false", "figures=false"], tmp_path)
+    rc, _, err = train(["-m", *launcher, "scenarios.count=2,3", "tuner.steps=2", f"hydra.sweep.dir={sweep}",
+                        "integrator.horizon=0.2", "progress=false", "figures=false"], tmp_path)
     assert rc == 0, err
     counts = sorted(json.loads((sweep / d / "tuned_params.json").read_text())["scenarios"] for d in ("0", "1"))
     assert counts == [2, 3]
