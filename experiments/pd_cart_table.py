@@ -1,13 +1,17 @@
 """PD cart experiments of the paper (Sec. VI.A): Table I and the cost landscapes (Figs. 9-11).
 
-    python experiments/pd_cart_table.py            # full runs (hours on 2 CPU cores), reuses finished runs
-    python experiments/pd_cart_table.py --quick    # tiny settings, for the tests (~30 s)
+    python experiments/pd_cart_table.py            # full runs, reuses finished runs
+    python experiments/pd_cart_table.py --quick    # tiny settings and the seed-0 runs only, for the tests
 
-Runs ``train.py`` for each experiment (hydra ``experiment=...``) into ``OUT/runs/<name>``
-(skipped when its ``tuned_params.json`` exists; an unfinished run is resumed), then writes
+Every run tunes the framework-built cart (``system=pd_cart``, on the fast path): the sampled banks of
+24, 40, 80 and 400 sinusoids with five seeds each (the seed draws the directions of the sinusoids),
+the 24 and 40 banks once more with the paper's Adam step (1.0), and the adversarial L2 and L-inf
+runs with the paper's 500 ascent iterations per search. ``train.py`` runs each experiment (hydra
+``experiment=...``) into ``OUT/runs/<name>`` (skipped when its ``tuned_params.json`` exists; an
+unfinished run is resumed), then this writes
 
-- ``OUT/table.md``: cost, k, b of every run beside the paper's Table I, the true H-infinity norm
-  (python-control) at each tuned point and the true optimum;
+- ``OUT/table.md``: cost, k, b of the seed-0 runs beside the paper's Table I, the true H-infinity
+  norm (python-control) at each tuned point and the true optimum; the spread over seeds;
 - ``OUT/landscape_<name>.png``: the estimated worst-case cost over a log-spaced (k, b) grid with
   the run's final scenario set and the optimiser's path, beside the true H-infinity landscape.
 """
@@ -30,7 +34,7 @@ sys.path.insert(0, str(ROOT))
 
 from torchvm.baselines import pd_cart_hinf, pd_cart_hinf_landscape, pd_cart_hinf_optimum  # noqa: E402
 from torchvm.config import build_metric, parse_config  # noqa: E402
-from torchvm.systems import PDCart  # noqa: E402
+from torchvm.systems.cart import pd_cart_closed_loop  # noqa: E402
 from torchvm.rollout import parameter_sweep  # noqa: E402
 from torchvm.signals import Sines  # noqa: E402
 
@@ -57,14 +61,21 @@ class Run:
         return "linf" not in self.experiment
 
 
+SEEDS = (0, 1, 2, 3, 4)
+PAPER_SAMPLED = {24: (4.9681, 231.11, 48.51), 40: (4.9675, 230.91, 48.56), 80: (4.9299, 259.91, 47.61),
+                 400: (4.9692, 254.18, 48.26)}
 RUNS = (
-    Run("l2_sampled_24", "24 Scenarios", "pd_cart_l2_sampled", ("scenarios.count=24",), (4.9681, 231.11, 48.51)),
-    Run("l2_sampled_40", "40 Scenarios", "pd_cart_l2_sampled", ("scenarios.count=40",), (4.9675, 230.91, 48.56)),
-    Run("l2_sampled_80", "80 Scenarios", "pd_cart_l2_sampled", ("scenarios.count=80",), (4.9299, 259.91, 47.61)),
-    Run("l2_sampled_400", "400 Scenarios", "pd_cart_l2_sampled", ("scenarios.count=400",), (4.9692, 254.18, 48.26)),
+    *(Run(f"l2_sampled_{n}" + (f"_seed{s}" if s else ""), f"{n} Scenarios" + (f" (seed {s})" if s else ""),
+          "pd_cart_l2_sampled", (f"scenarios.count={n}", f"seed={s}"), PAPER_SAMPLED[n] if not s else None)
+      for n in PAPER_SAMPLED for s in SEEDS),
+    # the paper's Adam step (footnote: 1.0) instead of 0.05, for the small banks
+    *(Run(f"l2_sampled_{n}_paper_step", f"{n} Scenarios, Adam step 1.0", "pd_cart_l2_sampled",
+          (f"scenarios.count={n}", "seed=0", "tuner.lr=1.0"), None) for n in (24, 40)),
     Run("l2_adversarial", "Adversarial", "pd_cart_l2_adversarial", (), (5.4942, 244.24, 49.63)),
     Run("linf_adversarial", "Adversarial (L-inf cost)", "pd_cart_linf_adversarial", (), None),
 )
+#: The runs of the main table (seed 0 of each experiment); the others measure the spread.
+MAIN = [r for r in RUNS if "_seed" not in r.name and "paper_step" not in r.name]
 
 QUICK = ("integrator.horizon=0.3", "tuner.steps=2", "tuner.lr=0.2")
 QUICK_ADVERSARY = ("tuner.adversary.rounds=1", "tuner.adversary.iterations=2", "tuner.adversary.candidates=4",
@@ -72,23 +83,15 @@ QUICK_ADVERSARY = ("tuner.adversary.rounds=1", "tuner.adversary.iterations=2", "
 
 
 def _commands(out: Path, runs: list[Run], quick: bool) -> list[tuple[str, list[str]]]:
-    """``train.py`` command lines for ``runs``; runs of one experiment that differ in a single
-    ``key=value`` override (the sampled sweep) share one hydra multirun (one process)."""
+    """One ``train.py`` command line per run (the runs' own folders; unfinished ones resume)."""
     train = [sys.executable, str(ROOT / "train.py")]
-    common = ["progress=false", "resume=true"]
-    cmds, sweeps = [], {}
+    cmds = []
     for r in runs:
         extra = [*QUICK, *(QUICK_ADVERSARY if r.adversarial else ())] if quick else []
-        if len(r.overrides) == 1 and r.name.endswith(r.overrides[0].split("=")[1]):
-            key, value = r.overrides[0].split("=")
-            sweeps.setdefault((r.experiment, key, r.name[: -len(value)], tuple(extra)), []).append((r.name, value))
-        else:
-            args = [f"experiment={r.experiment}", *r.overrides, f"hydra.run.dir={out / 'runs' / r.name}", *common, *extra]
-            cmds.append((r.name, train + args))
-    for (experiment, key, prefix, extra), members in sweeps.items():
-        args = ["-m", f"experiment={experiment}", f"{key}={','.join(v for _, v in members)}",
-                f"hydra.sweep.dir={out / 'runs'}", f"hydra.sweep.subdir={prefix}${{{key}}}", *common, *extra]
-        cmds.insert(0, (", ".join(n for n, _ in members), train + args))
+        overrides = [o for o in r.overrides if not (quick and o.startswith("tuner.lr"))]
+        args = [f"experiment={r.experiment}", *overrides, f"hydra.run.dir={out / 'runs' / r.name}", "progress=false",
+                "resume=true", *extra]
+        cmds.append((r.name, train + args))
     return cmds
 
 
@@ -131,7 +134,8 @@ def load_run(run: Run, d: Path) -> RunResult:
 
 
 def table(results: list[RunResult], optimum: tuple[float, float, float]) -> str:
-    """Markdown table beside the paper's Table I, plus the accuracy checks of the adversarial L2 run."""
+    """Markdown: the main runs beside the paper's Table I, the spread over seeds of the sampled runs
+    and the runs with the paper's Adam step, and the accuracy checks of the adversarial L2 run."""
     h_opt, k_opt, b_opt = optimum
     lines = [
         "| Run | Scenarios | Cost (estimated) | k [N/m] | b [N s/m] | True H-inf at (k, b) | vs. H-inf optimum "
@@ -140,7 +144,8 @@ def table(results: list[RunResult], optimum: tuple[float, float, float]) -> str:
         f"| True gain (H-inf optimum, python-control) | - | {h_opt:.4f} | {k_opt:.2f} | {b_opt:.2f} | {h_opt:.4f} | - "
         f"| {PAPER_TRUE_GAIN[0]:.4f} | {PAPER_TRUE_GAIN[1]:.2f} | {PAPER_TRUE_GAIN[2]:.2f} |",
     ]
-    for r in results:
+    by_name = {r.run.name: r for r in results}
+    for r in (by_name[m.name] for m in MAIN if m.name in by_name):
         true = pd_cart_hinf(r.k, r.b)
         paper = r.run.paper
         pc = " | ".join(f"{v:.4f}" if i == 0 else f"{v:.2f}" for i, v in enumerate(paper)) if paper else "- | - | -"
@@ -148,6 +153,22 @@ def table(results: list[RunResult], optimum: tuple[float, float, float]) -> str:
         lines.append(f"| {r.run.label} | {r.scenarios} | {r.cost:.4f} | {r.k:.2f} | {r.b:.2f} | {true:.4f} | {rel} | {pc} |")
     lines += ["", f"Paper's true-gain point (k, b) = ({PAPER_TRUE_GAIN[1]}, {PAPER_TRUE_GAIN[2]}) has true H-inf norm "
               f"{pd_cart_hinf(PAPER_TRUE_GAIN[1], PAPER_TRUE_GAIN[2]):.4f} (its 5.5362 equals the feedthrough ||D||)."]
+    spread = ["", "Sampled runs over seeds (the seed draws the directions η of the sinusoids; the frequencies are fixed):", "",
+              "| Scenarios | seeds | k [N/m] min–max | b [N s/m] min–max | true H-inf vs optimum: each seed | mean |",
+              "|---:|---:|---|---|---|---:|"]
+    for n in PAPER_SAMPLED:
+        group = [by_name[r.name] for r in RUNS if r.name.startswith(f"l2_sampled_{n}") and "paper_step" not in r.name
+                 and r.name in by_name]
+        if not group:
+            continue
+        rel = [100 * (pd_cart_hinf(g.k, g.b) / h_opt - 1) for g in group]
+        spread.append(f"| {n} | {len(group)} | {min(g.k for g in group):.1f}–{max(g.k for g in group):.1f} | "
+                      f"{min(g.b for g in group):.1f}–{max(g.b for g in group):.1f} | "
+                      f"{', '.join(f'{x:+.1f} %' for x in rel)} | {np.mean(rel):+.1f} % |")
+    for r in (by_name[m.name] for m in RUNS if "paper_step" in m.name and m.name in by_name):
+        true = pd_cart_hinf(r.k, r.b)
+        spread.append(f"| {r.run.label} | 1 | {r.k:.1f} | {r.b:.1f} | {100 * (true / h_opt - 1):+.1f} % | - |")
+    lines += spread
     for r in results:
         if r.run.adversarial and r.run.l2:
             true = pd_cart_hinf(r.k, r.b)
@@ -171,9 +192,8 @@ def grid(quick: bool, n: int | None = None) -> tuple[np.ndarray, np.ndarray]:
 def estimated_landscape(r: RunResult, ks: np.ndarray, bs: np.ndarray) -> np.ndarray:
     """Worst case over the run's final scenario set at every grid point, shape ``(len(ks), len(bs))``."""
     cfg = parse_config(r.config)
-    # the vectorised closed form of the cart evaluates every grid point in one batch; it equals the
-    # framework-built cart (tests/test_cart_framework.py)
-    system = PDCart()
+    # every grid point is one row of a single fast rollout of the framework-built cart
+    system = pd_cart_closed_loop()
     metric = build_metric(cfg.metric, system)
     kk, bb = np.meshgrid(ks, bs, indexing="ij")
     thetas = {
@@ -238,7 +258,8 @@ def main(argv: list[str] | None = None) -> str:
     ap.add_argument("--runs", nargs="*", default=None, help="subset of run names")
     args = ap.parse_args(argv)
 
-    dirs = run_all(args.out, args.quick, args.jobs, args.runs)
+    names = args.runs or ([r.name for r in MAIN] if args.quick else None)
+    dirs = run_all(args.out, args.quick, args.jobs, names)
     results = [load_run(r, dirs[r.name]) for r in RUNS if r.name in dirs]
     optimum = pd_cart_hinf_optimum(starts=((237.68, 50.0),) if args.quick else ((237.68, 50.0), (100.0, 20.0)))
     text = table(results, optimum)
@@ -246,8 +267,9 @@ def main(argv: list[str] | None = None) -> str:
     ks, bs = grid(args.quick, args.grid)
     true = pd_cart_hinf_landscape(ks, bs)
     for r in results:
-        est = cached_landscape(args.out / f"landscape_{r.run.name}.npz", dirs[r.run.name], r, ks, bs)
-        plot_landscape(r, ks, bs, est, true, optimum, args.out / f"landscape_{r.run.name}.png")
+        if r.run in MAIN:
+            est = cached_landscape(args.out / f"landscape_{r.run.name}.npz", dirs[r.run.name], r, ks, bs)
+            plot_landscape(r, ks, bs, est, true, optimum, args.out / f"landscape_{r.run.name}.png")
     print(text)
     return text
 

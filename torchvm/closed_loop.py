@@ -29,7 +29,7 @@ from .coordinates import Coordinate, MechanismState, mechanism_state
 from .rigid.dynamics import forward_dynamics, kinetic_energy
 from .system import register_scenario_buffer
 
-__all__ = ["Channel", "Output", "ClosedLoop", "CHANNEL_KINDS"]
+__all__ = ["Channel", "Output", "ClosedLoop", "EnergyAudit", "CHANNEL_KINDS"]
 
 CHANNEL_KINDS = ("force", "q_noise", "qd_noise", "reference")
 _ZERO_GRAVITY = (0.0, 0.0, 0.0)
@@ -330,3 +330,29 @@ class ClosedLoop(nn.Module):
         xdot, _ = self.dynamics(t, x, w, w_dot)
         supplied, dissipated = self.power_balance(t, x, w, w_dot)
         return torch.cat((xdot, supplied.unsqueeze(-1), dissipated.unsqueeze(-1)), -1)
+
+
+class EnergyAudit(nn.Module):
+    """A closed loop with two more states, the supplied and the dissipated energy
+    (``∫P_supplied``, ``∫P_dissipated``, see :meth:`ClosedLoop.audit_dynamics`): itself a closed-loop
+    system, so any rollout of it — the fast path included — is an energy audit of the loop.
+
+    After a rollout to ``x_a(T)``: ``storage(T) − storage(0) = x_a[-2] − x_a[-1]`` up to the
+    integration error, and ``≤ x_a[-2]`` (passivity)."""
+
+    def __init__(self, loop: ClosedLoop):
+        super().__init__()
+        self.loop = loop
+        self.n_w, self.n_y, self.channels, self.uses_input_rate = loop.n_w, loop.n_y, loop.channels, loop.uses_input_rate
+
+    @property
+    def tunable(self) -> dict[str, PositiveParameter]:
+        return self.loop.tunable
+
+    def initial_state(self, batch: int) -> Tensor:
+        x0 = self.loop.initial_state(batch)
+        return torch.cat((x0, x0.new_zeros(batch, 2)), -1)
+
+    def dynamics(self, t: Tensor, xa: Tensor, w: Tensor | None = None, w_dot: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        _, y = self.loop.dynamics(t, xa[..., : self.loop.n_x], w, w_dot)
+        return self.loop.audit_dynamics(t, xa, w, w_dot), y

@@ -154,11 +154,30 @@ class ControllerRuntime:
         n_r, n_c = self.n_r, self.n_c
         with torch.no_grad():
             kernel = compile_rows(self._step_fn, [n_r, n_r, n_c, n_c, 3, 3], "the control step")
+        self._rows = kernel
         ins = [np.zeros(k) for k in kernel.sizes_in]
         outs = [np.zeros(max(int(np.prod(s)), 1)) for s in kernel.shapes_out]
         in_ptrs = (ctypes.c_void_p * len(ins))(*[a.ctypes.data for a in ins])
         out_ptrs = (ctypes.c_void_p * len(outs))(*[a.ctypes.data for a in outs])
         return kernel.lib.tvm_rows, ins, outs, in_ptrs, out_ptrs
+
+    def step_batch(self, q: Tensor, qd: Tensor, qc: Tensor, qcd: Tensor, reference: Tensor | None = None,
+                   reference_rate: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """One period for a batch of robots with explicit virtual-structure states (simulation of
+        many plants): ``(τ clamped (B, n_r), q_c⁺, q̇_c⁺, clamped (B, n_r) bool)``. Raises
+        ``FloatingPointError`` for a non-finite result."""
+        B = q.shape[0]
+        r = q.new_zeros(B, 3) if reference is None else reference
+        rd = q.new_zeros(B, 3) if reference_rate is None else reference_rate
+        if self.compiled:
+            tau, qc_next, qcd_next = self._rows(q, qd, qc, qcd, r, rd)
+        else:
+            with torch.no_grad():
+                tau, qc_next, qcd_next = self._step_fn(q, qd, qc, qcd, r, rd)
+        if not (torch.isfinite(tau).all() and torch.isfinite(qc_next).all() and torch.isfinite(qcd_next).all()):
+            raise FloatingPointError("non-finite control torque in a batch step")
+        effort = torch.as_tensor(self.effort, dtype=tau.dtype)
+        return tau.clamp(-effort, effort), qc_next.reshape(B, self.n_c), qcd_next.reshape(B, self.n_c), tau.abs() > effort
 
     # ------------------------------------------------------------------------------ running
     def stored_energy(self, q, qd, qc=None, qcd=None) -> float:

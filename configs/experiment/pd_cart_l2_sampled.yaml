@@ -1,7 +1,7 @@
 # @package _global_
 # Paper Sec. VI.A, Fig. 9 / Table I: L2 cost, sampled sinusoids (sweep scenarios.count=24,40,80,400).
 defaults:
-  - override /system: pd_cart_closed_form
+  - override /system: pd_cart
   - override /scenarios: sine_bank
   - override /metric: l2
   - override /integrator: rk4

@@ -1,7 +1,7 @@
 # @package _global_
 # Paper Sec. VI.A, Fig. 11: L-infinity cost, adversarial scenarios starting from 3 random signals.
 defaults:
-  - override /system: pd_cart_closed_form
+  - override /system: pd_cart
   - override /scenarios: random_sines
   - override /metric: linf
   - override /integrator: rk4
@@ -15,7 +15,7 @@ tuner:
   steps: 30
   adversary:
     rounds: 19
-    iterations: 30
+    iterations: 500    # the paper's 500 Adam iterations per search
     candidates: 256
     restarts: 4
     patience: 3      # stop after 3 rounds in a row without growth of the worst case

@@ -1,0 +1,249 @@
+"""Laparoscopy experiments of the paper (Sec. VI.B–C, VII): the optimal virtual instrument.
+
+    python experiments/laparoscopy_table.py [--quick] [--out DIR] [--jobs 1]
+
+Runs ``train.py experiment=laparoscopy_7`` (the seven scenarios of Table III) and
+``experiment=laparoscopy_50`` (fifty random scenarios with one RCM each) into ``OUT/runs/<name>``
+(finished runs are reused, unfinished ones resume), then re-simulates their scenarios and writes
+
+- ``OUT/table.md``: the tuned parameters beside the paper's Table II / Table V, the worst-case and
+  per-scenario costs before and after tuning, the cost of the paper's parameters in this model,
+  the energy audit of the final rollouts, and each run's wall time and machine;
+- ``OUT/cost_<name>.png``: the worst-case cost per Adam step (log-log) and the per-scenario bar
+  chart of initial and final costs (paper Fig. 12 and its extended twin);
+- ``OUT/errors_laparoscopy_7.png``: tip and RCM error over time for scenarios 2 and 4 before and
+  after tuning (paper Fig. 13);
+- the robustness experiment of ``experiments/laparoscopy_robustness.py`` (``OUT/robustness.md``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import platform
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
+
+from torchvm import Integrator, Metric  # noqa: E402
+from torchvm.closed_loop import EnergyAudit  # noqa: E402
+from torchvm.config import parse_config  # noqa: E402
+from torchvm.deploy import load_system  # noqa: E402
+from torchvm.io import write_atomic  # noqa: E402
+from torchvm.rollout import final_state, rollout_costs, trajectory  # noqa: E402
+from torchvm.signals import Sines  # noqa: E402
+
+NAMES = {"laparoscopy_7": "paper Table II (7 scenarios)", "laparoscopy_50": "paper Table V (50 scenarios)"}
+ORDER = ["ee_ref_spring.stiffness", "base_vi_spring.stiffness", "ee_vi_spring.stiffness", "ee_ref_damper.damping",
+         "base_vi_damper.damping", "ee_vi_damper.damping", "j1_damper.damping", "j4_damper.damping"]
+PAPER = {
+    "laparoscopy_7": (3056.4, 1368.4, 2993.7, 30.1, 25.8, 28.8, 0.421, 5.29),
+    "laparoscopy_50": (3040.2, 3002.4, 252.7, 30.1, 28.1, 30.4, 21.6, 3.44),
+}
+QUICK = {"laparoscopy_7": ["tuner.steps=3", "integrator.horizon=0.2"],
+         "laparoscopy_50": ["tuner.steps=2", "integrator.horizon=0.2", "scenarios.count=4"]}
+
+
+def run_all(out: Path, quick: bool, jobs: int = 1) -> dict[str, Path]:
+    """Run (or reuse, or resume) both experiments; ``{name: run folder}``."""
+    dirs = {n: out / "runs" / n for n in NAMES}
+    pending = [n for n, d in dirs.items() if not (d / "tuned_params.json").exists()]
+    procs = []
+    for name in pending:
+        cmd = [sys.executable, str(ROOT / "train.py"), f"experiment={name}", f"hydra.run.dir={dirs[name]}", "progress=false",
+               "resume=true", *(QUICK[name] if quick else [])]
+        procs.append((name, subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)))
+        if len(procs) >= jobs:
+            _wait(procs.pop(0))
+    for p in procs:
+        _wait(p)
+    return dirs
+
+
+def _wait(item) -> None:
+    name, p = item
+    _, err = p.communicate()
+    if p.returncode != 0:
+        raise RuntimeError(f"run {name} failed (exit {p.returncode}):\n{err[-3000:]}")
+
+
+def load(d: Path):
+    """The tuned system, its document, history rows, scenarios and integrator; and the same system at
+    the initial parameters."""
+    system, doc = load_system(d)
+    initial, _ = load_system(d)
+    with torch.no_grad():  # back to the configured initial values
+        fresh = _fresh(doc["config"])
+        for name, p in initial.tunable.items():
+            p.theta.copy_(fresh.tunable[name].theta)
+    rows = list(csv.DictReader((d / "history.csv").open()))
+    signals = Sines.from_dict(torch.load(d / "scenarios.pt", weights_only=True))
+    integrator = parse_config(doc["config"]).integrator
+    return system, initial, doc, rows, signals, integrator
+
+
+def _fresh(config: dict):
+    from torchvm.config import SystemConfig, build_system
+
+    params = {k: v for k, v in config["system"].items() if k != "name"}
+    return build_system(SystemConfig(config["system"]["name"], params), config["scenarios"]["count"], config["seed"])
+
+
+def with_values(system, values: dict[str, float]):
+    """``system`` with the given physical parameter values (in place; returns it)."""
+    with torch.no_grad():
+        for name, v in values.items():
+            p = system.tunable[name]
+            p.theta.copy_(torch.log(torch.tensor(v, dtype=p.theta.dtype) / p.scale))
+    return system
+
+
+@torch.no_grad()
+def audit(system, signals: Sines, integrator: Integrator):
+    """``(ΔE, ∫P_supplied, ∫P_dissipated)`` per scenario of the rollout (energy audit, fast path)."""
+    loop = system
+    z = final_state(EnergyAudit(loop), signals, Metric(), integrator)
+    xa = z[:, : loop.n_x + 2]
+    T = torch.tensor(integrator.horizon)
+    E0 = loop.storage(torch.tensor(0.0), loop.initial_state(signals.batch), signals(torch.tensor(0.0)))
+    ET = loop.storage(T, xa[:, : loop.n_x], signals(T))
+    return (ET - E0), xa[:, -2], xa[:, -1]
+
+
+@torch.no_grad()
+def errors_over_time(system, signals: Sines, integrator: Integrator, every: int = 5):
+    """Tip and RCM errors [mm] over time of every scenario: ``(t (K,), tip (K, B), rcm (K, B))``."""
+    ts, xs = trajectory(system, signals, integrator, every)
+    K, B = xs.shape[:2]
+    w = torch.stack([signals(t) for t in ts])  # (K, B, n_w)
+    _, y = system.dynamics(ts[0], xs.reshape(K * B, -1), w.reshape(K * B, -1))
+    y = y.reshape(K, B, -1)
+    tip = y[..., :3].norm(dim=-1) * 1e3
+    rcm = y[..., 3:5].norm(dim=-1) / math.sqrt(0.2) * 1e3
+    return ts.numpy(), tip.numpy(), rcm.numpy()
+
+
+def figures(name: str, rows, before, after, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from common import save_figure
+
+    steps = [int(r["step"]) + 1 for r in rows if r["phase"] == "controller"]
+    worst = [float(r["worst_cost"]) for r in rows if r["phase"] == "controller"]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8), layout="constrained")
+    a.loglog(steps, worst)
+    a.set(xlabel="training step", ylabel="worst-case cost ||y||/||w||", title=f"{name}: cost vs step")
+    idx = np.arange(len(before))
+    b.bar(idx - 0.2, before, 0.4, label="initial")
+    b.bar(idx + 0.2, after, 0.4, label="tuned")
+    b.set(xlabel="scenario", ylabel="cost ||y||/||w||", title="cost per scenario")
+    b.set_xticks(idx, [str(i + 1) for i in idx] if len(idx) <= 10 else [""] * len(idx))
+    b.legend()
+    save_figure(fig, out / f"cost_{name}.png")
+    plt.close(fig)
+
+
+def error_figure(series: dict, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from common import save_figure
+
+    fig, axes = plt.subplots(2, 2, figsize=(10, 5.5), sharex=True, layout="constrained")
+    for col, scenario in enumerate((1, 3)):
+        for label, (t, tip, rcm) in series.items():
+            axes[0, col].plot(t, tip[:, scenario], label=label)
+            axes[1, col].plot(t, rcm[:, scenario], label=label)
+        axes[0, col].set_title(f"scenario {scenario + 1}")
+        axes[1, col].set_xlabel("time [s]")
+    axes[0, 0].set_ylabel("tip error [mm]")
+    axes[1, 0].set_ylabel("RCM error [mm]")
+    axes[0, 0].legend()
+    save_figure(fig, out / "errors_laparoscopy_7.png")
+    plt.close(fig)
+
+
+def report(name: str, d: Path, out: Path) -> list[str]:
+    system, initial, doc, rows, signals, integrator = load(d)
+    with torch.no_grad():
+        before = rollout_costs(initial, signals, Metric(), integrator).numpy()
+        after = rollout_costs(system, signals, Metric(), integrator).numpy()
+        paper_system = with_values(load_system(d)[0], dict(zip(ORDER, PAPER[name])))
+        paper_costs = rollout_costs(paper_system, signals, Metric(), integrator).numpy()
+    figures(name, rows, before, after, out)
+    dE, supplied, dissipated = audit(system, signals, integrator)
+    residual = float(((dE - (supplied - dissipated)).abs() / supplied.clamp(min=1e-12)).max())
+    passive = bool((dE <= supplied + 1e-9 * supplied.abs().max()).all())
+    final = rows[-1]
+    lines = [f"### {name} ({NAMES[name]})", "",
+             f"{signals.batch} scenarios, horizon {integrator.horizon:.4g} s, {integrator.method} dt = {integrator.dt * 1e3:g} ms, "
+             f"{doc['steps']} Adam steps (lr {doc['config']['tuner']['lr']}); wall time {float(final['elapsed_s']):.0f} s on "
+             f"{platform.processor() or platform.machine()} ({doc['config']['threads']} thread(s)).",
+             "", "| parameter | initial | tuned θ | tuned | paper final |", "|---|---:|---:|---:|---:|"]
+    for key, paper in zip(ORDER, PAPER[name]):
+        p, p0 = system.tunable[key], initial.tunable[key]
+        lines.append(f"| {p.name} [{p.unit}] | {p0.value.item():.4g} | {p.theta.item():.3f} | {p.value.item():.4g} | {paper:g} |")
+    lines += ["", f"Worst-case cost: initial {before.max():.5f}, tuned {after.max():.5f} "
+              f"({100 * (after.max() / before.max() - 1):+.1f} %); the paper's final parameters give {paper_costs.max():.5f} "
+              "in this model.", ""]
+    if signals.batch <= 10:
+        lines += ["| scenario | " + " | ".join(str(i + 1) for i in range(signals.batch)) + " |",
+                  "|---|" + "---:|" * signals.batch,
+                  "| initial cost | " + " | ".join(f"{c:.5f}" for c in before) + " |",
+                  "| tuned cost | " + " | ".join(f"{c:.5f}" for c in after) + " |",
+                  "| paper's parameters | " + " | ".join(f"{c:.5f}" for c in paper_costs) + " |"]
+    else:
+        better = int((after < before).sum())
+        lines += [f"Per scenario: tuned below initial in {better} of {signals.batch}; initial costs "
+                  f"{before.min():.5f}–{before.max():.5f}, tuned {after.min():.5f}–{after.max():.5f}."]
+    info = doc.get("system_info") or {}
+    if "rcm_draws_rejected" in info:
+        lines += ["", f"RCM draws rejected because no start pose reached them (redrawn): {info['rcm_draws_rejected']}."]
+    lines += ["", f"Energy audit of the tuned final rollouts: E(T) − E(0) ≤ ∫P_supplied in every scenario: "
+              f"{'yes' if passive else 'NO'}; |E(T) − E(0) − (∫P_supplied − ∫P_dissipated)| / ∫P_supplied ≤ {residual:.1e}.", ""]
+    if name == "laparoscopy_7":
+        coarse = replace(integrator, dt=integrator.dt)
+        error_figure({"initial": errors_over_time(initial, signals, coarse), "tuned": errors_over_time(system, signals, coarse)}, out)
+    return lines
+
+
+def main(argv=None) -> str:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="tiny settings (tests)")
+    ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results" / "laparoscopy")
+    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--skip-robustness", action="store_true")
+    args = ap.parse_args(argv)
+    torch.set_default_dtype(torch.float64)
+    torch.set_num_threads(1)
+    dirs = run_all(args.out, args.quick, args.jobs)
+    lines = ["## Laparoscopy: the optimal virtual instrument", ""]
+    for name, d in dirs.items():
+        lines += report(name, d, args.out)
+    text = "\n".join(lines) + "\n"
+    write_atomic(args.out / "table.md", text.encode())
+    print(text)
+    if not args.skip_robustness:
+        import laparoscopy_robustness
+
+        laparoscopy_robustness.main(dirs["laparoscopy_7"], quick=args.quick, out=args.out)
+    return text
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,82 @@
+"""The laparoscopy experiments (paper Sec. VI.B–C) in quick mode: both run through train.py, their
+tuned_params.json reproduce the final cost when their scenarios are re-simulated, the worst case
+drops, the energy audit passes; bad configurations fail before any simulation, naming the field."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchvm import Integrator, Metric
+from torchvm.config import ConfigError, SystemConfig, build_system
+from torchvm.deploy import load_system
+from torchvm.rollout import rollout_costs
+from torchvm.signals import Sines
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
+
+
+@pytest.fixture(scope="module")
+def quick_runs(tmp_path_factory):
+    out = tmp_path_factory.mktemp("laparoscopy")
+    p = subprocess.run([sys.executable, str(ROOT / "experiments" / "laparoscopy_table.py"), "--quick", "--skip-robustness",
+                        "--out", str(out)], capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return out
+
+
+@pytest.mark.parametrize("name", ["laparoscopy_7", "laparoscopy_50"])
+def test_tuned_parameters_reproduce_the_final_cost(quick_runs, name):
+    run = quick_runs / "runs" / name
+    doc = json.loads((run / "tuned_params.json").read_text())
+    system, _ = load_system(run, "laparoscopy")
+    signals = Sines.from_dict(torch.load(run / "scenarios.pt", weights_only=True))
+    cfg = doc["config"]["integrator"]
+    with torch.no_grad():
+        costs = rollout_costs(system, signals, Metric(), Integrator(**cfg))
+    assert float(costs.max()) == pytest.approx(doc["cost"], rel=1e-12)
+    rows = [line for line in (run / "history.csv").read_text().splitlines()[1:]]
+    assert float(rows[-1].split(",")[4]) < float(rows[0].split(",")[4])  # the worst case dropped
+
+
+def test_report_and_figures(quick_runs):
+    table = (quick_runs / "table.md").read_text()
+    assert "paper Table II" in table and "paper Table V" in table
+    assert table.count("E(T) − E(0) ≤ ∫P_supplied in every scenario: yes") == 2
+    assert "RCM draws rejected" in table
+    for f in ("cost_laparoscopy_7.png", "cost_laparoscopy_50.png", "errors_laparoscopy_7.png"):
+        assert (quick_runs / f).stat().st_size > 10_000
+
+
+def test_robustness_quick(tmp_path):
+    import laparoscopy_robustness as rob
+
+    res = rob.main(run=None, quick=True, out=tmp_path)
+    assert set(res) == {"A", "B", "C", "D"}
+    for r in res.values():
+        assert r["tip"].max() < 20.0 and r["rcm"].max() < 20.0  # mm: bounded, following the figure-8
+        assert r["excess_energy"] <= 1e-3 * max(r["supplied"], 1e-3)  # within the supplied energy
+    assert (tmp_path / "robustness.md").exists() and (tmp_path / "robustness.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(("params", "count", "message"), [
+    ({"rcm": [2.0, 0.0, 0.3]}, 7, "laparoscopy.rcm: no robot pose puts the tip"),
+    ({"inputs": ["d_ee", "wind"]}, 7, "laparoscopy.inputs: unknown channels \\['wind'\\]"),
+    ({"weights": {"d_ee": -1.0}}, 7, "laparoscopy.weights.d_ee: must be a finite number >= 0"),
+    ({"rcm_std": 0.05}, 0, "scenarios.count: must be an integer >= 1, got 0"),
+    ({"spin": 1}, 7, "laparoscopy.spin: unknown option"),
+])
+def test_bad_laparoscopy_configs_are_refused_by_name(params, count, message):
+    with pytest.raises(ConfigError, match=message):
+        build_system(SystemConfig("laparoscopy", params), count, 0)
+
+
+def test_bad_laparoscopy_config_fails_in_train_before_simulating(tmp_path):
+    p = subprocess.run([sys.executable, str(ROOT / "train.py"), "experiment=laparoscopy_7", "system.weights.n_q=-2.0"],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert p.returncode == 2 and "laparoscopy.weights.n_q: must be a finite number >= 0" in p.stderr
+    assert not list(tmp_path.iterdir())
