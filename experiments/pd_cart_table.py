@@ -157,8 +157,8 @@ def table(results: list[RunResult], optimum: tuple[float, float, float]) -> str:
               "| Scenarios | seeds | k [N/m] min–max | b [N s/m] min–max | true H-inf vs optimum: each seed | mean |",
               "|---:|---:|---|---|---|---:|"]
     for n in PAPER_SAMPLED:
-        group = [by_name[r.name] for r in RUNS if r.name.startswith(f"l2_sampled_{n}") and "paper_step" not in r.name
-                 and r.name in by_name]
+        group = [by_name[r.name] for r in RUNS if r.name in by_name
+                 and (r.name == f"l2_sampled_{n}" or r.name.startswith(f"l2_sampled_{n}_seed"))]
         if not group:
             continue
         rel = [100 * (pd_cart_hinf(g.k, g.b) / h_opt - 1) for g in group]
