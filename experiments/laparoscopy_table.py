@@ -178,6 +178,22 @@ def error_figure(series: dict, out: Path) -> None:
     plt.close(fig)
 
 
+@torch.no_grad()
+def sensitivity(system, signals: Sines, integrator: Integrator, name: str, tuned: float) -> list[str]:
+    """The worst case when one tuned parameter at a time takes the paper's value: how much each
+    disagreement with the paper matters in this model."""
+    cells = []
+    for key, paper in zip(ORDER, PAPER[name]):
+        p = system.tunable[key]
+        saved = p.theta.detach().clone()
+        with_values(system, {key: paper})
+        worst = float(rollout_costs(system, signals, Metric(), integrator).max())
+        p.theta.copy_(saved)
+        cells.append(f"{100 * (worst / tuned - 1):+.1f} %")
+    return ["Worst case with one parameter at the paper's value (the others tuned): "
+            + ", ".join(f"{system.tunable[k].name} {c}" for k, c in zip(ORDER, cells)) + ".", ""]
+
+
 def report(name: str, d: Path, out: Path) -> list[str]:
     system, initial, doc, rows, signals, integrator = load(d)
     with torch.no_grad():
@@ -201,6 +217,7 @@ def report(name: str, d: Path, out: Path) -> list[str]:
     lines += ["", f"Worst-case cost: initial {before.max():.5f}, tuned {after.max():.5f} "
               f"({100 * (after.max() / before.max() - 1):+.1f} %); the paper's final parameters give {paper_costs.max():.5f} "
               "in this model.", ""]
+    lines += sensitivity(system, signals, integrator, name, after.max())
     if signals.batch <= 10:
         lines += ["| scenario | " + " | ".join(str(i + 1) for i in range(signals.batch)) + " |",
                   "|---|" + "---:|" * signals.batch,

@@ -22,6 +22,9 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from report import emit  # noqa: E402
 sys.path.insert(0, str(ROOT / "experiments"))
 
 
@@ -69,13 +72,7 @@ def main(argv=None) -> str:
             lines.append(f"| {name} | {'compiled' if compiled else 'eager'} | {steps} | {np.median(t):.1f} | "
                          f"{np.percentile(t, 99):.1f} | {t.max():.1f} |")
             print(lines[-1], flush=True)
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.out:
-        from torchvm.io import write_atomic
-
-        write_atomic(args.out, text.encode())
-    return text
+    return emit("\n".join(lines) + "\n", args.out)
 
 
 if __name__ == "__main__":

@@ -25,6 +25,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from report import emit  # noqa: E402
 
 
 def worker(scenarios: int, horizon: float, steps: int, out: str) -> None:
@@ -89,13 +92,7 @@ def main(argv=None) -> str:
         t = statistics.median(r["times"][1:])
         same = max(abs(a - b) for a, b in zip(r["theta"], results[args.ranks[0]]["theta"]))
         lines.append(f"| {n} | {t:.3f} | {base / t:.2f}× | max |Δθ| = {same:.1e} |")
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.out:
-        from torchvm.io import write_atomic
-
-        write_atomic(args.out, text.encode())
-    return text
+    return emit("\n".join(lines) + "\n", args.out)
 
 
 if __name__ == "__main__":

@@ -36,6 +36,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from report import emit  # noqa: E402
 
 PAPER = {7: 0.55, 50: 3.93}
 
@@ -149,13 +152,7 @@ def main(argv=None) -> str:
                 lines.append(f"| {case} | {count} | {horizon:g} | {path} | {cold_t:.3f}{note} | {warm_s} | {steady:.3f}{note} | "
                              f"{peak:.0f} | {paper} |")
             print(lines[-len(rows):][0], flush=True)
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.out:
-        from torchvm.io import write_atomic
-
-        write_atomic(args.out, text.encode())
-    return text
+    return emit("\n".join(lines) + "\n", args.out)
 
 
 if __name__ == "__main__":

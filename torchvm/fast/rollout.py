@@ -167,6 +167,21 @@ def applies(system: nn.Module, integrator) -> bool:
         t.dtype == torch.float64 for t in tensors if t.is_floating_point())
 
 
+def _kernel_or_none(system: nn.Module, signals: Sines, metric: Metric, integrator, z0: Tensor) -> Kernel | None:
+    """The system's kernel, or ``None`` where the fast path does not apply (a system that cannot be
+    traced is said once and then left to the eager path)."""
+    if not applies(system, integrator) or signals.amplitude.dtype != torch.float64 or z0.dtype != torch.float64:
+        return None
+    if system in _REFUSED:
+        return None
+    try:
+        return kernel_for(system, metric, signals.amplitude.shape[1], integrator.method, z0.shape[-1] - metric.n_states)
+    except Unavailable as exc:
+        _REFUSED[system] = str(exc)
+        print(f"torchvm: the fast path does not apply ({exc}); using the eager path", file=sys.stderr, flush=True)
+        return None
+
+
 def final_state(system: nn.Module, signals: Sines, metric: Metric, integrator, z0: Tensor,
                 thetas: Tensor | None = None, repeats: int = 1) -> Tensor | None:
     """``z(T)`` (B, n_z) on the fast path, differentiable in the system's parameters and the
@@ -174,16 +189,8 @@ def final_state(system: nn.Module, signals: Sines, metric: Metric, integrator, z
 
     ``thetas`` (B, P) gives every scenario its own flattened parameters (parameter sweeps, where
     the scenarios are ``repeats`` copies of the system's own)."""
-    if not applies(system, integrator) or signals.amplitude.dtype != torch.float64 or z0.dtype != torch.float64:
-        return None
-    if system in _REFUSED:
-        return None
-    n_x = z0.shape[-1] - metric.n_states
-    try:
-        kernel = kernel_for(system, metric, signals.amplitude.shape[1], integrator.method, n_x)
-    except Unavailable as exc:
-        _REFUSED[system] = str(exc)
-        print(f"torchvm: the fast path does not apply ({exc}); using the eager path", file=sys.stderr, flush=True)
+    kernel = _kernel_or_none(system, signals, metric, integrator, z0)
+    if kernel is None:
         return None
     B = z0.shape[0]
     grid = time_grid(integrator.horizon, integrator.dt)
@@ -196,13 +203,8 @@ def final_state(system: nn.Module, signals: Sines, metric: Metric, integrator, z
 def states(system: nn.Module, signals: Sines, metric: Metric, integrator, z0: Tensor) -> Tensor | None:
     """The augmented states at every point of the time grid, ``(N + 1, B, n_z)`` (no gradients);
     ``None`` where the fast path does not apply."""
-    if not applies(system, integrator) or system in _REFUSED:
-        return None
-    n_x = z0.shape[-1] - metric.n_states
-    try:
-        kernel = kernel_for(system, metric, signals.amplitude.shape[1], integrator.method, n_x)
-    except Unavailable as exc:
-        _REFUSED[system] = str(exc)
+    kernel = _kernel_or_none(system, signals, metric, integrator, z0)
+    if kernel is None:
         return None
     B = z0.shape[0]
     grid = time_grid(integrator.horizon, integrator.dt)
