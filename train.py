@@ -42,7 +42,7 @@ from torchvm.config import (
     check_against_system,
     parse_config,
 )
-from torchvm.io import save_tuned_params
+from torchvm.io import save_figure, save_tuned_params
 from torchvm.rollout import DivergenceError
 from torchvm.tuning import TuningResult, tune, write_history_csv
 
@@ -81,7 +81,7 @@ def write_figures(result: TuningResult, out: Path, system, optimum: tuple[float,
             ax.axvline(r["step"], color="0.8", lw=0.8, zorder=0)
     ax.set(xlabel="controller step", ylabel="worst-case cost", title="Tuning history")
     fig.tight_layout()
-    fig.savefig(out / "cost_history.png", dpi=120)
+    save_figure(fig, out / "cost_history.png")
     plt.close(fig)
 
     names = [k for k in rows[0] if k not in HISTORY_KEYS] if rows else []
@@ -101,7 +101,7 @@ def write_figures(result: TuningResult, out: Path, system, optimum: tuple[float,
         ax.set(xlabel="controller step", ylabel="value", title="Parameters")
         ax.legend(fontsize="small")
     fig.tight_layout()
-    fig.savefig(out / "parameters.png", dpi=120)
+    save_figure(fig, out / "parameters.png")
     plt.close(fig)
 
 

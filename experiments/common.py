@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-import tempfile
+import platform
 from pathlib import Path
 from typing import Callable
 
@@ -11,6 +11,7 @@ import torch
 from torchdiffeq import odeint
 
 from torchvm.closed_loop import ClosedLoop
+from torchvm.io import save_figure  # noqa: F401 - the examples' figure writer
 
 
 @torch.no_grad()
@@ -30,15 +31,14 @@ def trajectory(
     return xs, ys
 
 
-def save_figure(fig, path: str | Path) -> Path:
-    """Write a matplotlib figure atomically (temp file + rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    fig.savefig(tmp, dpi=120, bbox_inches="tight")
-    os.replace(tmp, path)
-    return path
+def machine() -> str:
+    """The CPU model and core count of this machine (for result tables)."""
+    try:
+        model = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                     if line.startswith("model name"))
+    except (OSError, StopIteration):
+        model = platform.machine()
+    return f"{model}, {os.cpu_count()} cores"
 
 
 def run_example(main: Callable, doc: str) -> None:

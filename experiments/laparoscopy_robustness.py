@@ -199,15 +199,15 @@ def main(run: Path | None = DEFAULT_RUN, draws: int = 25, horizon: float = 10.0,
              "inertias ×U[0.8, 1.2], viscous friction U[0, 0.5] N·m·s/rad, Coulomb friction U[0, 0.5] N·m, torques held "
              "1 ms). Mean ± std over time and plants; paper: real robot (Table VI).", "",
              "| pose | RCM offset [cm] | RCM error [mm] | tip error [mm] | worst plant: RCM / tip mean [mm] | "
-             "paper RCM [mm] | paper tip [mm] | max E(t)−E(0)−∫P_ref [J] | clamped steps |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+             "paper RCM [mm] | paper tip [mm] | max E(t)−E(0)−∫P_ref [J] | max abs(q − q0) [rad] | clamped steps |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for name, res in results.items():
         worst = int(np.argmax(res["tip"].mean(0)))
         p = PAPER[name]
         lines.append(f"| RCM-{name} | {', '.join(f'{100 * d:+.0f}' for d in POSES[name])} | {res['rcm'].mean():.3f} ± "
                      f"{res['rcm'].std():.3f} | {res['tip'].mean():.3f} ± {res['tip'].std():.3f} | "
                      f"{res['rcm'][:, worst].mean():.3f} / {res['tip'][:, worst].mean():.3f} | {p[0]} ± {p[1]} | "
-                     f"{p[2]} ± {p[3]} | {res['excess_energy']:.2e} | {res['clamps']} |")
+                     f"{p[2]} ± {p[3]} | {res['excess_energy']:.2e} | {res['max_dq']:.2f} | {res['clamps']} |")
     text = "\n".join(lines) + "\n"
     write_atomic(out / "robustness.md", text.encode())
     print(text)

@@ -22,7 +22,6 @@ import argparse
 import csv
 import json
 import math
-import platform
 import subprocess
 import sys
 from dataclasses import replace
@@ -35,6 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 
+from common import machine  # noqa: E402
 from torchvm import Integrator, Metric  # noqa: E402
 from torchvm.closed_loop import EnergyAudit  # noqa: E402
 from torchvm.config import parse_config  # noqa: E402
@@ -209,7 +209,7 @@ def report(name: str, d: Path, out: Path) -> list[str]:
     lines = [f"### {name} ({NAMES[name]})", "",
              f"{signals.batch} scenarios, horizon {integrator.horizon:.4g} s, {integrator.method} dt = {integrator.dt * 1e3:g} ms, "
              f"{doc['steps']} Adam steps (lr {doc['config']['tuner']['lr']}); wall time {float(final['elapsed_s']):.0f} s on "
-             f"{platform.processor() or platform.machine()} ({doc['config']['threads']} thread(s)).",
+             f"{machine()} ({doc['config']['threads']} thread(s)).",
              "", "| parameter | initial | tuned θ | tuned | paper final |", "|---|---:|---:|---:|---:|"]
     for key, paper in zip(ORDER, PAPER[name]):
         p, p0 = system.tunable[key], initial.tunable[key]

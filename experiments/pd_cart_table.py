@@ -36,6 +36,7 @@ from torchvm.baselines import pd_cart_hinf, pd_cart_hinf_landscape, pd_cart_hinf
 from torchvm.config import build_metric, parse_config  # noqa: E402
 from torchvm.systems.cart import pd_cart_closed_loop  # noqa: E402
 from torchvm.rollout import parameter_sweep  # noqa: E402
+from torchvm.io import save_figure  # noqa: E402
 from torchvm.signals import Sines  # noqa: E402
 
 #: Paper Table I: (cost, k, b).
@@ -244,7 +245,7 @@ def plot_landscape(r: RunResult, ks, bs, est, true, optimum, path: Path | None =
     fig.colorbar(m, ax=axes, label="cost", extend="max")
     if path is None:
         return fig
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path)
     plt.close(fig)
     return None
 

@@ -155,3 +155,18 @@ def test_gradcheck_large_batch_path(all_models):
     mass = model.mass.clone().requires_grad_()
     f = lambda m, a: torchvm.forward_dynamics(model.with_inertials(mass=m), a, qd, tau)
     assert torch.autograd.gradcheck(f, (mass, q.requires_grad_()))
+
+
+def test_origin_translates_every_body_also_beyond_one_block():
+    """``origin`` shifts every body position (and nothing else) for batches larger than the block size."""
+    from torchvm.rigid import body_kinematics
+    from torchvm.rigid._layout import BLOCK
+
+    model = torchvm.load_robot("panda")
+    q = torch.randn(BLOCK + 5, 7, generator=torch.Generator().manual_seed(0))
+    origin = torch.tensor([0.1, -0.2, 0.3])
+    shifted, plain = body_kinematics(model, q, origin), body_kinematics(model, q)
+    torch.testing.assert_close(shifted.p, plain.p + origin)
+    torch.testing.assert_close(shifted.R, plain.R)
+    per_row = body_kinematics(model, q, origin.expand(BLOCK + 5, 3))
+    torch.testing.assert_close(per_row.p, shifted.p)

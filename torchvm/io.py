@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-__all__ = ["save_tuned_params", "load_tuned_params", "tuned_parameters", "write_atomic"]
+__all__ = ["save_tuned_params", "load_tuned_params", "tuned_parameters", "write_atomic", "save_figure"]
 
 
 def write_atomic(path: str | os.PathLike, data: bytes) -> None:
@@ -43,6 +43,16 @@ def write_atomic(path: str | os.PathLike, data: bytes) -> None:
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def save_figure(fig, path: str | os.PathLike, dpi: int = 120) -> Path:
+    """Save a matplotlib figure as PNG, atomically (:func:`write_atomic`); returns the path."""
+    import io as _io
+
+    buf = _io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    write_atomic(path, buf.getvalue())
+    return Path(path)
 
 
 def _version() -> str:

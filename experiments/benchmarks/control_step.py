@@ -12,7 +12,6 @@ sees a new input. Prints median and 99th-percentile latency in µs (goal: p99 < 
 from __future__ import annotations
 
 import argparse
-import platform
 import sys
 import time
 from pathlib import Path
@@ -25,6 +24,9 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from report import emit  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "experiments"))
+from common import machine  # noqa: E402
 sys.path.insert(0, str(ROOT / "experiments"))
 
 
@@ -62,7 +64,7 @@ def main(argv=None) -> str:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float64)
-    lines = [f"Control step latency [µs], one state, one thread, {platform.processor() or platform.machine()}", "",
+    lines = [f"Control step latency [µs], one state, one thread, {machine()}", "",
              "| controller | path | steps | median | p99 | max |", "|---|---|---:|---:|---:|---:|"]
     for name, (controller, qc0, q0, energy) in controllers().items():
         q0 = q0.numpy()

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -28,6 +27,9 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from report import emit  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "experiments"))
+from common import machine  # noqa: E402
 
 
 def worker(scenarios: int, horizon: float, steps: int, out: str) -> None:
@@ -86,7 +88,7 @@ def main(argv=None) -> str:
         os.unlink(target)
     base = statistics.median(results[args.ranks[0]]["times"][1:])
     lines = [f"Laparoscopy tuning step, {args.scenarios} scenarios (one RCM each), T = {args.horizon:g} s, RK4 dt = 2 ms, "
-             f"fast path, 1 thread per rank; {platform.processor() or platform.machine()}, {os.cpu_count()} cores", "",
+             f"fast path, 1 thread per rank; {machine()}", "",
              "| ranks | step [s] (median) | speed-up | same parameters as 1 rank |", "|---:|---:|---:|---|"]
     for n, r in results.items():
         t = statistics.median(r["times"][1:])

@@ -21,7 +21,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import sys
 import time
@@ -37,6 +36,9 @@ sys.path.insert(0, str(ROOT))
 URDF_PATH = ROOT / "torchvm" / "rigid" / "data" / "panda.urdf"
 
 from torchvm.io import write_atomic  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "experiments"))
+from common import machine  # noqa: E402
 
 
 def time_per_call(fn: Callable[[], object], repeats: int, min_time: float = 0.02) -> float:
@@ -155,7 +157,7 @@ def main(argv: list[str] | None = None) -> str:
     lines = [
         "# torchvm vs Pinocchio: Panda (7 DOF) dynamics, µs per sample",
         "",
-        f"- machine: {platform.processor() or platform.machine()}, torch {torch.__version__} "
+        f"- machine: {machine()}, torch {torch.__version__} "
         f"({torch.get_num_threads()} threads), pinocchio {pin.__version__}; CPU; repeats {repeats} (median)",
         "- torchvm: one batched call on N states (eager: the PyTorch functions; compiled: "
         "torchvm.rigid.compiled.CompiledDynamics, C++ generated from the same functions). Pinocchio: float64, "

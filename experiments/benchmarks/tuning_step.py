@@ -25,7 +25,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -39,6 +38,9 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from report import emit  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "experiments"))
+from common import machine  # noqa: E402
 
 PAPER = {7: 0.55, 50: 3.93}
 
@@ -121,7 +123,7 @@ def main(argv=None) -> str:
     counts = args.counts or ([7, 50] if args.quick else [7, 50, 500])
     lines = [
         f"Seconds per optimisation step (rollout + gradient ({args.gradient}) + Adam), RK4; "
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {args.threads} thread(s), device {args.device}",
+        f"{machine()}, {args.threads} thread(s), device {args.device}",
         "",
         "| system | scenarios | T [s] | path | first step, cold cache | first step, warm cache | steady step | peak memory [MB] | vs paper |",
         "|---|---:|---:|---|---:|---:|---:|---:|---:|",

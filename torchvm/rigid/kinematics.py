@@ -131,8 +131,8 @@ def body_kinematics(model: RigidBodyModel, q: Tensor, origin: Tensor | None = No
     if B <= BLOCK:
         R, p, S = _kinematics_bl(model, qb, ob)
     else:
-        parts = [_kinematics_bl(model, qb[:, s : s + BLOCK], None if ob is None else ob[:, s : s + BLOCK])
-                 for s in range(0, B, BLOCK)]
+        cols = lambda x, s: x if x is None or x.shape[-1] == 1 else x[:, s : s + BLOCK]  # noqa: E731 - size 1 broadcasts
+        parts = [_kinematics_bl(model, cols(qb, s), cols(ob, s)) for s in range(0, B, BLOCK)]
         R, p, S = (torch.cat(x, -1) for x in zip(*parts))
     return BodyKinematics(R, p, S, batch)
 
