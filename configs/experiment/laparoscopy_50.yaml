@@ -19,7 +19,7 @@ integrator:
   dt: 0.002
   horizon: 6.283185307179586
 tuner:
-  lr: 0.3       # Adam step; 0.3 beats 0.02, 0.05, 0.1 and 1.0 on laparoscopy_50 (README)
+  lr: 0.3       # Adam step; 0.3 beats 0.02, 0.05 and 0.1 here, and 1.0 diverges (README)
   steps: 1000
   checkpoint_every: 20
   limit_weight: 1.0

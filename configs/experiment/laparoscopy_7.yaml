@@ -16,8 +16,8 @@ integrator:
   dt: 0.002
   horizon: 6.283185307179586
 tuner:
-  lr: 0.3       # Adam step; 0.3 beats 0.02, 0.05, 0.1 and 1.0 on laparoscopy_50 (README)
-  steps: 1000
+  lr: 0.05      # Adam step; 0.3 (best for laparoscopy_50) ends at a 24 % higher worst case here (README)
+  steps: 400
   checkpoint_every: 20
   limit_weight: 1.0
   limits:
