@@ -73,10 +73,11 @@ def test_random_mechanism_fast_equals_eager(tmp_path):
     assert_fast_equals_eager(loop, sig, L2, Integrator(dt=1e-3, horizon=0.1), wrt_signals=True)
 
 
-def test_gradients_match_richardson_extrapolated_differences():
+@pytest.mark.parametrize("gradient", ["adjoint", "forward"])
+def test_gradients_match_richardson_extrapolated_differences(gradient):
     """Central differences at h and h/2 combined as (4 D(h/2) − D(h)) / 3 (error O(h⁴))."""
     system, sig = pd_cart_closed_loop(120.0, 20.0), sine_bank(4, 3, 0.5, 50.0, torch.Generator().manual_seed(0))
-    integ = Integrator(dt=2e-3, horizon=1.0)
+    integ = Integrator(dt=2e-3, horizon=1.0, gradient=gradient)
 
     def f():
         with torch.no_grad():
@@ -101,12 +102,32 @@ def test_gradients_match_richardson_extrapolated_differences():
 
 @pytest.mark.parametrize("metric", [L2, LINF], ids=["l2", "linf"])
 def test_forward_sensitivities_equal_the_adjoint(metric):
-    system, integ = pd_cart_closed_loop(80.0, 9.0), Integrator(dt=2e-3, horizon=0.5)
+    system, integ = pd_cart_closed_loop(80.0, 9.0), Integrator(dt=2e-3, horizon=0.5, gradient="adjoint")
     sig = sine_bank(5, 3, 0.5, 100.0, torch.Generator().manual_seed(0))
     _, adjoint = costs_and_grads(system, sig, metric, integ)
     _, forward = costs_and_grads(system, sig, metric, replace(integ, gradient="forward"))
     for a, f in zip(adjoint, forward):
         torch.testing.assert_close(f, a, rtol=1e-10, atol=1e-14)
+
+
+def test_auto_gradient_takes_forward_sensitivities_only_for_few_parameters(laparoscopy):
+    cart = pd_cart_closed_loop(80.0, 9.0)
+    n_cart = sum(p.numel() for p in cart.parameters())
+    n_lap = sum(p.numel() for p in laparoscopy.parameters())
+    assert fast.gradient_route("auto", n_cart) == "forward"
+    assert fast.gradient_route("auto", n_lap) == "adjoint"
+    assert fast.gradient_route("adjoint", n_cart) == "adjoint" and fast.gradient_route("forward", n_lap) == "forward"
+    with pytest.raises(ValueError, match="integrator.gradient"):
+        Integrator(gradient="reverse")
+
+
+def test_kernel_cache_key_names_the_cpu(monkeypatch):
+    """A library built with -march=native for one CPU is never loaded on another."""
+    from torchvm.codegen import cpp
+
+    here = cpp.library_path("int f() { return 1; }")
+    monkeypatch.setattr(cpp, "_cpu_flags", lambda: frozenset({"sse2"}))
+    assert cpp.library_path("int f() { return 1; }") != here
 
 
 def test_divergence_is_reported_like_the_eager_path():

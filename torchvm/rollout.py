@@ -79,8 +79,12 @@ class Integrator:
             fast path (:mod:`torchvm.fast`; same results and gradients as the eager path, which
             runs otherwise or with ``fast=False``).
         gradient: the fast path's gradient route, ``"adjoint"`` (discrete adjoint, reverse mode;
-            stores the step states) or ``"forward"`` (forward sensitivities of the parameters;
-            no storage). See the tuning-step benchmark for which is faster where.
+            stores the step states; the default), ``"forward"`` (forward sensitivities of the
+            parameters; no storage; a second compiled kernel) or ``"auto"``: forward for systems
+            with at most :data:`~torchvm.fast.rollout.FORWARD_MAX_PARAMETERS` parameters, adjoint
+            above. Both give the same gradients. Per step, forward wins on the 2-parameter PD cart
+            (1.5–3×) and the adjoint on the 8-parameter laparoscopy loop (4×); with the forward
+            kernel's extra compile counted, the adjoint is faster for runs of a few hundred steps.
     """
 
     method: str = "rk4"
@@ -105,8 +109,8 @@ class Integrator:
                 raise ValueError(f"integrator.{field}: must be > 0, got {v}")
         if self.fixed_step and self.dt > self.horizon:
             raise ValueError(f"integrator.dt: must be <= horizon ({self.horizon}), got {self.dt}")
-        if self.gradient not in ("adjoint", "forward"):
-            raise ValueError(f"integrator.gradient: must be 'adjoint' or 'forward', got {self.gradient!r}")
+        if self.gradient not in ("auto", "adjoint", "forward"):
+            raise ValueError(f"integrator.gradient: must be 'auto', 'adjoint' or 'forward', got {self.gradient!r}")
 
     @property
     def fixed_step(self) -> bool:

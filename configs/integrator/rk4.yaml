@@ -13,4 +13,4 @@ atol: 1.0e-9
 adjoint: false
 bound: 1.0e6
 fast: true         # compiled fast path where it applies (fixed-step float64 CPU rollouts); false: eager torchdiffeq
-gradient: adjoint  # fast-path gradients: adjoint (reverse mode) or forward (forward sensitivities)
+gradient: adjoint  # fast-path gradients: adjoint (reverse mode), forward (forward sensitivities) or auto (forward for <= 2 parameters)

@@ -21,7 +21,9 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from report import emit  # noqa: E402
 from torchvm import Integrator, Metric  # noqa: E402
 from torchvm.rollout import rollout_costs  # noqa: E402
 from torchvm.systems.laparoscopy import RANGES, laparoscopy_system, table3_signals  # noqa: E402
@@ -55,6 +57,7 @@ def main(argv=None) -> str:
     ap.add_argument("--horizon", type=float, default=2 * math.pi)
     ap.add_argument("--steps", type=float, nargs="+", default=[1e-3, 2e-3, 4e-3, 5e-3, 8e-3])
     ap.add_argument("--quick", action="store_true", help="short horizon, loose reference (smoke test)")
+    ap.add_argument("--out", type=Path, help="also write the table here (markdown)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     horizon = 0.2 if args.quick else args.horizon
@@ -83,10 +86,8 @@ def main(argv=None) -> str:
             calls = 4 * math.ceil(horizon / dt)
             lines.append(f"| {label} | rk4 | {dt * 1e3:g} | {calls} | {float(((c - ref).abs() / ref).max()):.2e} | "
                          f"{time.perf_counter() - tic:.2f} |")
-        print("\n".join(lines[-len(args.steps) - 2:]), flush=True)
-    text = "\n".join(lines)
-    print(text)
-    return text
+        print("\n".join(lines[-len(args.steps) - 2:]), file=sys.stderr, flush=True)  # progress
+    return emit("\n".join(lines), args.out)
 
 
 if __name__ == "__main__":

@@ -5,9 +5,10 @@
 :data:`LANES` scenarios runs through the same instructions. Conditions are integer masks ``M``.
 
 :func:`build` compiles a source with ``g++`` into ``<cache>/<sha256>.so`` (the hash covers the
-source, the compiler version and the flags, so a cached library is always the one the source
-describes) and loads it with :mod:`ctypes`. The cache folder is ``$TORCHVM_CACHE`` or
-``~/.cache/torchvm``; a compile writes to a temporary file and renames it, so concurrent
+source, the compiler version, the flags and this CPU's instruction-set flags — ``-march=native``
+code must not be loaded on another CPU through a shared home folder — so a cached library is
+always the one the source describes for this machine) and loads it with :mod:`ctypes`. The cache
+folder is ``$TORCHVM_CACHE`` or ``~/.cache/torchvm``; a compile writes to a temporary file and renames it, so concurrent
 processes never see a half-written library.
 """
 
@@ -30,15 +31,17 @@ from .expr import Node, topological
 __all__ = ["LANES", "prelude", "emit", "build", "cache_dir", "CompileError"]
 
 
-def _cpu_flags() -> set[str]:
+@functools.lru_cache(maxsize=None)
+def _cpu_flags() -> frozenset[str]:
+    """The instruction-set flags of this CPU (``/proc/cpuinfo``; empty where there is none)."""
     try:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
-        return set()
+        return frozenset()
     for line in text.splitlines():
         if line.startswith("flags"):
-            return set(line.split(":", 1)[1].split())
-    return set()
+            return frozenset(line.split(":", 1)[1].split())
+    return frozenset()
 
 
 #: Scenarios per SIMD block (doubles per vector register of this CPU).
@@ -183,7 +186,8 @@ _LOADED: dict[str, ctypes.CDLL] = {}
 
 
 def library_path(source: str) -> Path:
-    key = hashlib.sha256("\n".join([source, _compiler_id(), " ".join(FLAGS), str(_libmvec())]).encode()).hexdigest()[:32]
+    parts = [source, _compiler_id(), " ".join(FLAGS), str(_libmvec()), " ".join(sorted(_cpu_flags()))]
+    key = hashlib.sha256("\n".join(parts).encode()).hexdigest()[:32]
     return cache_dir() / f"{key}.so"
 
 

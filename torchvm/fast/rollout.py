@@ -103,6 +103,22 @@ def _row_constants(system: nn.Module, batch: int, repeats: int) -> Tensor:
     return table
 
 
+#: ``gradient="auto"`` takes forward sensitivities up to this many parameters, the discrete adjoint
+#: above. A forward-sensitivity step costs about (1 + P) tangent evaluations, an adjoint step one
+#: forward and one (≈ 3× as costly) reverse evaluation plus the stored states; measured on the
+#: tuning-step benchmark (1 thread): forward 1.5–3× faster on the PD cart (P = 2), adjoint 4×
+#: faster on the laparoscopy loop (P = 8).
+FORWARD_MAX_PARAMETERS = 2
+
+
+def gradient_route(gradient: str, parameters: int) -> str:
+    """``"adjoint"`` or ``"forward"``: the route ``gradient`` ("auto", "adjoint", "forward") takes
+    for a system with ``parameters`` tunable scalars."""
+    if gradient == "auto":
+        return "forward" if parameters <= FORWARD_MAX_PARAMETERS else "adjoint"
+    return gradient
+
+
 class _Rollout(torch.autograd.Function):
     """``z(T)`` of the kernel's rollout as a differentiable function of ``(z0, theta, sig)``."""
 
@@ -195,7 +211,8 @@ def final_state(system: nn.Module, signals: Sines, metric: Metric, integrator, z
     B = z0.shape[0]
     grid = time_grid(integrator.horizon, integrator.dt)
     theta = _parameter_rows(system, B, thetas)
-    return _Rollout.apply(kernel, grid, integrator.bound, integrator.gradient, z0, theta, _signal_rows(signals),
+    return _Rollout.apply(kernel, grid, integrator.bound, gradient_route(integrator.gradient, theta.shape[1]), z0, theta,
+                          _signal_rows(signals),
                           _row_constants(system, B, repeats))
 
 
