@@ -19,12 +19,12 @@ Runs ``train.py experiment=laparoscopy_7`` (the seven scenarios of Table III) an
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import math
 import subprocess
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -78,18 +78,37 @@ def _wait(item) -> None:
 
 
 def load(d: Path):
-    """The tuned system, its document, history rows, scenarios and integrator; and the same system at
-    the initial parameters."""
+    """The tuned system, the initial parameters ``{name: θ}``, its document, history rows, scenarios
+    and integrator."""
     system, doc = load_system(d)
-    initial, _ = load_system(d)
-    with torch.no_grad():  # back to the configured initial values
-        fresh = _fresh(doc["config"])
-        for name, p in initial.tunable.items():
-            p.theta.copy_(fresh.tunable[name].theta)
+    fresh = _fresh(doc["config"])
+    initial = {name: p.theta.detach().clone() for name, p in fresh.tunable.items()}
     rows = list(csv.DictReader((d / "history.csv").open()))
     signals = Sines.from_dict(torch.load(d / "scenarios.pt", weights_only=True))
     integrator = parse_config(doc["config"]).integrator
     return system, initial, doc, rows, signals, integrator
+
+
+@contextlib.contextmanager
+def thetas_at(system, thetas: dict[str, torch.Tensor]):
+    """``system`` with the given parameters ``{name: θ}`` for the duration of the block (the same
+    object, so its compiled kernel is reused)."""
+    saved = {name: p.theta.detach().clone() for name, p in system.tunable.items()}
+    with torch.no_grad():
+        for name, theta in thetas.items():
+            system.tunable[name].theta.copy_(theta)
+    try:
+        yield system
+    finally:
+        with torch.no_grad():
+            for name, theta in saved.items():
+                system.tunable[name].theta.copy_(theta)
+
+
+def paper_thetas(system, values: dict[str, float]) -> dict[str, torch.Tensor]:
+    """``{name: θ}`` of the given physical parameter values."""
+    return {name: torch.log(torch.tensor(v, dtype=system.tunable[name].theta.dtype) / system.tunable[name].scale)
+            for name, v in values.items()}
 
 
 def _fresh(config: dict):
@@ -97,15 +116,6 @@ def _fresh(config: dict):
 
     params = {k: v for k, v in config["system"].items() if k != "name"}
     return build_system(SystemConfig(config["system"]["name"], params), config["scenarios"]["count"], config["seed"])
-
-
-def with_values(system, values: dict[str, float]):
-    """``system`` with the given physical parameter values (in place; returns it)."""
-    with torch.no_grad():
-        for name, v in values.items():
-            p = system.tunable[name]
-            p.theta.copy_(torch.log(torch.tensor(v, dtype=p.theta.dtype) / p.scale))
-    return system
 
 
 @torch.no_grad()
@@ -184,11 +194,8 @@ def sensitivity(system, signals: Sines, integrator: Integrator, name: str, tuned
     disagreement with the paper matters in this model."""
     cells = []
     for key, paper in zip(ORDER, PAPER[name]):
-        p = system.tunable[key]
-        saved = p.theta.detach().clone()
-        with_values(system, {key: paper})
-        worst = float(rollout_costs(system, signals, Metric(), integrator).max())
-        p.theta.copy_(saved)
+        with thetas_at(system, paper_thetas(system, {key: paper})):
+            worst = float(rollout_costs(system, signals, Metric(), integrator).max())
         cells.append(f"{100 * (worst / tuned - 1):+.1f} %")
     return ["Worst case with one parameter at the paper's value (the others tuned): "
             + ", ".join(f"{system.tunable[k].name} {c}" for k, c in zip(ORDER, cells)) + ".", ""]
@@ -197,10 +204,11 @@ def sensitivity(system, signals: Sines, integrator: Integrator, name: str, tuned
 def report(name: str, d: Path, out: Path) -> list[str]:
     system, initial, doc, rows, signals, integrator = load(d)
     with torch.no_grad():
-        before = rollout_costs(initial, signals, Metric(), integrator).numpy()
         after = rollout_costs(system, signals, Metric(), integrator).numpy()
-        paper_system = with_values(load_system(d)[0], dict(zip(ORDER, PAPER[name])))
-        paper_costs = rollout_costs(paper_system, signals, Metric(), integrator).numpy()
+        with thetas_at(system, initial):
+            before = rollout_costs(system, signals, Metric(), integrator).numpy()
+        with thetas_at(system, paper_thetas(system, dict(zip(ORDER, PAPER[name])))):
+            paper_costs = rollout_costs(system, signals, Metric(), integrator).numpy()
     figures(name, rows, before, after, out)
     dE, supplied, dissipated = audit(system, signals, integrator)
     residual = float(((dE - (supplied - dissipated)).abs() / supplied.clamp(min=1e-12)).max())
@@ -212,8 +220,8 @@ def report(name: str, d: Path, out: Path) -> list[str]:
              f"{machine()} ({doc['config']['threads']} thread(s)).",
              "", "| parameter | initial | tuned θ | tuned | paper final |", "|---|---:|---:|---:|---:|"]
     for key, paper in zip(ORDER, PAPER[name]):
-        p, p0 = system.tunable[key], initial.tunable[key]
-        lines.append(f"| {p.name} [{p.unit}] | {p0.value.item():.4g} | {p.theta.item():.3f} | {p.value.item():.4g} | {paper:g} |")
+        p = system.tunable[key]
+        lines.append(f"| {p.name} [{p.unit}] | {float(p.scale * initial[key].exp()):.4g} | {p.theta.item():.3f} | {p.value.item():.4g} | {paper:g} |")
     lines += ["", f"Worst-case cost: initial {before.max():.5f}, tuned {after.max():.5f} "
               f"({100 * (after.max() / before.max() - 1):+.1f} %); the paper's final parameters give {paper_costs.max():.5f} "
               "in this model.", ""]
@@ -234,8 +242,9 @@ def report(name: str, d: Path, out: Path) -> list[str]:
     lines += ["", f"Energy audit of the tuned final rollouts: E(T) − E(0) ≤ ∫P_supplied in every scenario: "
               f"{'yes' if passive else 'NO'}; |E(T) − E(0) − (∫P_supplied − ∫P_dissipated)| / ∫P_supplied ≤ {residual:.1e}.", ""]
     if name == "laparoscopy_7":
-        coarse = replace(integrator, dt=integrator.dt)
-        error_figure({"initial": errors_over_time(initial, signals, coarse), "tuned": errors_over_time(system, signals, coarse)}, out)
+        with thetas_at(system, initial):
+            before_errors = errors_over_time(system, signals, integrator)
+        error_figure({"initial": before_errors, "tuned": errors_over_time(system, signals, integrator)}, out)
     return lines
 
 

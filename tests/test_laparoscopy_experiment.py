@@ -23,7 +23,7 @@ sys.path.insert(0, str(ROOT / "experiments"))
 @pytest.fixture(scope="module")
 def quick_runs(tmp_path_factory):
     out = tmp_path_factory.mktemp("laparoscopy")
-    p = subprocess.run([sys.executable, str(ROOT / "experiments" / "laparoscopy_table.py"), "--quick", "--skip-robustness",
+    p = subprocess.run([sys.executable, str(ROOT / "experiments" / "laparoscopy_table.py"), "--quick", "--skip-robustness", "--jobs", "2",
                         "--out", str(out)], capture_output=True, text=True, timeout=900)
     assert p.returncode == 0, p.stderr[-3000:]
     return out

@@ -1,4 +1,4 @@
-"""True H-infinity norm of the linear PD cart closed loop (python-control), and its minimiser.
+"""True H-infinity norm of the linear PD cart closed loop (a python-control system), and its minimiser.
 
 State ``x = (q, q')``, input ``w = (w1, w2, w3)`` with ``n_q = a1 w1``, ``n_q' = a2 w2``, ``d = a3 w3``,
 output ``y = (c1 q, c2 u)``, ``u = -k (q + n_q) - b (q' + n_q')``, ``m q'' = u + d``:
@@ -42,18 +42,23 @@ def pd_cart_state_space(
     return control.ss(A, B, C, D)
 
 
-def _sigma_max(sys: control.StateSpace, omega: np.ndarray) -> np.ndarray:
-    """Largest singular value of ``G(j omega)`` for each frequency, shape ``omega.shape``."""
-    G = np.asarray(sys(1j * np.atleast_1d(omega)))  # (n_y, n_w, K)
-    return np.linalg.svd(np.moveaxis(G, -1, 0), compute_uv=False)[:, 0]
+def _sigma_max(abcd: tuple[np.ndarray, ...], omega: np.ndarray) -> np.ndarray:
+    """Largest singular value of ``G(j omega) = C (j omega I - A)^-1 B + D`` for each frequency,
+    shape ``omega.shape`` (one batched solve; the tests check it against python-control's
+    frequency response)."""
+    A, B, C, D = abcd
+    omega = np.atleast_1d(omega)
+    M = 1j * omega[:, None, None] * np.eye(A.shape[0]) - A
+    G = C @ np.linalg.solve(M, np.broadcast_to(B, (len(omega), *B.shape))) + D  # (K, n_y, n_w)
+    return np.linalg.svd(G, compute_uv=False)[:, 0]
 
 
-def hinf_norm(sys: control.StateSpace, grid: int = 600, rtol: float = 1e-12) -> float:
+def hinf_norm(sys: control.StateSpace, grid: int = 600) -> float:
     """H-infinity norm ``sup_omega sigma_max(G(j omega))`` of a stable continuous-time system.
 
-    The frequency response (python-control) is evaluated on a log grid spanning the poles,
-    together with ``omega = 0`` and ``omega = inf`` (``||D||``); the best grid point is refined by
-    bounded scalar maximisation in ``ln omega``.
+    The frequency response is evaluated on a log grid spanning the poles, together with
+    ``omega = 0`` and ``omega = inf`` (``||D||``); the best grid point is refined by bounded scalar
+    maximisation in ``ln omega``.
 
     python-control's own ``system_norm(p=inf)`` (Hamiltonian bisection, no slycot) is not used:
     it needs a square ``D`` and, for the PD cart near its optimum, where the gain curve is flat
@@ -63,20 +68,20 @@ def hinf_norm(sys: control.StateSpace, grid: int = 600, rtol: float = 1e-12) -> 
     Returns:
         The norm, or ``inf`` if ``A`` has an eigenvalue with non-negative real part.
     """
-    A = np.asarray(sys.A, dtype=float)
-    D = np.asarray(sys.D, dtype=float)
+    abcd = tuple(np.asarray(m, dtype=float) for m in (sys.A, sys.B, sys.C, sys.D))
+    A, D = abcd[0], abcd[3]
     poles = np.linalg.eigvals(A)
     if np.any(poles.real >= 0):
         return float("inf")
     mags = np.abs(poles)
     lo, hi = 1e-4 * mags.min(), 1e4 * mags.max()
     omega = np.geomspace(lo, hi, grid)
-    sig = _sigma_max(sys, omega)
+    sig = _sigma_max(abcd, omega)
     i = int(np.argmax(sig))
-    best = max(float(sig[i]), float(_sigma_max(sys, np.array([0.0]))[0]), float(np.linalg.norm(D, 2)))
+    best = max(float(sig[i]), float(_sigma_max(abcd, np.array([0.0]))[0]), float(np.linalg.norm(D, 2)))
     a, b = np.log(omega[max(i - 1, 0)]), np.log(omega[min(i + 1, grid - 1)])
     res = minimize_scalar(
-        lambda lw: -float(_sigma_max(sys, np.array([np.exp(lw)]))[0]),
+        lambda lw: -float(_sigma_max(abcd, np.array([np.exp(lw)]))[0]),
         bounds=(a, b),
         method="bounded",
         options={"xatol": 1e-12},
