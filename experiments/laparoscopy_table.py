@@ -107,8 +107,7 @@ def thetas_at(system, thetas: dict[str, torch.Tensor]):
 
 def paper_thetas(system, values: dict[str, float]) -> dict[str, torch.Tensor]:
     """``{name: θ}`` of the given physical parameter values."""
-    return {name: torch.log(torch.tensor(v, dtype=system.tunable[name].theta.dtype) / system.tunable[name].scale)
-            for name, v in values.items()}
+    return {name: system.tunable[name].theta_of(v) for name, v in values.items()}
 
 
 def _fresh(config: dict):

@@ -102,6 +102,14 @@ def test_positive_parameter_from_theta_and_grad():
         PositiveParameter.from_theta(1e6, name="k")  # exp overflows
 
 
+def test_theta_of_a_value_is_the_inverse_of_the_positive_map():
+    p = PositiveParameter(30.0, scale=0.01, unit="N s/m", name="damping")
+    theta = p.theta_of(12.5)
+    assert theta.dtype == p.theta.dtype and float(0.01 * torch.exp(theta)) == pytest.approx(12.5, rel=1e-15)
+    with pytest.raises(ValueError, match="'damping'.*-1.0"):
+        p.theta_of(-1.0)
+
+
 @pytest.mark.parametrize(
     "value, bad",
     [(0.0, "0.0"), (-1.0, "-1.0"), (float("nan"), "nan"), (float("inf"), "inf"), ([1.0, -2.0], "-2.0")],

@@ -47,8 +47,7 @@ def setup(kind: str):
 def set_values(loop, values):
     with torch.no_grad():
         for name, v in values.items():
-            p = loop.tunable[name]
-            p.theta.copy_(torch.log(torch.tensor(v) / p.scale))
+            loop.tunable[name].theta.copy_(loop.tunable[name].theta_of(v))
 
 
 def main(argv=None) -> str:

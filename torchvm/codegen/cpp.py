@@ -8,8 +8,8 @@
 source, the compiler version, the flags and this CPU's instruction-set flags — ``-march=native``
 code must not be loaded on another CPU through a shared home folder — so a cached library is
 always the one the source describes for this machine) and loads it with :mod:`ctypes`. The cache
-folder is ``$TORCHVM_CACHE`` or ``~/.cache/torchvm``; a compile writes to a temporary file and renames it, so concurrent
-processes never see a half-written library.
+folder is ``$TORCHVM_CACHE`` or ``~/.cache/torchvm``; a compile writes to a temporary file and
+renames it, so concurrent processes never see a half-written library.
 """
 
 from __future__ import annotations

@@ -61,6 +61,23 @@ def _as_tensor(value: ValueLike, what: str) -> Tensor:
         raise TypeError(f"PositiveParameter {what}: cannot convert {value!r} to a tensor") from exc
 
 
+def _checked_value(value: ValueLike, label: str) -> Tensor:
+    """``value`` as a tensor of shape ``()`` or ``(d,)``, positive and finite (else ``ValueError``)."""
+    v = _as_tensor(value, label)
+    if v.ndim > 1:
+        raise ValueError(
+            f"PositiveParameter {label}: value must be a scalar or per-axis vector (d,), got shape {tuple(v.shape)}"
+        )
+    if v.numel() == 0:
+        raise ValueError(f"PositiveParameter {label}: value is empty")
+    bad = ~torch.isfinite(v) | (v <= 0)
+    if bool(bad.any()):
+        raise ValueError(
+            f"PositiveParameter {label}: value must be positive and finite, got {v.tolist()}"
+        )
+    return v
+
+
 class PositiveParameter(nn.Module):
     """A positive physical quantity ``value = scale * exp(theta)``.
 
@@ -89,18 +106,7 @@ class PositiveParameter(nn.Module):
         self.unit = str(unit)
         self.name = str(name)
         label = _label(self.name, self.unit)
-        v = _as_tensor(value, label)
-        if v.ndim > 1:
-            raise ValueError(
-                f"PositiveParameter {label}: value must be a scalar or per-axis vector (d,), got shape {tuple(v.shape)}"
-            )
-        if v.numel() == 0:
-            raise ValueError(f"PositiveParameter {label}: value is empty")
-        bad = ~torch.isfinite(v) | (v <= 0)
-        if bool(bad.any()):
-            raise ValueError(
-                f"PositiveParameter {label}: value must be positive and finite, got {v.tolist()}"
-            )
+        v = _checked_value(value, label)
         s = torch.as_tensor(scale.detach() if isinstance(scale, Tensor) else scale, dtype=v.dtype, device=v.device)
         if s.ndim != 0 or not bool(torch.isfinite(s)) or not bool(s > 0):
             raise ValueError(f"PositiveParameter {label}: scale must be a positive finite scalar, got {s.tolist()}")
@@ -128,6 +134,12 @@ class PositiveParameter(nn.Module):
     def value(self) -> Tensor:
         """Physical value ``scale * exp(theta)``, shape ``()`` or ``(d,)``, differentiable in ``theta``."""
         return positive(self.theta, self.scale)
+
+    def theta_of(self, value: ValueLike) -> Tensor:
+        """The theta at which this parameter has the physical ``value``: ``log(value / scale)`` in
+        theta's dtype and device, shape ``()`` or ``(d,)`` (positive and finite, else ``ValueError``)."""
+        v = _checked_value(value, _label(self.name, self.unit)).to(self.theta)
+        return torch.log(v / self.scale)
 
     @property
     def per_axis(self) -> bool:
