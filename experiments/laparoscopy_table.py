@@ -37,6 +37,7 @@ sys.path.insert(0, str(ROOT / "experiments"))
 from common import machine  # noqa: E402
 from torchvm import Integrator, Metric  # noqa: E402
 from torchvm.closed_loop import EnergyAudit  # noqa: E402
+from torchvm.components import positive  # noqa: E402
 from torchvm.config import parse_config  # noqa: E402
 from torchvm.deploy import load_system  # noqa: E402
 from torchvm.io import write_atomic  # noqa: E402
@@ -220,7 +221,7 @@ def report(name: str, d: Path, out: Path) -> list[str]:
              "", "| parameter | initial | tuned θ | tuned | paper final |", "|---|---:|---:|---:|---:|"]
     for key, paper in zip(ORDER, PAPER[name]):
         p = system.tunable[key]
-        lines.append(f"| {p.name} [{p.unit}] | {float(p.scale * initial[key].exp()):.4g} | {p.theta.item():.3f} | {p.value.item():.4g} | {paper:g} |")
+        lines.append(f"| {p.name} [{p.unit}] | {float(positive(initial[key], p.scale)):.4g} | {p.theta.item():.3f} | {p.value.item():.4g} | {paper:g} |")
     lines += ["", f"Worst-case cost: initial {before.max():.5f}, tuned {after.max():.5f} "
               f"({100 * (after.max() / before.max() - 1):+.1f} %); the paper's final parameters give {paper_costs.max():.5f} "
               "in this model.", ""]
