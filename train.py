@@ -34,8 +34,10 @@ from omegaconf.errors import OmegaConfBaseException
 
 from torchvm import distributed
 from torchvm.config import (
+    HELDOUT_SEED,
     Config,
     ConfigError,
+    build_heldout,
     build_metric,
     build_scenarios,
     build_system,
@@ -44,7 +46,8 @@ from torchvm.config import (
 )
 from torchvm.io import save_figure, save_tuned_params
 from torchvm.rollout import DivergenceError
-from torchvm.tuning import TuningResult, tune, write_history_csv
+from torchvm.system import select_scenarios
+from torchvm.tuning import TuningResult, all_costs, tune, write_history_csv
 
 log = logging.getLogger("train")
 
@@ -54,50 +57,55 @@ CONFIGS = Path(__file__).resolve().parent / "configs"
 #: Most jobs of a multirun sweep whose configs are validated before hydra starts.
 PREFLIGHT_JOBS = 64
 
-#: History columns that are not parameter values.
-HISTORY_KEYS = {"step", "round", "phase", "scenarios", "worst_cost", "worst_scenario", "penalty", "loss",
-                "elapsed_s", "adversary_cost", "adversary_frequency"}
-
-
 def _label(system, name: str) -> str:
     p = system.tunable[name]
     return f"{p.name or name} [{p.unit}]" if p.unit else (p.name or name)
 
 
 def write_figures(result: TuningResult, out: Path, system, optimum: tuple[float, float] | None = None) -> None:
-    """``cost_history.png`` (worst case per controller step) and ``parameters.png`` (parameter
-    paths, with the known optimum ``optimum`` of a two-parameter problem marked)."""
+    """``cost_history.png`` (worst case per controller step, one line per SQP start) and
+    ``parameters.png`` (parameter paths, with the known optimum ``optimum`` of a two-parameter
+    problem marked)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [r for r in result.history if r["phase"] in ("controller", "final")]
-    steps = [r["step"] for r in rows]
+    rows = [r for r in result.history if r["phase"] == "controller"]
+    starts = sorted({r.get("start", 0) for r in rows})
+    paths = {n: [r for r in rows if r.get("start", 0) == n] for n in starts}
+    best = result.certificate["start"] if result.certificate else 0
     fig, ax = plt.subplots(figsize=(5, 3.5))
-    ax.semilogy(steps, [r["worst_cost"] for r in rows])
+    for n, path in paths.items():
+        ax.semilogy([r["step"] for r in path], [r["worst_cost"] for r in path], lw=2 if n == best else 0.8,
+                    color="tab:blue" if n == best else "0.6", label="tuned start" if n == best and len(paths) > 1 else None)
     for r in result.history:
         if r["phase"] == "adversary":
             ax.axvline(r["step"], color="0.8", lw=0.8, zorder=0)
-    ax.set(xlabel="controller step", ylabel="worst-case cost", title="Tuning history")
+    ax.set(xlabel="controller step (SQP iteration)" if result.certificate else "controller step",
+           ylabel="worst-case cost", title="Tuning history")
+    if len(paths) > 1:
+        ax.legend()
     fig.tight_layout()
     save_figure(fig, out / "cost_history.png")
     plt.close(fig)
 
-    names = [k for k in rows[0] if k not in HISTORY_KEYS] if rows else []
+    names = [n for n, p in system.tunable.items() if p.theta.ndim == 0]  # scalar parameters
     fig, ax = plt.subplots(figsize=(4.5, 4))
     if len(names) == 2:
         a, b = names
-        ax.loglog([r[a] for r in rows], [r[b] for r in rows], "-", color="k")
-        ax.plot(rows[0][a], rows[0][b], "o", color="tab:blue", label="start")
-        ax.plot(rows[-1][a], rows[-1][b], "*", color="tab:red", ms=12, label="tuned")
+        for n, path in paths.items():
+            ax.loglog([r[a] for r in path], [r[b] for r in path], "-", color="k" if n == best else "0.7", lw=1 if n == best else 0.6)
+            ax.plot(path[0][a], path[0][b], "o", color="tab:blue", ms=4, label="start" if n == starts[0] else None)
+        ax.plot(float(system.tunable[a].value.detach()), float(system.tunable[b].value.detach()), "*", color="tab:red", ms=12, label="tuned")
         if optimum is not None:
             ax.plot(*optimum, "x", color="tab:green", ms=10, mew=2, label="H∞ optimum")
         ax.set(xlabel=_label(system, a), ylabel=_label(system, b), title="Parameter trajectory")
         ax.legend()
     else:
+        path = paths[best]
         for n in names:
-            ax.semilogy(steps, [r[n] for r in rows], label=_label(system, n))
+            ax.semilogy([r["step"] for r in path], [r[n] for r in path], label=_label(system, n))
         ax.set(xlabel="controller step", ylabel="value", title="Parameters")
         ax.legend(fontsize="small")
     fig.tight_layout()
@@ -114,14 +122,40 @@ def build(config: Config):
     return system, scenarios, metric
 
 
-def _hinf_optimum(config: Config) -> tuple[float, float] | None:
-    """``(k, b)`` of the true H∞ optimum for the PD cart systems (python-control), else ``None``."""
+@torch.no_grad()
+def evaluate_heldout(config: Config, system, result: TuningResult) -> dict:
+    """The tuned point on ``tuner.heldout`` fresh scenarios of the run's distribution
+    (:func:`torchvm.config.build_heldout`): their worst case and mean beside the training ones."""
+    fresh, signals = build_heldout(config, config.tuner.heldout)
+    with torch.no_grad():
+        for name, p in fresh.tunable.items():
+            p.theta.copy_(system.tunable[name].theta)
+    costs = all_costs(fresh, signals, build_metric(config.metric, fresh), config.integrator,
+                      select_scenarios(fresh, distributed.shard(signals.batch)) if distributed.world()[1] > 1 else None)
+    final = result.history[-1]
+    info = {"count": signals.batch, "seed": config.seed + HELDOUT_SEED, "worst_cost": float(costs.max()),
+            "mean_cost": float(costs.mean()), "training_worst_cost": final["worst_cost"],
+            "training_mean_cost": final.get("mean_cost")}
+    rejected = getattr(fresh, "build_info", {}).get("rcm_draws_rejected")
+    if rejected is not None:
+        info["rcm_draws_rejected"] = rejected
+    log.info("held out: worst %.6g, mean %.6g over %d fresh scenarios (training: worst %.6g, mean %.6g)",
+             info["worst_cost"], info["mean_cost"], signals.batch, info["training_worst_cost"], info["training_mean_cost"])
+    return info
+
+
+def hinf_comparison(config: Config, system) -> dict | None:
+    """For the PD cart systems: the true H∞ norm (python-control) at the tuned ``(k, b)`` beside the
+    true optimum, ``{"k", "b", "hinf", "optimum", "optimum_k", "optimum_b", "gap"}``; else ``None``."""
     if config.system.name not in ("pd_cart", "pd_cart_closed_form"):
         return None
-    from torchvm.baselines import pd_cart_hinf_optimum
+    from torchvm.baselines import pd_cart_hinf, pd_cart_hinf_optimum
 
-    _, k, b = pd_cart_hinf_optimum(float(config.system.params.get("mass", 1.0)))
-    return k, b
+    mass = float(config.system.params.get("mass", 1.0))
+    best, k_opt, b_opt = pd_cart_hinf_optimum(mass)
+    k, b = (float(system.tunable[n].value.detach()) for n in ("spring.stiffness", "damper.damping"))
+    hinf = pd_cart_hinf(k, b, mass)
+    return {"k": k, "b": b, "hinf": hinf, "optimum": best, "optimum_k": k_opt, "optimum_b": b_opt, "gap": hinf / best - 1}
 
 
 def run(config: Config, config_dict: dict, out: Path) -> dict:
@@ -148,21 +182,38 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
         fingerprint=fingerprint,
         progress=config.progress and distributed.is_writer(),
     )
+    heldout = evaluate_heldout(config, system, result) if config.tuner.heldout else None
     if not distributed.is_writer():
         return {}
+    log.info("stopped: %s", result.stop_reason)
+    if result.certificate:
+        cert = result.certificate
+        log.info("certificate: stationarity %.3g %s tolerance %g; active scenarios %s with multipliers %s",
+                 cert["measure"], "<=" if cert["converged"] else ">", cert["tolerance"], cert["active"],
+                 ", ".join(f"{v:.3g}" for v in cert["multipliers"]))
+    hinf = hinf_comparison(config, system)
+    if hinf:
+        log.info("true H-inf norm at k = %.5g N/m, b = %.5g N s/m: %.5f (python-control); the optimum %.5f at "
+                 "k = %.5g, b = %.5g: %+.2f %%", hinf["k"], hinf["b"], hinf["hinf"], hinf["optimum"],
+                 hinf["optimum_k"], hinf["optimum_b"], 100 * hinf["gap"])
+    if heldout is not None:
+        result.history.append({"step": result.history[-1]["step"], "phase": "heldout", "scenarios": heldout["count"],
+                               "worst_cost": heldout["worst_cost"], "mean_cost": heldout["mean_cost"]})
     write_history_csv(result.history, out / "history.csv")
     torch.save(result.signals.to_dict(), out / "scenarios.pt")
+    final = result.history[-2 if heldout else -1]
     doc = save_tuned_params(
         out / "tuned_params.json",
         system,
         result.cost,
         result.signals.batch,
         config_dict,
-        extra={"name": config.name, "stop_reason": result.stop_reason, "steps": result.history[-1]["step"],
-               "system_info": getattr(system, "build_info", {})},
+        extra={"name": config.name, "method": config.tuner.method, "stop_reason": result.stop_reason,
+               "steps": final["step"], "mean_cost": final.get("mean_cost"), "certificate": result.certificate,
+               "starts": result.starts, "heldout": heldout, "hinf": hinf, "system_info": getattr(system, "build_info", {})},
     )
     if config.figures:
-        write_figures(result, out, system, _hinf_optimum(config))
+        write_figures(result, out, system, (hinf["optimum_k"], hinf["optimum_b"]) if hinf else None)
     return doc
 
 

@@ -39,13 +39,19 @@ def test_default_run_end_to_end(tmp_path):
     doc = json.loads((run / "tuned_params.json").read_text())
     assert set(doc["parameters"]) == {"spring.stiffness", "damper.damping"}
     assert doc["parameters"]["spring.stiffness"]["unit"] == "N/m" and "theta" in doc["parameters"]["damper.damping"]
-    assert doc["scenarios"] == 12 and doc["config"]["name"] == "pd_cart_quick"
+    assert doc["scenarios"] == 400 and doc["config"]["name"] == "pd_cart_quick" and doc["method"] == "sqp"
     assert doc["torchvm_version"] and doc["cost"] > 0
     rows = list(csv.DictReader((run / "history.csv").open()))
     assert rows[0]["phase"] == "controller" and rows[-1]["phase"] == "final"
     assert float(rows[-1]["worst_cost"]) < float(rows[0]["worst_cost"])
     assert (run / "cost_history.png").stat().st_size > 0 and (run / "parameters.png").stat().st_size > 0
-    assert "a 10-step demo" in out + err  # the default run says what it is
+    assert "the SQP min-max solver" in out + err  # the default run says what it is
+    # ... ends with its certificate and the true H∞ norm at its point, beside the optimum
+    cert = doc["certificate"]
+    assert cert["converged"] and cert["measure"] <= cert["tolerance"] and doc["stop_reason"].startswith("converged")
+    assert "certificate: stationarity" in out + err and "true H-inf norm at k = " in out + err
+    hinf = doc["hinf"]
+    assert hinf["optimum"] == pytest.approx(5.5368, abs=1e-4) and 0 <= hinf["gap"] < 0.05
     system = pd_cart_closed_loop()  # the default system is the framework-built cart
     load_tuned_params(run / "tuned_params.json", system)
     assert system.tunable["spring.stiffness"].value.item() == pytest.approx(doc["parameters"]["spring.stiffness"]["value"])
@@ -84,7 +90,7 @@ def test_diverging_rollout_stops_naming_scenario_and_time(tmp_path):
     rc, out, err = train([*FAST, "system=pd_cart_closed_form", f"hydra.run.dir={run}", "integrator.dt=0.05", "integrator.horizon=2.0", "metric.tau=0.05",
                            "system.b=100.0"], tmp_path)
     assert rc == 3, err
-    assert "rollout diverged in scenario" in err and "at t = " in err and "controller step 0" in err
+    assert "rollout diverged in scenario" in err and "at t = " in err and "at the start point" in err
     saved = torch.load(run / "checkpoint.pt", weights_only=False)
     assert saved["step"] == 0 and not (run / "tuned_params.json").exists()
 
@@ -97,7 +103,8 @@ def read_step(ck):
 
 
 def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
-    args = [*FAST, "system=pd_cart_closed_form", "tuner.steps=60", "tuner.checkpoint_every=5", "seed=3"]
+    args = [*FAST, "system=pd_cart_closed_form", "tuner.method=adam", "tuner.lr=0.05", "tuner.steps=60",
+            "tuner.checkpoint_every=5", "seed=3"]
     full_dir, killed_dir = tmp_path / "full", tmp_path / "killed"
     full = start([f"hydra.run.dir={full_dir}", *args], tmp_path)
     victim = start([f"hydra.run.dir={killed_dir}", *args], tmp_path)

@@ -179,7 +179,7 @@ def test_settings_validation_names_fields():
 
 def test_sampled_tuner_reduces_worst_case():
     system = PDCart(50.0, 5.0)
-    res = tune(system, bank(), Metric(), TINY, TunerSettings(lr=0.1, steps=8), progress=False)
+    res = tune(system, bank(), Metric(), TINY, TunerSettings(method="adam", lr=0.1, steps=8), progress=False)
     first = res.history[0]["worst_cost"]
     assert res.cost < first
     assert [r["phase"] for r in res.history] == ["controller"] * 8 + ["final"]
@@ -190,7 +190,8 @@ def test_logsumexp_tuner_reduces_the_smooth_worst_case():
     """Each step lowers T·logsumexp(L/T) (a broken or sign-flipped update would not), and the
     smooth maximum brackets the hard one: max ≤ T·lse ≤ max + T ln B."""
     temperature = 0.05
-    res = tune(PDCart(), bank(), Metric(), TINY, TunerSettings(lr=0.1, steps=6, max="logsumexp", temperature=temperature),
+    res = tune(PDCart(), bank(), Metric(), TINY, TunerSettings(method="adam", lr=0.1, steps=6, max="logsumexp",
+                                                             temperature=temperature),
                progress=False)
     losses = [r["loss"] for r in res.history if r["phase"] == "controller"]
     worst = [r["worst_cost"] for r in res.history if r["phase"] == "controller"]
@@ -230,12 +231,13 @@ def test_worst_signal_search_approaches_the_true_gain_and_keeps_controller_fixed
 
 ADV = TunerSettings(
     kind="adversarial",
+    method="adam",
     lr=0.1,
     steps=2,
     checkpoint_every=2,
     adversary=AdversarySettings(rounds=2, iterations=2, lr=1.0, candidates=4, restarts=2, frequency_max=100.0),
 )
-SAMPLED = TunerSettings(lr=0.1, steps=7, checkpoint_every=2)
+SAMPLED = TunerSettings(method="adam", lr=0.1, steps=7, checkpoint_every=2)
 
 
 def test_adversarial_tuner_grows_scenario_set_deterministically():
@@ -252,7 +254,7 @@ def test_adversarial_tuner_grows_scenario_set_deterministically():
 
 def test_adversarial_tuner_stops_when_worst_case_stops_growing():
     settings = TunerSettings(
-        kind="adversarial", lr=1e-6, steps=1,
+        kind="adversarial", method="adam", lr=1e-6, steps=1,
         adversary=AdversarySettings(rounds=5, iterations=1, candidates=1, restarts=1, tol=1e6, patience=2),
     )
     res = tune(PDCart(), bank(3), Metric(), TINY, settings, progress=False)
@@ -329,8 +331,154 @@ def test_divergence_during_tuning_saves_last_good_state(tmp_path, monkeypatch):
     monkeypatch.setattr(tuning, "rollout_costs", diverge_on_third)
     system = PDCart(50.0, 5.0)
     with pytest.raises(DivergenceError, match=r"scenario 1 at t = 0.25 s \(controller step 2, round 0; last good state saved"):
-        tune(system, bank(3), Metric(), TINY, TunerSettings(lr=0.1, steps=5, checkpoint_every=100), checkpoint=ck,
+        tune(system, bank(3), Metric(), TINY, TunerSettings(method="adam", lr=0.1, steps=5, checkpoint_every=100), checkpoint=ck,
              progress=False)
     saved = torch.load(ck, weights_only=False)
     assert saved["step"] == 2
     torch.testing.assert_close(saved["tunable"]["spring.stiffness"], system.tunable["spring.stiffness"].theta.detach())
+
+
+# ------------------------------------------------------------------------------- the SQP
+
+
+def test_sqp_certifies_its_point_and_reports_every_start():
+    system = PDCart(50.0, 5.0)
+    settings = TunerSettings(steps=60, starts=3, tolerance=1e-7)
+    res = tune(system, bank(), Metric(), TINY, settings, seed=2, progress=False)
+    assert res.certificate["converged"] and res.certificate["measure"] <= 1e-7
+    assert res.stop_reason.startswith("converged") and f"of 3" in res.stop_reason
+    assert [s["start"] for s in res.starts] == [0, 1, 2]
+    best = min(res.starts, key=lambda s: s["objective"])
+    assert res.certificate["start"] == best["start"] and res.cost == pytest.approx(best["worst_cost"], rel=1e-12)
+    rows = [r for r in res.history if r["phase"] == "controller"]
+    assert {r["start"] for r in rows} == {0, 1, 2}
+    assert all(k in rows[-1] for k in ("stationarity", "active", "multipliers", "radius"))
+    # the tuned system holds the best start's point, and it is stationary: no small step lowers the max
+    final = rollout_costs(system, bank(), Metric(), TINY).max().item()
+    assert final == pytest.approx(res.cost, rel=1e-12)
+    for p in thetas(system):
+        for h in (1e-3, -1e-3):
+            with torch.no_grad():
+                p += h
+                assert rollout_costs(system, bank(), Metric(), TINY).max().item() >= final - 1e-9
+                p -= h
+
+
+def test_sqp_starts_are_drawn_within_the_limits():
+    from torchvm.tuning import start_points
+
+    system = PDCart(50.0, 5.0)
+    s = TunerSettings(starts=50, limits={"spring.stiffness": 400.0}, start_decades=2.0)
+    X = start_points(system.tunable, s, torch.Generator().manual_seed(0))
+    k, b = X[:, 0].exp(), X[:, 1].exp() * float(system.tunable["damper.damping"].scale)
+    assert torch.equal(X[0], torch.stack([p.theta.detach() for p in system.tunable.values()]).double())
+    assert bool(((k[1:] >= 4.0 - 1e-9) & (k[1:] <= 400.0 + 1e-9)).all())  # two decades below the limit
+    assert bool(((b[1:] >= 0.5 - 1e-9) & (b[1:] <= 50.0 + 1e-9)).all())  # two decades around 5 (no limit)
+
+
+class Stiff(nn.Module):
+    """``ẋ = −a x + w``: the gain falls as ``a`` grows, and RK4 at dt = 0.1 s is unstable for a > 27.85."""
+
+    n_w, n_y = 1, 1
+    channels = {"w": slice(0, 1)}
+    uses_input_rate = False
+
+    def __init__(self, a):
+        super().__init__()
+        self.tunable = nn.ModuleDict({"a": tuning_positive(a)})
+
+    def initial_state(self, batch):
+        return torch.zeros(batch, 1, dtype=torch.float64)
+
+    def dynamics(self, t, x, w):
+        return -self.tunable["a"].value * x + w, x
+
+
+def one_sine(n=1):
+    f = torch.linspace(0.5, 1.0, n, dtype=torch.float64)[:, None]
+    return Sines(torch.ones(n, 1, 1, dtype=torch.float64), f, torch.zeros_like(f))
+
+
+def test_sqp_rejects_a_diverging_trial_and_goes_on():
+    system = Stiff(20.0)
+    integ = Integrator(dt=0.1, horizon=5.0, bound=1e3)
+    res = tune(system, one_sine(), Metric(), integ, TunerSettings(steps=30, radius=1.0), progress=False)
+    rows = [r for r in res.history if r["phase"] == "controller"]
+    assert any(r["ratio"] == -math.inf for r in rows)  # a trial beyond the stability edge was refused
+    assert math.isfinite(res.cost) and 20.0 < system.tunable["a"].value.item() < 30.0  # at the edge, not past it
+
+
+def test_sqp_start_that_diverges_raises_and_saves(tmp_path):
+    ck = tmp_path / "checkpoint.pt"
+    integ = Integrator(dt=0.1, horizon=5.0, bound=1e3)
+    with pytest.raises(DivergenceError, match=r"scenario 0 at t = [0-9.]+ s \(at the start point; last good state saved"):
+        tune(Stiff(40.0), one_sine(), Metric(), integ, TunerSettings(steps=5), checkpoint=ck, progress=False)
+    assert ck.exists()
+
+
+def test_sqp_random_start_that_diverges_is_dropped():
+    integ = Integrator(dt=0.1, horizon=5.0, bound=1e3)
+    settings = TunerSettings(steps=20, starts=8, start_decades=2.0)  # draws up to 100 × 20 / 10: many diverge
+    res = tune(Stiff(20.0), one_sine(), Metric(), integ, settings, progress=False)
+    status = [s["status"] for s in res.starts]
+    assert "diverged" in status and math.isfinite(res.cost)
+
+
+def test_sqp_with_the_smooth_max_reports_the_hard_max():
+    temperature = 0.05
+    system = PDCart()
+    bounds = {"spring.stiffness": (10.0, 300.0), "damper.damping": (1.0, 30.0)}  # over 0.2 s no minimum is inside
+    res = tune(system, bank(), Metric(), TINY, TunerSettings(steps=40, max="logsumexp", temperature=temperature,
+                                                              bounds=bounds, tolerance=1e-8), progress=False)
+    rows = [r for r in res.history if r["phase"] == "controller"]
+    for r in rows:
+        assert r["worst_cost"] <= r["loss"] <= r["worst_cost"] + temperature * math.log(4) + 1e-12
+    costs = rollout_costs(system, bank(), Metric(), TINY)
+    assert res.cost == pytest.approx(costs.max().item(), rel=1e-12)
+    assert res.certificate["converged"] and res.certificate["active"] == [0]  # one smooth piece
+
+
+SQP_ADV = TunerSettings(kind="adversarial", steps=4, checkpoint_every=2, starts=2,
+                        adversary=AdversarySettings(rounds=2, iterations=2, lr=1.0, candidates=4, restarts=2,
+                                                    frequency_max=100.0))
+SQP_SAMPLED = TunerSettings(steps=6, checkpoint_every=2, starts=2, tolerance=1e-12)
+
+
+def test_sqp_adversarial_rounds_warm_start_from_the_best():
+    res = tune(PDCart(50.0, 5.0), bank(3), Metric(), TINY, SQP_ADV, seed=4, progress=False)
+    assert res.signals.batch > 3
+    later = [r for r in res.history if r["phase"] == "controller" and r["round"] > 0]
+    assert later and {r["start"] for r in later} == {0}  # later rounds continue from one start
+    assert "last round" in res.stop_reason
+
+
+def interrupting_gradients(after):
+    calls = {"n": 0}
+    real = tuning.scenario_gradients
+
+    def fake(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] > after:
+            raise Interrupt
+        return real(*args, **kwargs)
+
+    return fake
+
+
+@pytest.mark.parametrize(("settings", "after"), [(SQP_SAMPLED, 3), (SQP_ADV, 4), (SQP_ADV, 9)],
+                         ids=["sampled", "first-round", "second-round"])
+def test_interrupted_sqp_run_resumes_to_identical_result(tmp_path, monkeypatch, settings, after):
+    ref_system = PDCart(50.0, 5.0)
+    ref = tune(ref_system, bank(3), Metric(), TINY, settings, seed=1, progress=False)
+    ck = tmp_path / "checkpoint.pt"
+    monkeypatch.setattr(tuning, "scenario_gradients", interrupting_gradients(after))
+    with pytest.raises(Interrupt):
+        tune(PDCart(50.0, 5.0), bank(3), Metric(), TINY, settings, seed=1, checkpoint=ck, progress=False)
+    monkeypatch.undo()
+    assert ck.exists()
+    system = PDCart(50.0, 5.0)
+    res = tune(system, bank(3), Metric(), TINY, settings, seed=1, checkpoint=ck, resume=True, progress=False)
+    assert all(torch.equal(a, b) for a, b in zip(thetas(system), thetas(ref_system)))
+    assert res.cost == ref.cost and res.certificate == ref.certificate and res.starts == ref.starts
+    strip = lambda h: [{k: v for k, v in r.items() if k != "elapsed_s"} for r in h]  # noqa: E731
+    assert strip(res.history) == strip(ref.history)

@@ -10,7 +10,7 @@ system (channels, parameter names) before anything is simulated.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from torch import nn
@@ -33,7 +33,12 @@ __all__ = [
     "build_scenarios",
     "build_metric",
     "check_against_system",
+    "HELDOUT_SEED",
+    "build_heldout",
 ]
+
+#: Held-out scenarios are drawn with ``seed + HELDOUT_SEED`` (never the training draws).
+HELDOUT_SEED = 1_000_003
 
 #: Scenario kinds whose parameters are the typed fields of :class:`ScenarioConfig`.
 GENERIC_KINDS = {"sine_bank": ("f_min", "f_max"), "sum_of_sines": ("ranges", "terms", "amplitude_max"),
@@ -166,6 +171,10 @@ def _convert(where: str, value: Any, kind: Any) -> Any:
     return kind(where, value)
 
 
+def _optional_float(where: str, value: Any) -> float | None:
+    return None if value is None else _convert(where, value, float)
+
+
 def _names_or_all(where: str, value: Any) -> str | tuple:
     if value == "all":
         return "all"
@@ -198,6 +207,24 @@ def _limits(where: str, value: Any) -> dict:
         out[k] = _convert(f"{where}.{k}", v, float)
         if not out[k] > 0:
             raise ConfigError(f"{where}.{k}: must be > 0, got {out[k]}")
+    return out
+
+
+def _bounds(where: str, value: Any) -> dict:
+    """``{parameter name: (lower, upper)}`` on physical values; nested mappings are joined with dots
+    (as :func:`_limits`)."""
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{where}: must be a mapping {{parameter: [lower, upper]}}, got {value!r}")
+    out = {}
+    for k, v in value.items():
+        if isinstance(v, Mapping):
+            out.update({f"{k}.{name}": pair for name, pair in _bounds(f"{where}.{k}", v).items()})
+            continue
+        if not isinstance(v, list | tuple) or len(v) != 2:
+            raise ConfigError(f"{where}.{k}: must be [lower, upper], got {v!r}")
+        out[k] = (_convert(f"{where}.{k}", v[0], float), _convert(f"{where}.{k}", v[1], float))
     return out
 
 
@@ -287,8 +314,10 @@ def parse_config(d: Mapping[str, Any]) -> Config:
     )
     tuner = _section(
         "tuner", d["tuner"], TunerSettings,
-        {"kind": str, "lr": float, "steps": int, "max": str, "temperature": float, "limits": _limits,
-         "limit_weight": float, "checkpoint_every": int, "adversary": _adversary},
+        {"kind": str, "method": str, "lr": float, "steps": int, "max": str, "temperature": float, "limits": _limits,
+         "limit_weight": float, "bounds": _bounds, "checkpoint_every": int, "adversary": _adversary,
+         "tolerance": float, "starts": int, "halve_every": int, "start_decades": float, "radius": float, "active_radius": _optional_float,
+         "heldout": int},
     )
     kwargs = {k: _convert(k, d[k], kind) for k, kind in top.items() if k in d}
     if "name" not in kwargs:
@@ -359,9 +388,10 @@ def check_against_system(cfg: Config, system: nn.Module) -> None:
     """Cross-checks needing the system: names in ``tuner.limits`` must be tunable parameters; a
     system with per-scenario data needs exactly ``scenarios.count`` scenarios (so not the
     adversarial tuner, which adds scenarios)."""
-    for name in cfg.tuner.limits:
-        if name not in system.tunable:
-            raise ConfigError(f"tuner.limits.{name}: unknown parameter (tunable: {', '.join(system.tunable)})")
+    for key in ("limits", "bounds"):
+        for name in getattr(cfg.tuner, key):
+            if name not in system.tunable:
+                raise ConfigError(f"tuner.{key}.{name}: unknown parameter (tunable: {', '.join(system.tunable)})")
     rows = scenario_buffers(system)
     if rows:
         if cfg.tuner.kind == "adversarial":
@@ -370,3 +400,13 @@ def check_against_system(cfg: Config, system: nn.Module) -> None:
         count = next(iter(rows.values())).shape[0]
         if count != cfg.scenarios.count:
             raise ConfigError(f"scenarios.count: the system holds data for {count} scenarios, got {cfg.scenarios.count}")
+
+
+def build_heldout(cfg: Config, count: int) -> tuple[nn.Module, Sines]:
+    """``count`` fresh scenarios of the run's own distribution, drawn with ``cfg.seed + HELDOUT_SEED``,
+    and the system built for them (a system with per-scenario data, e.g. one RCM per scenario, is
+    rebuilt for the new draws). A builder that ignores its seed (a fixed bank) gives the training
+    scenarios again."""
+    seed = cfg.seed + HELDOUT_SEED
+    system = build_system(cfg.system, count, seed)
+    return system, build_scenarios(replace(cfg.scenarios, count=count), system, seed)

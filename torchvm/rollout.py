@@ -15,6 +15,8 @@ the end: a non-finite entry, or one whose magnitude exceeds ``bound``, raises
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
@@ -34,7 +36,11 @@ __all__ = [
     "rollout_costs",
     "trajectory",
     "parameter_sweep",
+    "scenario_gradients",
     "tunable_thetas",
+    "tunable_vector",
+    "tunable_split",
+    "set_tunable_vector",
 ]
 
 FIXED_STEP_METHODS = ("euler", "midpoint", "heun2", "heun3", "rk4", "explicit_adams", "implicit_adams", "fixed_adams")
@@ -277,3 +283,76 @@ def parameter_sweep(
         for n, t in current.items():
             t.copy_(saved[n])
     return torch.stack(rows)
+
+
+def tunable_vector(system: nn.Module) -> Tensor:
+    """The tunable θ of ``system`` flattened into one vector ``(P,)`` (float64, detached), in the
+    order of ``system.tunable`` (a per-axis parameter contributes its ``d`` entries)."""
+    return torch.cat([p.theta.detach().reshape(-1).to(torch.float64) for p in system.tunable.values()])
+
+
+def tunable_split(system: nn.Module, X: Tensor) -> dict[str, Tensor]:
+    """``X (..., P)`` (flattened θ, :func:`tunable_vector` order) as ``{name: (..., *shape)}``."""
+    out, start = {}, 0
+    for name, p in system.tunable.items():
+        n = p.theta.numel()
+        out[name] = X[..., start : start + n].reshape(tuple(X.shape[:-1]) + tuple(p.theta.shape))
+        start += n
+    if start != X.shape[-1]:
+        raise ValueError(f"tunable_split: the system has {start} tunable entries, got {X.shape[-1]}")
+    return out
+
+
+def set_tunable_vector(system: nn.Module, x: Tensor) -> None:
+    """Copy the flattened θ ``x (P,)`` into ``system.tunable`` (in place)."""
+    with torch.no_grad():
+        for name, theta in tunable_split(system, x).items():
+            system.tunable[name].theta.copy_(theta)
+
+
+@contextlib.contextmanager
+def _tunable_at(system: nn.Module, x: Tensor) -> Iterator[None]:
+    saved = tunable_vector(system)
+    set_tunable_vector(system, x)
+    try:
+        yield
+    finally:
+        set_tunable_vector(system, saved)
+
+
+def scenario_gradients(system: nn.Module, signals: Sines, metric: Metric, integrator: Integrator,
+                       X: Tensor) -> tuple[Tensor, Tensor]:
+    """Costs ``J (N, B)`` of every scenario at ``N`` parameter points ``X (N, P)`` (flattened θ,
+    :func:`tunable_vector` order) and their gradients ``G (N, B, P)``: ``G[n, b] = ∂J[n, b]/∂θ``.
+
+    On the fast path the ``N × B`` rollouts are one batch with a parameter row each, so one adjoint
+    pass gives every row's gradient; otherwise each point is simulated in turn and each scenario's
+    gradient is one backward pass. ``system`` is left unchanged. Raises :class:`DivergenceError`
+    (its ``scenario`` is the row ``n * B + b``)."""
+    X = X.detach().to(torch.float64)
+    N, B, names = X.shape[0], signals.batch, list(system.tunable)
+    func = ClosedLoopODE(system, signals, metric, integrator.bound)
+    z0 = func.initial()
+    if integrator.fast and N > 0:
+        rows = fast.parameter_rows(system, tunable_split(system, X)).repeat_interleave(B, 0).requires_grad_(True)
+        z = fast.final_state(system, signals.repeat(N), metric, integrator, z0.repeat(N, 1), thetas=rows, repeats=N)
+        if z is not None:
+            J = metric.cost(z[:, -metric.n_states :])
+            (g,) = torch.autograd.grad(J.sum(), rows)
+            cols = fast.parameter_columns(system, names)
+            return J.detach().reshape(N, B), g[:, cols].reshape(N, B, -1)
+    J, G = [], []
+    for n in range(N):
+        with _tunable_at(system, X[n]):
+            try:
+                costs = rollout_costs(system, signals, metric, integrator)
+            except DivergenceError as e:
+                raise DivergenceError(n * B + e.scenario, e.time, e.detail) from None
+            thetas = list(tunable_thetas(system).values())
+            rows = []
+            for b in range(B):
+                grads = torch.autograd.grad(costs[b], thetas, retain_graph=b < B - 1, allow_unused=True)
+                rows.append(torch.cat([(torch.zeros_like(t) if g is None else g).reshape(-1) for g, t in zip(grads, thetas)]))
+        J.append(costs.detach())
+        G.append(torch.stack(rows))
+    return torch.stack(J).to(torch.float64), torch.stack(G).to(torch.float64)

@@ -1,7 +1,7 @@
 """Min-max tuning of the controller parameters ``theta`` over scenarios (paper Sec. V.B).
 
-- Sampled: ``min_theta max_{w in W} L(theta, w)`` over a fixed bank ``W`` (Adam; hard max or a
-  smooth log-sum-exp).
+- Sampled: ``min_theta max_{w in W} L(theta, w)`` over a fixed bank ``W`` (hard max or a smooth
+  log-sum-exp).
 - Adversarial (paper eq. 10): alternate the controller update on ``W_k`` with a search for the
   worst parameterised signal ``w(omega)`` (Adam ascent on ``omega``, controller frozen), and add it:
   ``W_{k+1} = W_k + {w(omega*)}``. Stops after ``rounds`` rounds, or when the worst case stops
@@ -9,8 +9,16 @@
   (relative) in ``patience`` consecutive searches.
 
 The loss is the worst case plus a soft-limit regulariser on the physical values,
-``weight · Σ_p max(0, ln value_p − ln limit_p)²`` (the paper's, in θ). Gradients come from the rollout
-(backpropagation through the solver, or the adjoint method, per the :class:`Integrator`).
+``weight · Σ_p max(0, ln value_p − ln limit_p)²`` (the paper's, in θ), optionally with hard bounds.
+Two methods minimise it (``TunerSettings.method``):
+
+- ``"sqp"`` (default): the trust-region SQP of :mod:`torchvm.minimax` on the epigraph form, fed with
+  every scenario's gradient from one batched rollout (:func:`~torchvm.rollout.scenario_gradients`);
+  it stops when its Clarke-stationarity certificate is below ``tolerance`` (or the iteration budget
+  or the trust region runs out, and says which). ``starts > 1`` adds log-uniform random starts
+  within the limits, simulated as rows of the same rollouts; the best is kept, every start's end is
+  reported. The adversarial tuner re-solves warm (same BFGS matrix and radius) after each signal.
+- ``"adam"``: the paper's method, Adam steps on the (hard or smooth) max with a fixed step size.
 
 A run can be checkpointed (atomic writes) and resumed bit-for-bit: the Adam state, ``theta``,
 the scenario set, the history and the position in the schedule are saved; the adversary's
@@ -37,7 +45,17 @@ from torchvm import distributed
 from torchvm.components import PositiveParameter
 from torchvm.io import write_atomic
 from torchvm.metrics import Metric
-from torchvm.rollout import DivergenceError, Integrator, rollout_costs, tunable_thetas
+from torchvm.minimax import MinimaxSQP, SoftLimits, SolverSettings, Start
+from torchvm.rollout import (
+    DivergenceError,
+    Integrator,
+    rollout_costs,
+    scenario_gradients,
+    set_tunable_vector,
+    tunable_split,
+    tunable_thetas,
+    tunable_vector,
+)
 from torchvm.signals import Sines, random_sine_parameters, sines_from_parameters
 from torchvm.system import select_scenarios
 
@@ -54,7 +72,7 @@ __all__ = [
     "write_history_csv",
 ]
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -107,35 +125,62 @@ class AdversarySettings:
             raise ValueError(f"tuner.adversary.tol: must be >= 0, got {self.tol}")
 
 
+METHODS = ("sqp", "adam")
+
+
 @dataclass(frozen=True)
 class TunerSettings:
     """Controller optimisation settings.
 
     Attributes:
         kind: ``"sampled"`` or ``"adversarial"``.
-        lr: Adam step size on ``theta``.
-        steps: Adam steps (per round for the adversarial tuner).
+        method: ``"sqp"`` (the min–max solver of :mod:`torchvm.minimax`) or ``"adam"`` (the paper's).
+        steps: most iterations (per round for the adversarial tuner): SQP iterations or Adam steps.
         max: ``"hard"`` (max over scenarios) or ``"logsumexp"`` (``T log sum exp(L / T)``).
         temperature: ``T`` of the log-sum-exp.
         limits: soft upper limits on physical values, ``{parameter name: limit}``.
         limit_weight: weight of the soft-limit penalty.
+        bounds: hard bounds on physical values, ``{parameter name: (lower, upper)}`` (SQP only).
         checkpoint_every: controller steps between checkpoints.
         adversary: settings of the adversarial search (adversarial tuner only).
+        lr: Adam step size on ``theta`` (Adam only).
+        tolerance: the SQP stops when its stationarity measure (θ units) is at most this.
+        starts: SQP starts: the configured point and ``starts − 1`` log-uniform draws within the limits
+            (see :func:`start_points`); adversarial runs keep the best after the first round.
+        halve_every: with several starts, every this many iterations the worse half of the running
+            starts (by objective) is stopped (successive halving; 0: every start runs to its end).
+        start_decades: how far below a parameter's soft limit (or around its configured value, where
+            it has none) the random starts are drawn, in decades of the physical value.
+        radius: the SQP's initial trust radius (∞-norm, θ units).
+        active_radius: a scenario is active in the certificate when it reaches the max within this
+            θ distance, to first order (``None``: the tolerance's value).
+        heldout: fresh scenarios drawn (other seeds) to judge the tuned point on (``train.py``; 0: none).
     """
 
     kind: str = "sampled"
-    lr: float = 0.05
+    method: str = "sqp"
     steps: int = 100
     max: str = "hard"
     temperature: float = 0.01
     limits: Mapping[str, float] = field(default_factory=dict)
     limit_weight: float = 1.0
+    bounds: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     checkpoint_every: int = 10
     adversary: AdversarySettings | None = None
+    lr: float = 0.05
+    tolerance: float = 1e-6
+    starts: int = 1
+    halve_every: int = 0
+    start_decades: float = 2.0
+    radius: float = 0.5
+    active_radius: float | None = None
+    heldout: int = 0
 
     def __post_init__(self) -> None:
         if self.kind not in ("sampled", "adversarial"):
             raise ValueError(f"tuner.kind: must be 'sampled' or 'adversarial', got {self.kind!r}")
+        if self.method not in METHODS:
+            raise ValueError(f"tuner.method: must be 'sqp' or 'adam', got {self.method!r}")
         if self.max not in ("hard", "logsumexp"):
             raise ValueError(f"tuner.max: must be 'hard' or 'logsumexp', got {self.max!r}")
         if not self.lr > 0:
@@ -151,14 +196,35 @@ class TunerSettings:
         for name, limit in self.limits.items():
             if not (isinstance(limit, int | float) and math.isfinite(limit) and limit > 0):
                 raise ValueError(f"tuner.limits.{name}: must be a finite number > 0, got {limit!r}")
+        for name, pair in self.bounds.items():
+            if not (len(pair) == 2 and all(isinstance(v, int | float) for v in pair) and 0 <= pair[0] < pair[1]):
+                raise ValueError(f"tuner.bounds.{name}: must be [lower, upper] with 0 <= lower < upper, got {list(pair)}")
+        if self.bounds and self.method != "sqp":
+            raise ValueError("tuner.bounds: hard bounds need method 'sqp'")
+        if self.starts < 1:
+            raise ValueError(f"tuner.starts: must be >= 1, got {self.starts}")
+        if self.starts > 1 and self.method != "sqp":
+            raise ValueError("tuner.starts: several starts need method 'sqp'")
+        if self.halve_every < 0:
+            raise ValueError(f"tuner.halve_every: must be >= 0, got {self.halve_every}")
+        if not self.start_decades > 0:
+            raise ValueError(f"tuner.start_decades: must be > 0, got {self.start_decades}")
+        if self.heldout < 0:
+            raise ValueError(f"tuner.heldout: must be >= 0, got {self.heldout}")
         if self.kind == "adversarial" and self.adversary is None:
             raise ValueError("tuner.adversary: required by the adversarial tuner")
         if self.kind == "sampled" and self.adversary is not None:
             raise ValueError("tuner.adversary: only used by the adversarial tuner (kind is 'sampled')")
+        self.solver()  # validates the solver's own settings
 
     @property
     def rounds(self) -> int:
         return 0 if self.adversary is None else self.adversary.rounds
+
+    def solver(self) -> SolverSettings:
+        """The :class:`~torchvm.minimax.SolverSettings` of these settings."""
+        return SolverSettings(iterations=self.steps, tolerance=self.tolerance, active_radius=self.active_radius,
+                              radius=self.radius, radius_max=max(4.0, self.radius))
 
 
 @dataclass
@@ -168,26 +234,72 @@ class TuningResult:
     Attributes:
         cost: final worst-case cost over the final scenario set (no penalty).
         signals: the final scenario set.
-        history: one row per controller step, adversary search and the final state.
+        history: one row per controller step (per start, for the SQP), adversary search and the final state.
         stop_reason: why the run ended.
+        certificate: the SQP's stationarity at the tuned point: ``measure``, ``tolerance``,
+            ``converged``, ``active`` scenarios and their ``multipliers`` (``None`` for Adam).
+        starts: the end of every SQP start (``start``, ``objective``, ``worst_cost``, ``status``,
+            ``iterations``, ``stationarity``); the tuned point is the best.
     """
 
     cost: float
     signals: Sines
     history: list[dict]
     stop_reason: str
+    certificate: dict | None = None
+    starts: list[dict] = field(default_factory=list)
+
+
+def _entry_vector(tunable: Mapping[str, PositiveParameter], values: Mapping[str, float], fill: float) -> Tensor:
+    """``(P,)`` in :func:`~torchvm.rollout.tunable_vector` order: ``ln(value / scale)`` on every entry of
+    the parameters named in ``values`` (physical values; 0 gives ``-inf``), ``fill`` elsewhere."""
+    parts = []
+    for name, p in tunable.items():
+        n = p.theta.numel()
+        if name in values:
+            v = float(values[name])
+            theta = math.log(v / float(p.scale)) if v > 0 else -math.inf
+            parts.append(torch.full((n,), theta, dtype=torch.float64))
+        else:
+            parts.append(torch.full((n,), fill, dtype=torch.float64))
+    return torch.cat(parts)
+
+
+def soft_limits(tunable: Mapping[str, PositiveParameter], limits: Mapping[str, float], weight: float) -> SoftLimits:
+    """The paper's soft limits as a :class:`~torchvm.minimax.SoftLimits` on the flattened θ."""
+    return SoftLimits(_entry_vector(tunable, limits, math.inf), weight)
 
 
 def soft_limit_penalty(tunable: Mapping[str, PositiveParameter], limits: Mapping[str, float], weight: float) -> Tensor:
-    """``weight · Σ_p max(0, θ_p − ln(limit_p / scale_p))²`` over the limited parameters (scalar):
-    the paper's regulariser (eq. regularization), quadratic in how far ``ln value`` exceeds
-    ``ln limit``."""
-    some = next(iter(tunable.values())).theta
-    total = some.new_zeros(())
-    for name, limit in limits.items():
-        p = tunable[name]
-        total = total + (torch.relu(p.theta - torch.log(limit / p.scale)) ** 2).sum()
-    return weight * total
+    """``weight · Σ_p max(0, θ_p − ln(limit_p / scale_p))²`` over the limited parameters (scalar,
+    differentiable in θ): the paper's regulariser (eq. regularization), quadratic in how far
+    ``ln value`` exceeds ``ln limit``."""
+    theta = torch.cat([p.theta.reshape(-1) for p in tunable.values()])
+    return soft_limits(tunable, limits, weight)(theta)[0].to(theta.dtype)
+
+
+def hard_bounds(tunable: Mapping[str, PositiveParameter], bounds: Mapping[str, tuple[float, float]]) -> tuple[Tensor, Tensor]:
+    """``(lo, hi)`` (P,) in θ of hard bounds ``{name: (lower, upper)}`` on physical values (±inf: none)."""
+    return (_entry_vector(tunable, {n: b[0] for n, b in bounds.items()}, -math.inf),
+            _entry_vector(tunable, {n: b[1] for n, b in bounds.items()}, math.inf))
+
+
+def start_points(tunable: Mapping[str, PositiveParameter], settings: TunerSettings, generator: torch.Generator) -> Tensor:
+    """``(starts, P)``: the configured θ, then ``starts − 1`` log-uniform draws per entry: between its
+    hard bounds if it has both; else in the ``start_decades`` decades below its soft limit (or its upper
+    bound); else in the ``start_decades`` decades centred on its configured value (clipped into bounds)."""
+    x0 = torch.cat([p.theta.detach().reshape(-1).to(torch.float64) for p in tunable.values()])
+    if settings.starts == 1:
+        return x0[None]
+    lo, hi = hard_bounds(tunable, settings.bounds)
+    upper = torch.minimum(_entry_vector(tunable, settings.limits, math.inf), hi)
+    span = settings.start_decades * math.log(10.0)
+    a = torch.where(torch.isfinite(upper), upper - span, x0 - span / 2)
+    b = torch.where(torch.isfinite(upper), upper, x0 + span / 2)
+    both = torch.isfinite(lo) & torch.isfinite(hi)
+    a, b = torch.where(both, lo, torch.maximum(a, lo)), torch.where(both, hi, b)
+    u = torch.rand(settings.starts - 1, len(x0), generator=generator, dtype=torch.float64)
+    return torch.cat([x0[None], a + (b - a) * u])
 
 
 def worst_case(costs: Tensor, kind: str = "hard", temperature: float = 0.01) -> Tensor:
@@ -315,13 +427,17 @@ class _State:
     stop_reason: str = ""
     elapsed: float = 0.0
     stale: int = 0  # consecutive adversary searches that did not grow the worst case
+    solver: list[dict] | None = None  # the SQP's starts (``Start.to_dict``) once it has begun
 
 
-def _param_columns(system: nn.Module) -> dict[str, float | str]:
+_STATE_FIELDS = ("round", "phase_step", "step", "history", "done", "stop_reason", "elapsed", "stale", "solver")
+
+
+def _values(tunable: Mapping[str, PositiveParameter], thetas: Mapping[str, Tensor]) -> dict[str, float | str]:
     """Physical parameter values for a history row (a per-axis value as a list string)."""
     out: dict[str, float | str] = {}
-    for name, p in system.tunable.items():
-        v = p.value.detach()
+    for name, p in tunable.items():
+        v = (p.scale * torch.exp(thetas[name].to(p.scale))).detach()
         out[name] = float(v) if v.ndim == 0 else str(v.tolist())
     return out
 
@@ -344,8 +460,11 @@ def _load_checkpoint(path: Path, system: nn.Module, opt: torch.optim.Optimizer, 
         for name, theta in tunable_thetas(system).items():
             theta.copy_(saved[name])
     opt.load_state_dict(ck["optimizer"])
-    fields = {k: ck[k] for k in ("round", "phase_step", "step", "history", "done", "stop_reason", "elapsed", "stale")}
-    return _State(signals=Sines.from_dict(ck["signals"]), **fields)
+    return _State(signals=Sines.from_dict(ck["signals"]), **{k: ck[k] for k in _STATE_FIELDS})
+
+
+def _joined(values) -> str:
+    return ";".join(str(v) if isinstance(v, int) else f"{v:.6g}" for v in values)
 
 
 @dataclass
@@ -363,15 +482,19 @@ class _Run:
     seed: int
     t_start: float
     _local: nn.Module | None = None
+    _solver: MinimaxSQP | None = None
+    _hard: dict = field(default_factory=dict)  # hard max of the costs at the points the SQP saw (logsumexp runs)
 
     def elapsed(self) -> float:
         return time.perf_counter() - self.t_start
 
     def save(self) -> None:
         """Checkpoint the current state (atomic write; rank 0 only with a process group)."""
+        st = self.state
+        if self._solver is not None and self._solver.starts:
+            st.solver = [start.to_dict() for start in self._solver.starts]
         if self.checkpoint_path is None or not distributed.is_writer():
             return
-        st = self.state
         st.elapsed = self.elapsed()
         save_atomic(
             {
@@ -379,18 +502,18 @@ class _Run:
                 "tunable": {n: t.detach().clone() for n, t in tunable_thetas(self.system).items()},
                 "optimizer": self.opt.state_dict(),
                 "signals": st.signals.to_dict(),
-                **{k: getattr(st, k) for k in ("round", "phase_step", "step", "history", "done", "stop_reason",
-                                              "elapsed", "stale")},
+                **{k: getattr(st, k) for k in _STATE_FIELDS},
                 "fingerprint": self.fingerprint,
             },
             self.checkpoint_path,
         )
 
-    def row(self, phase: str, **values) -> None:
-        """Append a history row."""
+    def row(self, phase: str, thetas: Mapping[str, Tensor] | None = None, **values) -> None:
+        """Append a history row (parameter values of ``thetas``, default the system's own)."""
         st = self.state
+        thetas = tunable_thetas(self.system) if thetas is None else thetas
         st.history.append({"step": st.step, "round": st.round, "phase": phase, "scenarios": st.signals.batch,
-                           **values, **_param_columns(self.system), "elapsed_s": self.elapsed()})
+                           **values, **_values(self.system.tunable, thetas), "elapsed_s": self.elapsed()})
 
     def costs(self, grad: bool = True) -> Tensor:
         with torch.set_grad_enabled(grad):
@@ -410,7 +533,8 @@ class _Run:
         saved = f"; last good state saved to {self.checkpoint_path}" if self.checkpoint_path else ""
         return e.with_context(f"{where}{saved}")
 
-    def controller_phase(self, bar) -> None:
+    # ------------------------------------------------------------------------- Adam (the paper's)
+    def adam_phase(self, bar) -> None:
         """Adam steps on theta minimising the worst case over the current set (plus the penalty)."""
         st, s = self.state, self.settings
         while st.phase_step < s.steps:
@@ -436,6 +560,136 @@ class _Run:
             if st.phase_step % s.checkpoint_every == 0:
                 self.save()
 
+    # -------------------------------------------------------------------------------- the SQP
+    def gradients(self, X: Tensor) -> tuple[Tensor, Tensor]:
+        """Every scenario's cost ``(M, B)`` and gradient ``(M, B, P)`` at ``M`` points (each rank
+        simulates its shard of the scenarios; the results are gathered, so every rank solves the
+        same QPs); the log-sum-exp max makes them one smooth piece ``(M, 1)``."""
+        st = self.state
+        B, (rank, size) = st.signals.batch, distributed.world()
+        if size == 1:
+            J, G = scenario_gradients(self.system, st.signals, self.metric, self.integrator, X)
+        else:
+            rows = distributed.shard(B)
+            n_local, status = rows.stop - rows.start, None
+            J = X.new_zeros(X.shape[0], 0)
+            G = X.new_zeros(X.shape[0], 0, X.shape[1])
+            if n_local:
+                try:
+                    J, G = scenario_gradients(self.local_system(), st.signals[rows], self.metric, self.integrator, X)
+                except DivergenceError as e:
+                    status = (e.time, e.scenario // n_local, e.scenario % n_local + rows.start, e.detail)
+            statuses = [None] * size
+            torch.distributed.all_gather_object(statuses, status)
+            failed = sorted(v for v in statuses if v is not None)
+            if failed:
+                t, start, scenario, detail = failed[0]
+                raise DivergenceError(start * B + scenario, t, detail)
+            J = torch.cat(distributed.gather(J.T.contiguous(), B)).T
+            G = torch.cat(distributed.gather(G.transpose(0, 1).contiguous(), B)).transpose(0, 1)
+        for x, j in zip(X, J):
+            self._hard[x.numpy().tobytes()] = (float(j.max()), int(j.argmax()))
+        if self.settings.max == "logsumexp":
+            T = self.settings.temperature
+            weights = torch.softmax(J / T, 1)
+            J, G = T * torch.logsumexp(J / T, 1, keepdim=True), (weights[..., None] * G).sum(1, keepdim=True)
+        return J, G
+
+    def evaluate(self, X: Tensor, strict: int | None = None) -> tuple[Tensor, Tensor]:
+        """:meth:`gradients`, where a point whose rollout diverges gets ``J = inf`` (the SQP rejects
+        it) unless it is point ``strict``, whose divergence is raised."""
+        B = self.state.signals.batch
+        try:
+            return self.gradients(X)
+        except DivergenceError as e:
+            bad = e.scenario // B
+            if bad == strict:
+                raise DivergenceError(e.scenario % B, e.time, e.detail) from None
+            keep = [m for m in range(X.shape[0]) if m != bad]
+            J = X.new_full((X.shape[0], 1 if self.settings.max == "logsumexp" else B), math.inf)
+            G = X.new_zeros((*J.shape, X.shape[1]))
+            if keep:
+                J[keep], G[keep] = self.evaluate(X[keep], None if strict is None else keep.index(strict) if strict in keep else None)
+            return J, G
+
+    def solver(self) -> MinimaxSQP:
+        if self._solver is None:
+            s = self.settings
+            self._solver = MinimaxSQP(soft_limits(self.system.tunable, s.limits, s.limit_weight),
+                                      *hard_bounds(self.system.tunable, s.bounds), s.solver())
+            if self.state.solver is not None:
+                self._solver.starts = [Start.from_dict(d) for d in self.state.solver]
+        return self._solver
+
+    def sqp_row(self, n: int, start: Start, record: Mapping | None = None) -> None:
+        worst, scenario = self._hard.get(start.x.numpy().tobytes(), (float(start.J.max()), int(start.J.argmax())))
+        cert = start.certificate
+        self.row("controller", tunable_split(self.system, start.x), start=n, worst_cost=worst, worst_scenario=scenario,
+                 penalty=start.phi - float(start.J.max()), loss=start.phi, stationarity=cert.measure,
+                 active=_joined(cert.active), multipliers=_joined(cert.multipliers), radius=start.radius,
+                 ratio=(record or {}).get("ratio", ""), accepted=(record or {}).get("accepted", ""), status=start.status)
+
+    def sqp_phase(self, bar) -> None:
+        """SQP iterations on the current set until every start has its certificate or the budget
+        (``steps`` iterations this round) is used up; the system ends at the best start."""
+        st, s = self.state, self.settings
+        sqp = self.solver()
+        if not sqp.starts:
+            X0 = start_points(self.system.tunable, s, torch.Generator().manual_seed(self.seed))
+            try:
+                sqp.initialise(X0, lambda X: self.evaluate(X, strict=0))
+            except DivergenceError as e:
+                raise self.diverged(e, "at the start point") from None
+            for n, start in enumerate(sqp.starts):
+                self.sqp_row(n, start)
+            self.save()
+        while st.phase_step < s.steps and any(start.status == "running" for start in sqp.starts):
+            try:
+                records = sqp.iterate(lambda X: self.evaluate(X))
+            except DivergenceError as e:  # only from a rank mismatch; the SQP rejects diverging trials
+                raise self.diverged(e, f"controller step {st.step}, round {st.round}") from None
+            st.step += 1
+            st.phase_step += 1
+            if s.halve_every and st.phase_step % s.halve_every == 0:
+                sqp.halve()
+            for record in records:
+                self.sqp_row(record["start"], sqp.starts[record["start"]], record)
+            best = sqp.starts[sqp.best()]
+            bar.update(1)
+            bar.set_postfix(worst=f"{float(best.J.max()):.4g}", stationarity=f"{best.certificate.measure:.2g}",
+                            scenarios=st.signals.batch)
+            if st.phase_step % s.checkpoint_every == 0:
+                self.save()
+        for start in sqp.starts:
+            if start.status == "running":
+                start.status = "budget"
+        set_tunable_vector(self.system, sqp.starts[sqp.best()].x)
+
+    def controller_phase(self, bar) -> None:
+        (self.sqp_phase if self.settings.method == "sqp" else self.adam_phase)(bar)
+
+    def summary(self) -> tuple[str, dict | None, list[dict]]:
+        """The SQP's stop reason, certificate and starts (``("", None, [])`` for Adam)."""
+        if self._solver is None:
+            return "", None, []
+        sqp, tol = self._solver, self.settings.tolerance
+        n = sqp.best()
+        best = sqp.starts[n]
+        m = best.certificate.measure
+        reasons = {"converged": f"converged: stationarity {m:.3g} <= tolerance {tol:g}",
+                   "budget": f"iteration budget used up ({self.settings.steps} per round): stationarity {m:.3g} > tolerance {tol:g}",
+                   "collapsed": f"trust region collapsed (radius {best.radius:.3g}): stationarity {m:.3g} > tolerance {tol:g}",
+                   "failed": f"QP subproblem failed ({best.last.get('error', '')})",
+                   "diverged": "the start point diverged", "pruned": "pruned"}
+        where = f" (start {n} of {len(sqp.starts)})" if len(sqp.starts) > 1 else ""
+        cert = {"measure": m, "tolerance": tol, "converged": best.status == "converged" or m <= tol,
+                "active": best.certificate.active, "multipliers": best.certificate.multipliers, "start": n,
+                "iterations": best.iterations}
+        starts = [{"start": k, "objective": start.phi, "worst_cost": self._hard.get(start.x.numpy().tobytes(), (float(start.J.max()),))[0],
+                   "status": start.status, "iterations": start.iterations, "stationarity": start.certificate.measure}
+                  for k, start in enumerate(sqp.starts)]
+        return reasons.get(best.status, best.status) + where, cert, starts
+
     def adversary_phase(self) -> None:
         """Search the worst signal for the frozen controller; add it, or stop when the worst case stopped growing."""
         st, adv = self.state, self.settings.adversary
@@ -456,6 +710,14 @@ class _Run:
             st.signals = Sines.cat([st.signals, sines_from_parameters(omega)])
             st.round += 1
             st.phase_step = 0
+            if self._solver is not None:  # warm start on the grown set, from the best start only
+                sqp = self._solver
+                sqp.starts = [sqp.starts[sqp.best()]]
+                try:
+                    sqp.rescenario(lambda X: self.evaluate(X, strict=0))
+                except DivergenceError as e:
+                    raise self.diverged(e, f"controller, round {st.round}") from None
+                self.sqp_row(0, sqp.starts[0])
         self.save()
 
 
@@ -472,25 +734,30 @@ def tune(
     fingerprint: dict | None = None,
     progress: bool = True,
 ) -> TuningResult:
-    """Tune ``system.tunable`` in place (sampled or adversarial, per ``settings.kind``).
+    """Tune ``system.tunable`` in place (sampled or adversarial, per ``settings.kind``; SQP or Adam,
+    per ``settings.method``).
 
-    A round is a controller phase (``settings.steps`` Adam steps on the current set) followed,
-    for the adversarial tuner, by an adversary phase; the last round has no adversary phase.
+    A round is a controller phase (up to ``settings.steps`` SQP iterations or Adam steps on the
+    current set) followed, for the adversarial tuner, by an adversary phase; the last round has no
+    adversary phase.
 
     Args:
         scenarios: the bank (sampled) or the initial set ``W_0`` (adversarial).
-        seed: seeds the adversary's draws (one generator per round).
+        seed: seeds the SQP's random starts and the adversary's draws (one generator per round).
         checkpoint: file for checkpoints (``None``: no checkpoints).
         resume: continue from ``checkpoint`` if it exists.
         fingerprint: settings stored in the checkpoint; a resume with different ones is refused.
         progress: show a tqdm progress bar.
 
     Raises:
-        DivergenceError: a rollout diverged; the last good state is checkpointed first.
+        DivergenceError: a rollout diverged (for the SQP: at the configured start, or on the grown
+            scenario set; a diverging trial point is only a rejected step); the last good state is
+            checkpointed first.
     """
-    unknown = sorted(set(settings.limits) - set(system.tunable))
-    if unknown:
-        raise ValueError(f"tuner.limits.{unknown[0]}: unknown parameter (tunable: {', '.join(system.tunable)})")
+    for key, names in (("limits", settings.limits), ("bounds", settings.bounds)):
+        unknown = sorted(set(names) - set(system.tunable))
+        if unknown:
+            raise ValueError(f"tuner.{key}.{unknown[0]}: unknown parameter (tunable: {', '.join(system.tunable)})")
     ck_path = Path(checkpoint) if checkpoint is not None else None
     opt = torch.optim.Adam(list(tunable_thetas(system).values()), lr=settings.lr)
     if resume and ck_path is not None and ck_path.exists():
@@ -509,8 +776,14 @@ def tune(
                 state.stop_reason = "steps done" if settings.kind == "sampled" else f"{settings.rounds} rounds done"
             else:
                 run.adversary_phase()
+    if settings.method == "sqp":
+        set_tunable_vector(system, run.solver().starts[run.solver().best()].x)
+    reason, cert, starts = run.summary()
+    if reason:
+        state.stop_reason = reason if settings.kind == "sampled" else f"{state.stop_reason}; last round {reason}"
     final = run.costs(grad=False)
     if not state.history or state.history[-1]["phase"] != "final":
-        run.row("final", worst_cost=float(final.max()), worst_scenario=int(final.argmax()))
+        run.row("final", worst_cost=float(final.max()), worst_scenario=int(final.argmax()),
+                mean_cost=float(final.mean()))
         run.save()
-    return TuningResult(float(final.max()), state.signals, state.history, state.stop_reason)
+    return TuningResult(float(final.max()), state.signals, state.history, state.stop_reason, cert, starts)

@@ -1,12 +1,21 @@
-# Paper eq. 10: controller steps on W_k, then the worst w(omega) is added (Adam ascent, controller frozen).
+# Paper eq. 10: controller solves on W_k, then the worst w(omega) is added (Adam ascent, controller frozen).
 kind: adversarial
-lr: 0.05
-steps: 30            # controller steps per round
+method: sqp          # sqp: re-solved warm after every added signal | adam: the paper's method
+steps: 30            # most controller iterations per round
 max: hard
 temperature: 0.01
 limits: {}
 limit_weight: 1.0
+bounds: {}
 checkpoint_every: 10
+tolerance: 1.0e-6
+starts: 1            # sqp: first round only; later rounds continue from the best start
+start_decades: 2.0
+halve_every: 0        # sqp: every this many iterations the worse half of the running starts stops (0: never)
+radius: 0.5
+active_radius: null
+lr: 0.05             # adam: step size
+heldout: 0
 adversary:
   rounds: 19         # signals added at most
   iterations: 500    # paper: 500 Adam iterations per search

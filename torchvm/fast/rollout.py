@@ -29,7 +29,7 @@ from ..codegen.cpp import LANES
 from .kernel import SCHEMES, Kernel, compile_kernel
 from .program import Unavailable, trace_rhs
 
-__all__ = ["final_state", "kernel_for", "time_grid", "Unavailable", "GRADIENTS"]
+__all__ = ["final_state", "kernel_for", "time_grid", "Unavailable", "GRADIENTS", "parameter_rows", "parameter_columns"]
 
 #: Gradient routes of the fast path: ``"adjoint"`` (reverse mode, stores the step states) and
 #: ``"forward"`` (forward sensitivities of every parameter, no storage; parameters only).
@@ -234,16 +234,23 @@ def states(system: nn.Module, signals: Sines, metric: Metric, integrator, z0: Te
     return blocks.permute(0, 1, 3, 2).reshape(grid.shape[0], -1, kernel.rhs.n_z)[:, :B].clone()
 
 
+def parameter_columns(system: nn.Module, names) -> Tensor:
+    """The columns ``(P,)`` that the flattened θ of ``system.tunable[name]`` for ``name`` in ``names``
+    (in that order) occupy in a row of the kernel's parameters (:func:`parameter_rows`)."""
+    offsets, offset = {}, 0
+    for p in system.parameters():
+        offsets[id(p)] = (offset, math.prod(p.shape))
+        offset += math.prod(p.shape)
+    spans = [offsets[id(system.tunable[name].theta)] for name in names]
+    return torch.cat([torch.arange(start, start + n) for start, n in spans]) if spans else torch.zeros(0, dtype=torch.long)
+
+
 def parameter_rows(system: nn.Module, thetas: dict[str, Tensor]) -> Tensor:
     """``(G, P)`` flattened parameters of ``G`` parameter sets: the tunable ones from ``thetas``
     (``{name: (G,) or (G, d)}``), every other parameter at its current value."""
     G = next(iter(thetas.values())).shape[0]
     rows = _parameter_rows(system, G, None).clone()
-    offsets, offset = {}, 0
-    for p in system.parameters():
-        offsets[id(p)] = (offset, math.prod(p.shape))
-        offset += math.prod(p.shape)
     for name, values in thetas.items():
-        start, n = offsets[id(system.tunable[name].theta)]
-        rows[:, start : start + n] = values.reshape(G, n).to(rows)
+        cols = parameter_columns(system, [name])
+        rows[:, cols] = values.reshape(G, len(cols)).to(rows)
     return rows

@@ -15,7 +15,9 @@ Geometry and nominal parameters are the published ones (see ``shared/reference``
 The starting configuration (:func:`initial_configurations`) is found by damped Gauss–Newton on
 the robot: the tip at the reference and the RCM on the instrument axis (both to 1e-12 m),
 starting from the Panda's "ready" pose, pulled towards it in the null space; the virtual
-instrument is then placed in closed form on the robot instrument (zero spring extensions).
+instrument is then placed in closed form on the robot instrument (zero spring extensions). Drawn
+RCMs (:func:`draw_rcms`) continue from the nominal RCM's pose instead (:func:`branch_poses`), so
+that every scenario starts in one IK branch, 0.1 rad or more inside every joint limit.
 
 Scenario sets: :func:`table3_signals` (the seven scenarios of paper Table III) and
 :func:`draw_rcms` (paper Sec. VI.C: one random RCM per scenario; the signals are sums of
@@ -68,7 +70,9 @@ __all__ = [
     "table3_signals",
     "TABLE3",
     "draw_rcms",
+    "branch_poses",
     "RcmDraw",
+    "JOINT_MARGIN",
     "RANGES",
     "LaparoscopyConfig",
     "laparoscopy_system",
@@ -146,16 +150,19 @@ def initial_configurations(
     start=READY,
     iterations: int = 300,
     tol: float = 1e-12,
+    margin: float = 0.0,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Robot ``q`` (B, 7) with the instrument tip at ``reference`` and the RCM on its axis, and the
     virtual-instrument ``q_c`` (B, 3) placed on the instrument (zero spring extensions), for every
-    row of ``rcm`` and ``reference`` ((3,) or (B, 3) each); and ``ok`` (B,): whether the row's
-    solve converged to ``tol`` (m) inside the joint limits (rows that did not are infeasible)."""
+    row of ``rcm`` and ``reference`` ((3,) or (B, 3) each), solved from ``start`` ((7,) or (B, 7))
+    and pulled towards it in the null space; and ``ok`` (B,): whether the row's solve converged to
+    ``tol`` (m) with every joint at least ``margin`` (rad) inside its limits (rows that did not are
+    infeasible)."""
     dtype = torch.float64
     rcm_t, ref_t = _as_rows(rcm, "rcm"), _as_rows(reference, "reference")
     B = max(rcm_t.shape[0], ref_t.shape[0])
     rcm_t, ref_t = rcm_t.expand(B, 3), ref_t.expand(B, 3)
-    q0 = torch.tensor(start, dtype=dtype).expand(B, 7)
+    q0 = torch.as_tensor(start, dtype=dtype).expand(B, 7)
     q = q0.clone()
     rcm_err = RCMError("tip", rcm_t if B > 1 else rcm_t[0])
     done = torch.zeros(B, dtype=torch.bool)
@@ -175,7 +182,7 @@ def initial_configurations(
         null = eye7 - torch.linalg.pinv(J) @ J
         update = -step + 0.1 * (null @ (q0 - q).unsqueeze(-1)).squeeze(-1)
         q = torch.where(done[:, None], q, q + update)
-    inside = ((q >= robot.lower.to(dtype)) & (q <= robot.upper.to(dtype))).all(-1)
+    inside = ((q >= robot.lower.to(dtype) + margin) & (q <= robot.upper.to(dtype) - margin)).all(-1)
     ok = done & inside
     p = link_pose(robot, q, "tip")[1]
     u = rcm_t - p  # from the tip towards the RCM: the VI z axis (tip at −z)
@@ -317,7 +324,7 @@ def table3_signals(channels: Mapping[str, slice], n_w: int, dtype: torch.dtype =
 class RcmDraw:
     """RCMs of paper Sec. VI.C: ``rcm`` (B, 3) drawn around the nominal RCM, the start poses
     ``q0`` (B, 7) and ``qc0`` (B, 3) solved for each, and ``redrawn``: how many draws were rejected
-    because no start pose reached them."""
+    (no start pose in the nominal pose's IK branch with the joint margin reached them)."""
 
     rcm: Tensor
     q0: Tensor
@@ -327,12 +334,42 @@ class RcmDraw:
 
 #: Frequency ranges of paper Table IV [rad/s] (noise, disturbances, reference).
 RANGES = {"n_q": (25.0, 100.0), "n_qd": (25.0, 100.0), "d_ee": (0.0, 5.0), "d_rcm": (0.0, 5.0), "r": (0.0, 5.0)}
+#: Every drawn start pose keeps this much room to each joint limit [rad].
+JOINT_MARGIN = 0.1
+#: ... and stays this close to the nominal start pose in every joint [rad] (one IK branch: a pose
+#: of another branch differs by 3.8–4 rad).
+BRANCH_RADIUS = 1.5
+#: Continuation steps from the nominal RCM to a drawn one.
+CONTINUATION = 4
+
+
+def branch_poses(robot: RigidBodyModel, rcm: Tensor, nominal=RCM) -> tuple[Tensor, Tensor, Tensor]:
+    """Start poses ``(q0 (B, 7), qc0 (B, 3), ok (B,))`` for the RCMs ``rcm`` (B, 3), each continued
+    from the nominal RCM's pose in :data:`CONTINUATION` steps (the RCM and the tip reference moved a
+    fraction of the way each time, solved from the previous pose), so that every pose lies in the
+    nominal pose's IK branch; ``ok`` also asks for :data:`JOINT_MARGIN` to every joint limit and at
+    most :data:`BRANCH_RADIUS` from the nominal pose in every joint."""
+    offset = torch.tensor(REFERENCE_OFFSET, dtype=torch.float64)
+    centre = _as_rows(nominal, "laparoscopy.rcm")[0]
+    q_nom, _, ok_nom = initial_configurations(robot, centre, centre + offset, margin=JOINT_MARGIN)
+    if not bool(ok_nom[0]):
+        raise ValueError(f"laparoscopy.rcm: the nominal RCM {centre.tolist()} has no start pose {JOINT_MARGIN} rad "
+                         "inside the joint limits")
+    q = q_nom.expand(rcm.shape[0], 7).clone()
+    ok = torch.ones(rcm.shape[0], dtype=torch.bool)
+    for k in range(1, CONTINUATION + 1):
+        here = centre + (k / CONTINUATION) * (rcm - centre)
+        q, qc, converged = initial_configurations(robot, here, here + offset, start=q, margin=JOINT_MARGIN)
+        ok &= converged
+    ok &= ((q - q_nom).abs() <= BRANCH_RADIUS).all(-1)
+    return q, qc, ok
 
 
 def draw_rcms(count: int, rcm_std: float = 0.05, seed: int = 0, nominal=RCM, rounds: int = 20) -> RcmDraw:
     """``count`` RCMs from a Gaussian around ``nominal`` (std ``rcm_std`` m per axis), each with
-    its tip reference at RCM + (0.1, 0, −0.1) m and its start pose; a draw that no start pose
-    reaches is redrawn (and counted), at most ``rounds`` times."""
+    its tip reference at RCM + (0.1, 0, −0.1) m and its start pose (:func:`branch_poses`: one IK
+    branch, with a margin to the joint limits); a draw without such a pose is redrawn (and
+    counted), at most ``rounds`` times."""
     if isinstance(count, bool) or not isinstance(count, int) or count < 1:
         raise ValueError(f"scenarios.count: must be an integer >= 1, got {count!r}")
     if not (math.isfinite(rcm_std) and rcm_std >= 0):
@@ -341,8 +378,7 @@ def draw_rcms(count: int, rcm_std: float = 0.05, seed: int = 0, nominal=RCM, rou
     robot = panda_with_instrument()
     centre = _as_rows(nominal, "laparoscopy.rcm")[0]
     rcm = centre + rcm_std * torch.randn(count, 3, generator=g, dtype=torch.float64)
-    offset = torch.tensor(REFERENCE_OFFSET, dtype=torch.float64)
-    q0, qc0, ok = initial_configurations(robot, rcm, rcm + offset)
+    q0, qc0, ok = branch_poses(robot, rcm, nominal)
     redrawn = 0
     for _ in range(rounds):
         bad = (~ok).nonzero().flatten()
@@ -350,7 +386,7 @@ def draw_rcms(count: int, rcm_std: float = 0.05, seed: int = 0, nominal=RCM, rou
             break
         redrawn += len(bad)
         rcm[bad] = centre + rcm_std * torch.randn(len(bad), 3, generator=g, dtype=torch.float64)
-        q0[bad], qc0[bad], ok[bad] = initial_configurations(robot, rcm[bad], rcm[bad] + offset)
+        q0[bad], qc0[bad], ok[bad] = branch_poses(robot, rcm[bad], nominal)
     if not bool(ok.all()):
         raise ValueError(f"laparoscopy.rcm_std: {int((~ok).sum())} RCM draws stayed unreachable after {rounds} redraws")
     return RcmDraw(rcm, q0, qc0, redrawn)

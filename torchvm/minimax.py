@@ -1,0 +1,484 @@
+"""A min–max solver: trust-region SQP on the epigraph form, with a Clarke-stationarity certificate.
+
+The problem, over ``x`` (P,) (the tuner's flattened log-parameters θ)::
+
+    minimise  φ(x) = max_i J_i(x) + p(x)      subject to  lo <= x <= hi,
+
+where the ``J_i`` are the per-scenario costs and ``p`` a smooth penalty (the paper's soft limits).
+In epigraph form, ``min_{x, t} t + p(x)`` subject to ``J_i(x) <= t``: the Lagrangian is
+``t + p(x) + Σ_i λ_i (J_i(x) − t)`` and its stationarity in ``t`` makes ``λ`` a convex combination.
+
+One iteration at ``x`` (per start) solves the quadratic programme, in ``(d, t)``::
+
+    min  t + p(x + d) + ½ dᵀ B d   s.t.  J_i + G_i d <= t  (every i),  |d|∞ <= Δ,  lo <= x + d <= hi,
+
+with ``G_i = ∇J_i(x)`` (all rows from one adjoint pass), the soft-limit penalty ``p`` kept exact
+(it is piecewise quadratic: auxiliary variables make it a QP term), and ``B`` a damped-BFGS
+approximation of the Hessian of ``Σ λ_i J_i`` (updated with the QP's multipliers ``λ``). The step is taken when the true
+``φ`` drops by at least ``accept`` times what the model predicted; the trust radius ``Δ`` grows or
+shrinks with that ratio (a textbook trust-region SQP for minimax problems; GRANSO's BFGS-SQP and
+HANSO's BFGS are its relatives for nonsmooth H∞ tuning). Rejected trial points still update ``B``.
+
+**Certificate.** At every accepted point a scenario is *active* when, to first order, it reaches the
+max within a θ distance ``r = active_radius``: ``max J − J_i <= r (‖∇J_i‖ + ‖∇J_max‖)`` (a
+Goldstein-style ε-ball, independent of the cost's scale). The stationarity measure is
+
+    ω(x) = min { ‖Π(Σ_{i active} λ_i ∇J_i + ∇p)‖₂ : λ >= 0, Σ λ_i = 1 },
+
+the norm of the smallest convex combination of the active gradients plus the penalty gradient
+(Π drops the components that push against an active hard bound), in θ units. ``ω = 0`` is Clarke
+stationarity of φ; the solver stops once ``ω <= tolerance``. Any feasible ``λ`` bounds ω from above,
+so an inexact QP solution can only make the certificate more conservative.
+
+The QPs are solved with Clarabel (an interior-point solver, maintained by the Oxford control group):
+it takes a positive semi-definite objective (the epigraph variable ``t`` has no curvature), returns
+the multipliers, and copes with many nearly active, degenerate constraints (dozens of scenarios tied
+at the max), where active-set methods can cycle; the problems are tiny (at most 2P + 1 variables,
+B + 4P constraints), so its cost is negligible beside one rollout.
+
+Every start runs in lockstep so that all trial points of an iteration are evaluated in one batched
+call (the fast path simulates one parameter row per rollout row).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = [
+    "SolverSettings",
+    "Certificate",
+    "SoftLimits",
+    "Start",
+    "certificate",
+    "MinimaxSQP",
+    "minimize_max",
+]
+
+#: Relative size of a change in φ that rounding alone can make (a few hundred ulps of float64).
+ROUNDING = 1e-13
+
+#: ``evaluate(X (M, P)) -> (J (M, B), G (M, B, P))``: costs and their gradients at M points.
+Evaluate = Callable[[Tensor], tuple[Tensor, Tensor]]
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """Settings of :class:`MinimaxSQP`.
+
+    Attributes:
+        iterations: most iterations (per call of :meth:`MinimaxSQP.run`).
+        tolerance: stop when the stationarity measure ω (θ units) is at most this.
+        active_radius: scenario ``i`` is active if ``max J − J_i <= active_radius (‖∇J_i‖ + ‖∇J_max‖)``
+            (θ units: it reaches the max within this distance, to first order); ``None``: the
+            tolerance's value, so that a tighter tolerance also asks for a closer point.
+        radius: initial trust radius (∞-norm, θ units).
+        radius_max: largest trust radius.
+        radius_min: the run stops ("trust region collapsed") when the radius falls below this.
+        accept: a step is taken when the actual decrease is at least this fraction of the predicted one.
+    """
+
+    iterations: int = 100
+    tolerance: float = 1e-6
+    active_radius: float | None = None
+    radius: float = 0.5
+    radius_max: float = 4.0
+    radius_min: float = 1e-10
+    accept: float = 1e-4
+
+    def __post_init__(self) -> None:
+        if self.iterations < 0:
+            raise ValueError(f"tuner.steps: must be >= 0, got {self.iterations}")
+        for name in ("tolerance", "radius", "radius_max", "radius_min"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"tuner.{name}: must be > 0, got {getattr(self, name)}")
+        if self.active_radius is not None and not self.active_radius > 0:
+            raise ValueError(f"tuner.active_radius: must be > 0 or null, got {self.active_radius}")
+        if not 0 < self.accept < 0.25:
+            raise ValueError(f"tuner.accept: must be in (0, 0.25), got {self.accept}")
+        if self.radius > self.radius_max:
+            raise ValueError(f"tuner.radius: must be <= radius_max ({self.radius_max}), got {self.radius}")
+
+
+@dataclass(frozen=True)
+class SoftLimits:
+    """The smooth penalty ``p(x) = weight · Σ_j max(0, x_j − upper_j)²`` (``upper_j = +inf``: none).
+
+    ``upper`` (P,) in θ units: ``ln(limit / scale)`` of the paper's soft limits."""
+
+    upper: Tensor
+    weight: float = 1.0
+
+    def __call__(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(p (...), ∇p (..., P), diag ∇²p (..., P))`` at ``x`` (..., P)."""
+        excess = torch.clamp(x - self.upper.to(x), min=0.0)
+        return (self.weight * (excess**2).sum(-1), 2 * self.weight * excess,
+                2 * self.weight * (x > self.upper.to(x)).to(x))
+
+
+@dataclass
+class Certificate:
+    """Clarke stationarity at a point: ``measure`` ω (θ units), the ``active`` scenario indices and
+    their ``multipliers`` λ (≥ 0, summing to one) of the smallest convex combination."""
+
+    measure: float
+    active: list[int]
+    multipliers: list[float]
+
+
+def _solve_qp(P: np.ndarray, q: np.ndarray, A: np.ndarray, b: np.ndarray, n_eq: int = 0):
+    """``min ½ vᵀPv + qᵀv`` s.t. the first ``n_eq`` rows of ``A v = b`` hold with equality and the
+    others as ``A v <= b``; returns ``(v, z)`` (z: the rows' multipliers) or raises ``ArithmeticError``."""
+    import clarabel
+    from scipy import sparse
+
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.tol_gap_abs = settings.tol_gap_rel = 1e-12
+    settings.tol_feas = 1e-12
+    settings.tol_ktratio = 1e-10
+    settings.max_iter = 400
+    cones = ([clarabel.ZeroConeT(n_eq)] if n_eq else []) + [clarabel.NonnegativeConeT(A.shape[0] - n_eq)]
+    solver = clarabel.DefaultSolver(sparse.triu(sparse.csc_matrix(P)).tocsc(), q, sparse.csc_matrix(A), b, cones, settings)
+    sol = solver.solve()
+    status = str(sol.status)
+    if "Solved" not in status:  # Solved or AlmostSolved
+        raise ArithmeticError(f"QP subproblem not solved ({status})")
+    return np.asarray(sol.x), np.asarray(sol.z)
+
+
+#: A coordinate this close to a hard bound (relative) is on it: the interior-point QP solutions stop
+#: about this far inside, and steps that end there are snapped onto the bound.
+BOUND_SNAP = 1e-9
+
+
+def _bound_mask(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Coordinates at their lower / upper hard bound."""
+    eps = BOUND_SNAP * np.maximum(1.0, np.abs(x))
+    return x <= lo + eps, x >= hi - eps
+
+
+def _project(g: np.ndarray, at_lo: np.ndarray, at_hi: np.ndarray) -> np.ndarray:
+    """Drop the parts of ``g`` that only push against an active bound (they cannot be descended)."""
+    g = g.copy()
+    g[at_lo] = np.minimum(g[at_lo], 0.0)
+    g[at_hi] = np.maximum(g[at_hi], 0.0)
+    return g
+
+
+def certificate(J: Tensor, G: Tensor, gp: Tensor, x: Tensor, lo: Tensor, hi: Tensor, active_radius: float) -> Certificate:
+    """The stationarity certificate at one point (module docstring): ``J`` (B,), ``G`` (B, P),
+    penalty gradient ``gp`` (P,), the point ``x`` (P,) and its hard bounds ``lo``, ``hi`` (P,)."""
+    Jn, Gn, g0 = J.double().cpu().numpy(), G.double().cpu().numpy(), gp.double().cpu().numpy()
+    at_lo, at_hi = _bound_mask(x.double().cpu().numpy(), lo.double().cpu().numpy(), hi.double().cpu().numpy())
+    i_top = int(Jn.argmax())
+    norms = np.linalg.norm(Gn, axis=1)
+    active = np.flatnonzero(Jn[i_top] - Jn <= active_radius * (norms + norms[i_top]))
+    A = Gn[active].T  # (P, k)
+    k = len(active)
+    if k == 1:
+        lam = np.ones(1)
+    else:
+        free = ~(at_lo | at_hi)  # bound coordinates: their residual is projected, so leave them out of the fit
+        M = A[free]
+        scale = max(np.abs(M).max(initial=0.0), np.abs(g0[free]).max(initial=0.0), 1e-300)
+        M, c = M / scale, g0[free] / scale
+        Aeq = np.vstack([np.ones((1, k)), -np.eye(k)])
+        beq = np.concatenate([[1.0], np.zeros(k)])
+        try:
+            lam, _ = _solve_qp(M.T @ M + 1e-14 * np.eye(k), M.T @ c, Aeq, beq, n_eq=1)
+        except ArithmeticError:
+            lam = np.full(k, 1.0 / k)
+        lam = np.maximum(lam, 0.0)
+        lam = lam / lam.sum() if lam.sum() > 0 else np.full(k, 1.0 / k)
+    residual = _project(A @ lam + g0, at_lo, at_hi)
+    return Certificate(float(np.linalg.norm(residual)), [int(i) for i in active], [float(v) for v in lam])
+
+
+@dataclass
+class Start:
+    """The state of one start of the solver (all tensors float64 on the CPU).
+
+    Attributes:
+        x: the current point (P,); J, G: its costs (B,) and gradients (B, P); phi: φ(x).
+        H: the BFGS approximation (P, P) of the Hessian of Σ λ_i J_i.
+        radius: the trust radius.
+        certificate: at ``x``.
+        status: ``"running"``, ``"converged"``, ``"budget"`` (iterations used up),
+            ``"collapsed"`` (trust radius below ``radius_min``, or no predicted decrease, before the
+            certificate), ``"diverged"`` (its rollout diverged at the start point), ``"failed"``
+            (a QP subproblem could not be solved) or ``"pruned"`` (stopped by :meth:`MinimaxSQP.halve`).
+        iterations: iterations taken; accepted: steps accepted.
+        scaled: whether ``H`` has had its first (Shanno–Phua) scaling.
+    """
+
+    x: Tensor
+    J: Tensor
+    G: Tensor
+    phi: float
+    H: Tensor
+    radius: float
+    certificate: Certificate
+    status: str = "running"
+    iterations: int = 0
+    accepted: int = 0
+    scaled: bool = False
+    last: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {k: (v.clone() if isinstance(v, Tensor) else v) for k, v in vars(self).items() if k != "certificate"} | {
+            "certificate": vars(self.certificate).copy()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Start:
+        return cls(**{k: v for k, v in d.items() if k != "certificate"}, certificate=Certificate(**d["certificate"]))
+
+
+class MinimaxSQP:
+    """The solver over ``N`` starts in lockstep.
+
+    Args:
+        penalty: the smooth penalty (:class:`SoftLimits`).
+        lo, hi: hard bounds (P,) (``±inf`` where none).
+        settings: :class:`SolverSettings`.
+    """
+
+    def __init__(self, penalty: SoftLimits, lo: Tensor, hi: Tensor, settings: SolverSettings):
+        self.penalty, self.lo, self.hi, self.settings = penalty, lo.double(), hi.double(), settings
+        self.starts: list[Start] = []
+
+    # ------------------------------------------------------------------ points
+    def _objective(self, x: Tensor, J: Tensor) -> float:
+        return float(J.max()) + float(self.penalty(x)[0])
+
+    def _certify(self, x: Tensor, J: Tensor, G: Tensor) -> Certificate:
+        r = self.settings.active_radius
+        return certificate(J, G, self.penalty(x)[1], x, self.lo, self.hi, self.settings.tolerance if r is None else r)
+
+    def initialise(self, X0: Tensor, evaluate: Evaluate) -> None:
+        """Evaluate the starts ``X0`` (N, P) (clipped into the hard bounds is an error: they must lie
+        inside) and certify them; a start that is already stationary is ``converged`` at once."""
+        X0 = X0.double()
+        outside = (X0 < self.lo) | (X0 > self.hi)
+        if bool(outside.any()):
+            n, j = (int(v) for v in outside.nonzero()[0])
+            raise ValueError(f"tuner.bounds: start {n} has θ[{j}] = {float(X0[n, j]):.6g} outside "
+                             f"[{float(self.lo[j]):.6g}, {float(self.hi[j]):.6g}]")
+        J, G = evaluate(X0)
+        P = X0.shape[1]
+        self.starts = []
+        for n in range(X0.shape[0]):
+            finite = bool(torch.isfinite(J[n]).all())
+            cert = self._certify(X0[n], J[n], G[n]) if finite else Certificate(math.inf, [], [])
+            s = Start(X0[n].clone(), J[n].clone(), G[n].clone(), self._objective(X0[n], J[n]),
+                      torch.eye(P, dtype=torch.float64), self.settings.radius, cert)
+            if not finite:
+                s.status = "diverged"
+            elif cert.measure <= self.settings.tolerance:
+                s.status = "converged"
+            self.starts.append(s)
+        self._initial_hessians()
+
+    def _initial_hessians(self) -> None:
+        """A nearly flat ``H`` before the first curvature pair (``1e-6 |φ| / radius²``): the first step
+        is the linear programme's and fills the trust region. Costs whose local gradients ripple
+        (finite-horizon L2 gains of lightly damped loops do) mislead a curvature guessed from the
+        gradient's size into tiny first steps."""
+        for s in self.starts:
+            if not s.scaled and s.status != "diverged":
+                s.H = torch.eye(len(s.x), dtype=torch.float64) * max(1e-6 * abs(s.phi) / s.radius**2, 1e-300)
+
+    def rescenario(self, evaluate: Evaluate) -> None:
+        """Re-evaluate every start at its point for a new scenario set (warm start: ``H`` and the
+        radius are kept; a converged start runs again if its new certificate fails)."""
+        X = torch.stack([s.x for s in self.starts])
+        J, G = evaluate(X)
+        for n, s in enumerate(self.starts):
+            if s.status in ("failed", "diverged"):
+                continue
+            s.J, s.G, s.phi = J[n].clone(), G[n].clone(), self._objective(s.x, J[n])
+            s.certificate = self._certify(s.x, s.J, s.G)
+            s.status = "converged" if s.certificate.measure <= self.settings.tolerance else "running"
+            s.radius = max(s.radius, 1e3 * self.settings.radius_min)
+
+    # ----------------------------------------------------------------- one QP
+    def _step(self, s: Start) -> tuple[Tensor, np.ndarray, float]:
+        """The QP step ``d`` (P,), its multipliers λ (B,) and the predicted decrease.
+
+        The soft limits enter the QP exactly (not linearised): ``p(x + d) = w Σ_j e_j²`` with
+        ``e_j >= max(0, x_j + d_j − upper_j)`` on the limited entries, so the model is exact but for
+        the linearised costs and the quasi-Newton curvature ``B``."""
+        x, J, G = s.x.numpy(), s.J.numpy(), s.G.numpy()
+        H = s.H.numpy()
+        B, P = G.shape
+        limited = np.flatnonzero(np.isfinite(self.penalty.upper.numpy()))
+        L, w = len(limited), self.penalty.weight
+        top = J.max()
+        scale = max(abs(top), np.abs(G).max() * s.radius, 1e-300)
+        upper = np.minimum(s.radius, self.hi.numpy() - x)
+        lower = np.minimum(s.radius, x - self.lo.numpy())
+        n = P + 1 + L  # v = (d, t, e)
+        Q = np.zeros((n, n))
+        Q[:P, :P] = H / scale
+        Q[P + 1 :, P + 1 :] = 2 * w * np.eye(L) / scale
+        q = np.zeros(n)
+        q[P] = 1.0
+        rows = [np.hstack([G / scale, -np.ones((B, 1)), np.zeros((B, L))]),
+                np.hstack([np.eye(P), np.zeros((P, 1 + L))]),
+                np.hstack([-np.eye(P), np.zeros((P, 1 + L))])]
+        rhs = [-(J - top) / scale, upper, lower]
+        if L:
+            pick = np.eye(P)[limited]  # (L, P)
+            rows += [np.hstack([np.zeros((L, P + 1)), -np.eye(L)]), np.hstack([pick, np.zeros((L, 1)), -np.eye(L)])]
+            rhs += [np.zeros(L), self.penalty.upper.numpy()[limited] - x[limited]]
+        v, z = _solve_qp(Q, q, np.vstack(rows), np.concatenate(rhs))
+        d = np.clip(v[:P], -lower, upper)
+        at_lo, at_hi = _bound_mask(x + d, self.lo.numpy(), self.hi.numpy())
+        d = np.where(at_lo, self.lo.numpy() - x, np.where(at_hi, self.hi.numpy() - x, d))
+        lam = np.maximum(z[:B], 0.0)
+        lam = lam / lam.sum() if lam.sum() > 0 else np.eye(B)[int(J.argmax())]
+        step = torch.from_numpy(d)
+        model = (J + G @ d).max() + float(self.penalty(s.x + step)[0]) + 0.5 * d @ H @ d
+        return step, lam, float(s.phi - model)
+
+    def _bfgs(self, s: Start, d: Tensor, y: Tensor) -> None:
+        """Damped BFGS update (Powell) of ``s.H`` with the pair ``(d, y)``; the first pair also
+        rescales ``H`` (Shanno–Phua)."""
+        sy = float(d @ y)
+        if not s.scaled and sy > 0:
+            s.H = torch.eye(len(d), dtype=torch.float64) * (sy / float(d @ d))
+            s.scaled = True
+        Hd = s.H @ d
+        dHd = float(d @ Hd)
+        if dHd <= 1e-300 * max(1.0, float(d @ d)):
+            return
+        if sy < 0.2 * dHd:
+            theta = 0.8 * dHd / (dHd - sy)
+            y = theta * y + (1 - theta) * Hd
+            sy = float(d @ y)
+        s.H = s.H - torch.outer(Hd, Hd) / dHd + torch.outer(y, y) / sy
+        s.H = 0.5 * (s.H + s.H.T)
+
+    # -------------------------------------------------------------- iterations
+    def iterate(self, evaluate: Evaluate) -> list[dict]:
+        """One iteration of every running start (their trial points evaluated in one call).
+
+        Returns one record per running start: ``start``, ``accepted``, ``ratio``, ``radius`` (after
+        the update), ``predicted``, ``actual`` decrease and ``step`` (∞-norm)."""
+        cfg = self.settings
+        running = [n for n, s in enumerate(self.starts) if s.status == "running"]
+        if not running:
+            return []
+        steps = {}
+        for n in running:
+            s = self.starts[n]
+            try:
+                steps[n] = self._step(s)
+            except ArithmeticError:
+                # an ill-conditioned BFGS matrix can stall the interior-point solver: restart the
+                # curvature from a multiple of the identity (the geometric mean of its eigenvalues)
+                eig = torch.linalg.eigvalsh(s.H).clamp(min=1e-300)
+                s.H = torch.eye(len(s.x), dtype=torch.float64) * float(eig.log().mean().exp())
+                try:
+                    steps[n] = self._step(s)
+                except ArithmeticError as exc:
+                    s.status, s.last = "failed", {"error": str(exc)}
+        running = [n for n in running if n in steps]
+        if not running:
+            return []
+        trial = torch.stack([self.starts[n].x + steps[n][0] for n in running])
+        Jt, Gt = evaluate(trial)
+        records = []
+        for k, n in enumerate(running):
+            s = self.starts[n]
+            d, lam, predicted = steps[n]
+            phi_t = self._objective(trial[k], Jt[k])
+            actual = s.phi - phi_t
+            ratio = actual / predicted if predicted > 0 else (1.0 if actual >= 0 else -1.0)
+            if not math.isfinite(phi_t):
+                ratio = -math.inf
+            if ratio >= -1.0:  # past a cliff (the model off by more than its own prediction) the
+                # secant says nothing about the local curvature, and a diverged trial carries none
+                self._bfgs(s, d, (Gt[k] - s.G).T @ torch.from_numpy(lam))
+            norm = float(d.abs().max())
+            cert_t = None
+            noise = ROUNDING * max(abs(s.phi), 1e-300)
+            if math.isfinite(phi_t) and abs(predicted) <= noise and abs(actual) <= noise:
+                # both decreases are at the rounding level of φ: the values cannot rank the points,
+                # so the step is taken if it lowers the stationarity measure (gradients still can)
+                cert_t = self._certify(trial[k], Jt[k], Gt[k])
+                accepted, ratio = cert_t.measure < s.certificate.measure, 1.0
+            else:
+                accepted = predicted > 0 and ratio >= cfg.accept
+                if not accepted:
+                    s.radius = 0.25 * norm
+                elif ratio > 0.75 and norm >= 0.99 * s.radius:
+                    s.radius = min(2.0 * s.radius, cfg.radius_max)
+            if accepted:
+                s.x, s.J, s.G, s.phi = trial[k].clone(), Jt[k].clone(), Gt[k].clone(), phi_t
+                s.certificate = cert_t or self._certify(s.x, s.J, s.G)
+                s.accepted += 1
+            s.iterations += 1
+            if s.certificate.measure <= cfg.tolerance:
+                s.status = "converged"
+            elif s.radius < cfg.radius_min:
+                s.status = "collapsed"
+            elif not accepted and cert_t is not None:
+                s.status = "collapsed"  # at the rounding level and no lower measure: no progress is possible
+            s.last = {"accepted": accepted, "ratio": ratio, "predicted": predicted, "actual": actual, "step": norm}
+            records.append({"start": n, **s.last, "radius": s.radius})
+        return records
+
+    def best(self) -> int:
+        """Index of the start with the lowest objective φ."""
+        return min(range(len(self.starts)), key=lambda n: self.starts[n].phi)
+
+    def halve(self) -> list[int]:
+        """Stop the worse half (by φ) of the running starts (status ``"pruned"``); returns them.
+        A converged start with a lower φ counts as one of the kept ones."""
+        running = [n for n, s in enumerate(self.starts) if s.status == "running"]
+        live = sorted(running + [n for n, s in enumerate(self.starts) if s.status == "converged"],
+                      key=lambda n: self.starts[n].phi)
+        keep = set(live[: -(-len(live) // 2)])
+        pruned = [n for n in running if n not in keep]
+        for n in pruned:
+            self.starts[n].status = "pruned"
+        return pruned
+
+
+def minimize_max(fun: Callable[[Tensor], Tensor], x0: Tensor, *, upper: Tensor | None = None, weight: float = 1.0,
+                 lo: Tensor | None = None, hi: Tensor | None = None,
+                 settings: SolverSettings = SolverSettings()) -> tuple[Start, list[dict]]:
+    """``min_x max_i fun(x)_i + p(x)`` for a differentiable ``fun: (P,) -> (B,)`` (autograd gives the
+    per-scenario gradients), from the starts ``x0`` ((P,) or (N, P)); returns the best start and the
+    iteration records (a small driver of :class:`MinimaxSQP` for problems written in torch)."""
+    X0 = (x0 if x0.ndim == 2 else x0[None]).double()
+    P = X0.shape[1]
+    inf = torch.full((P,), math.inf, dtype=torch.float64)
+
+    def evaluate(X: Tensor) -> tuple[Tensor, Tensor]:
+        J, G = [], []
+        for x in X:
+            jac = torch.autograd.functional.jacobian(fun, x.detach())
+            J.append(fun(x.detach()).detach())
+            G.append(jac)
+        return torch.stack(J).double(), torch.stack(G).double()
+
+    solver = MinimaxSQP(SoftLimits(inf if upper is None else upper.double(), weight),
+                        -inf if lo is None else lo.double(), inf if hi is None else hi.double(), settings)
+    solver.initialise(X0, evaluate)
+    records = []
+    for _ in range(settings.iterations):
+        step = solver.iterate(evaluate)
+        if not step:
+            break
+        records += step
+    for s in solver.starts:
+        if s.status == "running":
+            s.status = "budget"
+    return solver.starts[solver.best()], records
