@@ -3,11 +3,14 @@
 The bundled Panda URDF is mutated at random with lxml (an element or an attribute dropped, a
 number made non-numeric, NaN, infinite, huge or negative, a link renamed so that references
 dangle, a parent or child pointed at another link, a name duplicated, a bad joint type, a link's
-``<inertial>`` removed, a mass set to zero, ...), one or two mutations per file. Loading each file
-must end in one of two ways:
+``<inertial>`` removed, a mass set to zero, a ``<visual>``, ``<collision>`` or ``<material>``
+added, complete or not, an inertia made near-singular or impossible at any scale, ...), one or
+two mutations per file. Loading each file must end in one of two ways:
 
 * it loads, every buffer of the model is finite (joint limits may be ±inf) and the joint-space
-  inertia matrix at q = 0 is finite and positive definite, or
+  inertia matrix at q = 0 is finite and positive definite; its only warnings are
+  :class:`~torchvm.rigid.urdf.UrdfWarning`, at most one per link and one for visual elements,
+  and ``strict=True`` refuses the file exactly when it warned; or
 * it raises :class:`~torchvm.rigid.urdf.UrdfError` whose message names the file and a line
   (``path:NNN:``).
 
@@ -17,8 +20,10 @@ Any other exception (``KeyError``, ``AttributeError``, a parser's own error, ...
 from __future__ import annotations
 
 import copy
+import math
 import re
 import tempfile
+import warnings
 from pathlib import Path
 
 import torch
@@ -27,22 +32,29 @@ from hypothesis import strategies as st
 from lxml import etree
 
 from torchvm.rigid import crba, load_robot
-from torchvm.rigid.urdf import UrdfError, bundled_urdf
+from torchvm.rigid.urdf import UrdfError, UrdfWarning, bundled_urdf
 
 PANDA = etree.parse(str(bundled_urdf("panda")))
 
 #: Attributes holding numbers (one or several, space separated).
 NUMERIC = {
     "xyz", "rpy", "value", "ixx", "ixy", "ixz", "iyy", "iyz", "izz",
-    "lower", "upper", "effort", "velocity",
+    "lower", "upper", "effort", "velocity", "size", "radius", "length", "scale", "rgba",
 }
 NOT_NUMBERS = ["abc", "", "1 2", "1 2 3 4", "1,0,0", "--1", "1e", "0x10", "1_0"]
 BAD_JOINT_TYPES = ["", "screw", "ball", "floating", "planar", "Revolute", "fixed "]
 MUTATIONS = [
     "drop_element", "drop_attribute", "not_a_number", "nan", "inf", "huge", "negative",
     "zero", "rename_link", "retarget_link", "duplicate_name", "bad_joint_type",
-    "drop_inertial", "swap_limits",
+    "drop_inertial", "swap_limits", "add_visual", "near_singular_inertia",
 ]
+#: Shapes of an added ``<geometry>`` (with their attributes), valid and not.
+SHAPES = {"box": {"size": "0.1 0.2 0.3"}, "cylinder": {"radius": "0.05", "length": "0.2"}, "sphere": {"radius": "0.1"},
+          "mesh": {"filename": "package://nowhere/meshes/link.dae", "scale": "1 1 1"}, "capsule": {"radius": "0.1"}}
+#: Principal moments (times a scale) of near-singular and impossible inertias: rods, disks,
+#: points, the triangle inequality's edge and beyond, small and large negative moments.
+MOMENTS = [(0.0, 0.0, 1.0), (1e-12, 1e-12, 1.0), (0.5, 0.5, 1.0), (0.5, 0.5 - 1e-9, 1.0), (0.4, 0.5, 1.0),
+           (1.0, 1.0, -1e-9), (1.0, 1.0, -1e-3), (0.0, 0.0, 0.0), (1e-300, 1e-300, 1e-300), (1.0, 1.0, 1.0)]
 
 
 def _elements(root: etree._Element, tag: str | None = None) -> list[etree._Element]:
@@ -149,7 +161,61 @@ def mutate_once(draw, root: etree._Element) -> str:
             el.set("lower", upper)
             el.set("upper", lower)
             return f"swap limits (line {el.sourceline})"
+    elif kind == "add_visual":
+        link = pick(_elements(root, "link"))
+        if link is not None:
+            return _add_visual(draw, root, link)
+    elif kind == "near_singular_inertia":
+        el = pick(_elements(root, "inertia"))
+        if el is not None:
+            moments = draw(st.sampled_from(MOMENTS))
+            scale = 10.0 ** draw(st.integers(-12, 3))
+            R = _rotation(draw(st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4)))
+            I = R @ torch.diag(torch.tensor(moments, dtype=torch.float64) * scale) @ R.T
+            for (i, j), key in zip(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)), ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")):
+                el.set(key, repr(float(I[i, j])))
+            return f"inertia (line {el.sourceline}) with moments {moments} x {scale:g}"
     return f"{kind}: nothing to mutate"
+
+
+def _rotation(v: list[float]) -> torch.Tensor:
+    """The rotation of the quaternion ``v`` (normalised; the identity for a zero one)."""
+    w, x, y, z = (torch.tensor(v, dtype=torch.float64) / max(math.hypot(*v), 1e-12)).tolist()
+    if math.hypot(w, x, y, z) == 0.0:
+        return torch.eye(3, dtype=torch.float64)
+    return torch.tensor([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ], dtype=torch.float64)
+
+
+def _add_visual(draw, root: etree._Element, link: etree._Element) -> str:
+    """Add a ``<visual>`` or ``<collision>`` to ``link`` (or a ``<material>`` to the robot), each
+    part present or not: geometry, shape, its attributes, material name, colour, texture file."""
+    maybe = lambda: draw(st.booleans())  # noqa: E731
+    tag = draw(st.sampled_from(["visual", "collision", "material"]))
+    el = etree.SubElement(root if tag == "material" else link, tag)
+    if tag != "material":
+        if maybe():
+            etree.SubElement(el, "origin", xyz="0 0 0.1", rpy="0 0 0")
+        if maybe():
+            geometry = etree.SubElement(el, "geometry")
+            for _ in range(draw(st.integers(0, 2))):
+                shape = draw(st.sampled_from(sorted(SHAPES)))
+                attrs = {k: v for k, v in SHAPES[shape].items() if maybe()}
+                etree.SubElement(geometry, shape, attrs)
+    material = el if tag == "material" else (etree.SubElement(el, "material") if maybe() else None)
+    if material is not None:
+        if maybe():
+            material.set("name", draw(st.sampled_from(["", "grey"])))
+        if maybe():
+            etree.SubElement(material, "color", rgba=draw(st.sampled_from(["0.5 0.5 0.5 1", "1 0 0", "red"])))
+        if maybe():
+            texture = etree.SubElement(material, "texture")
+            if maybe():
+                texture.set("filename", "package://nowhere/t.png")
+    return f"add <{tag}> to {('robot' if tag == 'material' else repr(link.get('name')))}: {etree.tostring(el).decode()}"
 
 
 class Mutant:
@@ -171,12 +237,28 @@ def mutated_panda(draw) -> Mutant:
 
 
 def check_load(path: Path) -> None:
-    """The property: a finite model with M(0) positive definite, or a located ``UrdfError``."""
+    """The property: a finite model with M(0) positive definite, or a located ``UrdfError``; the
+    only warnings are UrdfWarnings (one per link at most, one for visual elements) and
+    ``strict=True`` refuses exactly the files that warn."""
     try:
-        model = load_robot(path)
+        with warnings.catch_warnings(record=True) as record:
+            warnings.simplefilter("always")
+            model = load_robot(path)
     except UrdfError as exc:
         assert re.search(re.escape(str(path)) + r":\d+:", str(exc)), f"no file:line in {exc}"
         return
+    assert all(issubclass(w.category, UrdfWarning) for w in record), [str(w.message) for w in record]
+    messages = [str(w.message) for w in record]
+    links = [re.search(r":\d+: link '([^']*)' <inertia>", m).group(1) for m in messages if "<inertia>" in m]
+    assert len(links) == len(set(links)), f"a link warned twice: {messages}"
+    assert len(messages) - len(links) <= 1, f"more than one warning for visual elements: {messages}"
+    if messages:
+        try:
+            load_robot(path, strict=True)
+        except UrdfError as exc:
+            assert "strict=True refuses" in str(exc) and re.search(re.escape(str(path)) + r":\d+:", str(exc)), str(exc)
+        else:
+            raise AssertionError(f"strict=True loads a file that warns: {messages}")
     for name, buf in model.named_buffers():
         if name not in ("lower", "upper"):
             assert torch.isfinite(buf).all(), f"buffer {name} is not finite"

@@ -38,6 +38,7 @@ from .rigid import (
     Joint,
     RigidBodyModel,
     UrdfError,
+    UrdfWarning,
     body_kinematics,
     build_model,
     crba,
@@ -66,7 +67,7 @@ __all__ = [
     "Joint", "LinearDamper", "LinearInerter", "LinearSpring", "LocalisedDamper", "Metric", "Output",
     "PositiveParameter", "PowerSpring", "Projection", "RCMError", "Reference", "RigidBodyModel", "RobotJoints",
     "RobotPoint", "Sines", "StructureJoints", "StructurePoint", "TanhDamper", "TanhSpring", "UrdfError",
-    "WorldPoint", "body_kinematics", "build_model", "check_system", "crba", "forward_dynamics",
+    "UrdfWarning", "WorldPoint", "body_kinematics", "build_model", "check_system", "crba", "forward_dynamics",
     "forward_kinematics", "gravity_torque", "kinetic_energy", "link_pose", "load_robot", "point_jacobian",
     "point_position", "potential_energy", "read_urdf", "rigid_tree", "rnea", "rollout_costs",
 ]

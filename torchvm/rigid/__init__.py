@@ -29,7 +29,7 @@ from .kinematics import (
     point_position,
 )
 from .model import Inertial, Joint, RigidBodyModel, build_model, origin_matrix
-from .urdf import UrdfError, UrdfTree, bundled_urdf, load_robot, read_urdf
+from .urdf import UrdfError, UrdfTree, UrdfWarning, bundled_urdf, load_robot, read_urdf
 
 __all__ = [
     "DEFAULT_GRAVITY",
@@ -58,4 +58,5 @@ __all__ = [
     "rnea",
     "UrdfError",
     "UrdfTree",
+    "UrdfWarning",
 ]

@@ -107,13 +107,13 @@ def _subtree_sum(model: RigidBodyModel, x: Tensor) -> Tensor:
     """Sum of ``x`` (n, ..., B) over each body's subtree (the body and its descendants): one
     matrix product with ``ancestorsᵀ``."""
     anc = model.ancestors.to(x)
-    return (anc.T @ x.reshape(x.shape[0], -1)).view(x.shape)
+    return (anc.T @ x.flatten(1)).view(x.shape)
 
 
 def _path_sum(model: RigidBodyModel, x: Tensor) -> Tensor:
     """Sum of ``x`` (n, ..., B) along each body's path from the root (ancestors and itself)."""
     anc = model.ancestors.to(x)
-    return (anc @ x.reshape(x.shape[0], -1)).view(x.shape)
+    return (anc @ x.flatten(1)).view(x.shape)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -155,6 +155,8 @@ def _spd_solve_bl(M: Tensor, b: Tensor) -> Tensor:
     layout (~9 vector operations per joint, much faster than LAPACK's per-matrix calls for
     n ≲ 10). Both are differentiable."""
     n = M.shape[0]
+    if n == 0:
+        return b
     if M.shape[-1] < 32:
         L = torch.linalg.cholesky(M.movedim(-1, 0))
         return torch.cholesky_solve(b.T.unsqueeze(-1), L).squeeze(-1).T

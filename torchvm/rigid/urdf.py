@@ -1,19 +1,33 @@
 """Loading robot models from URDF.
 
 The file is first checked element by element in our own lxml pass, with the file, the line and
-the element in every message (:class:`UrdfError`); only a file that passes is read with the
-libraries the project builds on: the kinematic tree and the order of ``q`` come from a
-pytorch-kinematics chain, the numbers (joint origins and inertials, float64) from yourdfpy,
-matched by name. pytorch-kinematics' own joint offsets are float32 and are not used. Whatever
-these libraries might still raise is re-raised as a :class:`UrdfError` naming the file. Last, a
-model in which some joint moves no mass (a singular joint-space inertia matrix at q = 0) is
-refused unless the caller allows it.
+the element in every message. Three outcomes:
+
+* **refused** (:class:`UrdfError`): what leaves the model or its dynamics undefined: malformed
+  XML, missing or dangling names, unsupported joints, non-numeric or non-finite numbers, negative
+  masses, and (in :meth:`UrdfTree.build`) a joint that moves no mass, i.e. a singular
+  joint-space inertia matrix at q = 0, unless ``allow_singular=True``;
+* **warned** (:class:`UrdfWarning`, the model loads): a link inertia that no rigid body can have
+  (the principal moments violate the triangle inequality, negative moments included), once per
+  link, naming the link and the fix; incomplete ``<visual>``/``<collision>``/``<material>``
+  elements, at most once per file (they never affect the dynamics);
+* with ``strict=True`` every warning is a :class:`UrdfError` instead.
+
+Only the dynamics reach the parsers the project builds on: a copy of the file holding the links'
+inertials and the joints is read, so visual and collision elements (meshes, ``package://`` paths,
+textures) can never block loading. The kinematic tree and the order of ``q`` come from a
+pytorch-kinematics chain, the numbers (joint origins and inertials, float64) from yourdfpy, matched
+by name; pytorch-kinematics' own joint offsets are float32 and are not used. Whatever these
+libraries might still raise is re-raised as a :class:`UrdfError` naming the file. Mimic joints are
+loaded as independent joints (Pinocchio's default).
 """
 
 from __future__ import annotations
 
+import io
 import math
-from dataclasses import dataclass, field
+import warnings
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Callable, TypeVar
@@ -25,7 +39,10 @@ from lxml import etree
 from .dynamics import crba
 from .model import MOVING_JOINTS, Inertial, Joint, RigidBodyModel, build_model
 
-__all__ = ["load_robot", "read_urdf", "UrdfTree", "UrdfError", "bundled_urdf", "BUNDLED", "SINGULAR_RTOL"]
+__all__ = [
+    "load_robot", "read_urdf", "UrdfTree", "UrdfError", "UrdfWarning", "bundled_urdf", "BUNDLED", "SINGULAR_RTOL",
+    "INERTIA_RTOL",
+]
 
 BUNDLED = {"panda": "panda.urdf"}
 _UNSUPPORTED = {"floating", "planar"}
@@ -43,6 +60,23 @@ _SHAPES = {"box": {"size": 3}, "cylinder": {"radius": 1, "length": 1}, "sphere":
 #: ``M(0)`` counts as singular when a diagonal entry or an eigenvalue is at most this times the
 #: largest diagonal entry.
 SINGULAR_RTOL = 1e-12
+#: A link inertia violates the triangle inequality (or has a negative principal moment) when it
+#: does so by more than this times its own largest principal moment (smaller: rounding).
+INERTIA_RTOL = 1e-6
+#: What the dynamics use of a ``<link>`` and a ``<joint>``, all that the parsers see: for each
+#: element, its attributes and the sub-elements kept.
+_DYNAMICS = {
+    "link": (("name",), ("inertial",)),
+    "inertial": ((), ("origin", "mass", "inertia")),
+    "mass": (("value",), ()),
+    "inertia": (_INERTIA_KEYS, ()),
+    "joint": (("name", "type"), ("parent", "child", "origin", "axis", "limit")),
+    "parent": (("link",), ()),
+    "child": (("link",), ()),
+    "origin": (("xyz", "rpy"), ()),
+    "axis": (("xyz",), ()),
+    "limit": (("lower", "upper", "effort", "velocity"), ()),
+}
 
 _T = TypeVar("_T")
 
@@ -51,6 +85,12 @@ class UrdfError(ValueError):
     """A malformed URDF file, or one whose model cannot be used. The message names the file and,
     where one element is the culprit, its line and the element
     (``robot.urdf:28: joint 'j1' <axis>: zero joint axis``)."""
+
+
+class UrdfWarning(UserWarning):
+    """A URDF that loads but holds something no physical robot has (an inertia violating the
+    triangle inequality) or an incomplete visual element; the message names the file, the line,
+    the element and the fix. ``strict=True`` turns each into a :class:`UrdfError`."""
 
 
 def bundled_urdf(name: str) -> Path:
@@ -93,40 +133,84 @@ class UrdfTree:
         return f"{self.path}{'' if line is None else f':{line}'}: joint {name!r}"
 
 
-def read_urdf(source: str | Path) -> UrdfTree:
+def read_urdf(source: str | Path, *, strict: bool = False, balance_inertia: bool = False) -> UrdfTree:
     """Check and read a URDF (path or bundled name) without building the model; add joints or
-    inertials to the result (e.g. a payload) and call ``.build()``. Errors as :func:`load_robot`
-    (the mass-matrix check happens in ``.build()``)."""
+    inertials to the result (e.g. a payload) and call ``.build()``. Errors, warnings and the
+    options as :func:`load_robot` (the mass-matrix check happens in ``.build()``)."""
     if isinstance(source, str) and source in BUNDLED:
         path = bundled_urdf(source)
     else:
         path = Path(source)
     if not path.is_file():
         raise FileNotFoundError(f"URDF file not found: {path}")
-    root, joint_els, link_els, name = _check_urdf(path)
-    joints, inertials = _with_parser("yourdfpy", path, lambda: _read_numbers(path, joint_els, link_els))
+    checked = _check_urdf(path)
+    balanced = _report(path, checked, strict, balance_inertia)
+    xml = _dynamics_only(checked.robot)
+    joint_els, link_els = checked.joints, checked.links
+    joints, inertials = _with_parser("yourdfpy", path, lambda: _read_numbers(xml, joint_els, link_els))
+    for link, mean in balanced.items():
+        inertials[link] = replace(inertials[link], inertia=mean * np.eye(3))
     # pytorch-kinematics cannot build a chain without joints; nothing then moves.
-    order = _with_parser("pytorch-kinematics", path, lambda: _chain_joint_order(path)) if joint_els else []
+    order = _with_parser("pytorch-kinematics", path, lambda: _chain_joint_order(xml)) if joint_els else []
     moving = [j.name for j in joints if j.type != "fixed"]
     if sorted(order) != sorted(moving):
         raise UrdfError(f"{path}: pytorch-kinematics found joints {order}, the file has {moving}")
     lines = {el.get("name"): el.sourceline for el in joint_els}
-    return UrdfTree(path, name, root, joints, inertials, order, lines)
+    return UrdfTree(path, checked.name, checked.root, joints, inertials, order, lines)
 
 
-def load_robot(source: str | Path, *, allow_singular: bool = False) -> RigidBodyModel:
-    """Load a :class:`RigidBodyModel` from a URDF file path or a bundled name (``"panda"``).
+def load_robot(
+    source: str | Path, *, allow_singular: bool = False, strict: bool = False, balance_inertia: bool = False
+) -> RigidBodyModel:
+    """Load a :class:`RigidBodyModel` from a URDF file path or a bundled name (``"panda"``), with
+    a fixed base (the root link is the world), as ``pinocchio.buildModelFromUrdf`` does. A file
+    without a moving joint gives a model with ``nq = 0``. Mimic joints are independent joints.
 
     Raises ``FileNotFoundError`` for a missing file and :class:`UrdfError` (a ``ValueError``)
     naming the file, the line and the element for malformed XML, missing names, elements or
-    attributes, dangling or duplicate names, unsupported or unknown joint types (floating,
-    planar), cycles or several roots, non-numeric or non-finite numbers, zero joint axes,
-    lower > upper limits, negative masses, efforts or velocities, inertias that are not positive
-    semi-definite or violate the triangle inequality, and for a model in which some joint moves
-    no mass (the joint-space inertia matrix at q = 0 is singular; pass ``allow_singular=True``
-    to load such a model anyway).
+    attributes of links and joints, dangling or duplicate names, unsupported or unknown joint
+    types (floating, planar), cycles or several roots, non-numeric or non-finite numbers, zero
+    joint axes, lower > upper limits, negative masses, efforts or velocities, and for a model in
+    which some joint moves no mass (the joint-space inertia matrix at q = 0 is singular; pass
+    ``allow_singular=True`` to load such a model anyway).
+
+    Warns (:class:`UrdfWarning`) and loads for a link inertia that no rigid body has (principal
+    moments violating the triangle inequality, or negative, by more than ``INERTIA_RTOL`` of the
+    link's largest moment), once per link, and for incomplete ``<visual>``, ``<collision>`` or
+    ``<material>`` elements, once per file. ``strict=True`` refuses each of these instead.
+    ``balance_inertia=True`` replaces such an inertia by the mean of its principal moments about
+    every axis (MuJoCo's ``balanceinertia``), and says so.
     """
-    return read_urdf(source).build(allow_singular=allow_singular)
+    return read_urdf(source, strict=strict, balance_inertia=balance_inertia).build(allow_singular=allow_singular)
+
+
+def _report(path: Path, checked: "_Checked", strict: bool, balance_inertia: bool) -> dict[str, float]:
+    """Warn about (or, with ``strict``, refuse) what the check found that leaves the dynamics
+    defined. Returns the mean principal moment of each inertia to balance (``balance_inertia``)."""
+    balanced = {}
+    for link, (message, mean) in checked.bad_inertias.items():
+        if strict:
+            raise UrdfError(f"{message}; strict=True refuses it")
+        if not balance_inertia:
+            fix = "fix the <inertia>, or load with balance_inertia=True (every principal moment set to their mean)"
+        elif mean < 0:
+            raise UrdfError(f"{message}; balance_inertia=True cannot repair it: the mean principal moment {mean:.6g} is negative")
+        else:
+            fix = f"balance_inertia=True set every principal moment to their mean {mean:.6g}"
+            balanced[link] = mean
+        warnings.warn(f"{message}: no rigid body has these moments; {fix}", UrdfWarning, stacklevel=3)
+    if checked.bad_visuals:
+        first, more = checked.bad_visuals[0], len(checked.bad_visuals) - 1
+        if strict:
+            raise UrdfError(f"{first}; strict=True refuses incomplete visual, collision and material elements")
+        warnings.warn(
+            f"{path}: {len(checked.bad_visuals)} incomplete visual, collision or material element"
+            f"{'s' if more else ''} ignored (they do not affect the dynamics); {first}"
+            + (f"; and {more} more" if more else ""),
+            UrdfWarning,
+            stacklevel=3,
+        )
+    return balanced
 
 
 # --------------------------------------------------------------------------------------------
@@ -169,12 +253,14 @@ def _check_origin(path: Path, owner: etree._Element, el: etree._Element) -> None
         _numbers(path, owner, origin, "rpy", 3, "0 0 0")
 
 
-def _check_inertial(path: Path, link: etree._Element) -> None:
-    """The optional ``<inertial>`` of a link: origin, a non-negative mass and an inertia that is
-    positive semi-definite and satisfies the triangle inequality."""
+def _check_inertial(path: Path, link: etree._Element) -> tuple[str, float] | None:
+    """The optional ``<inertial>`` of a link: origin, a non-negative mass and a finite inertia.
+    Returns, for an inertia that no rigid body has (principal moments that are negative or
+    violate the triangle inequality by more than ``INERTIA_RTOL`` of the largest one), what is
+    wrong and the mean principal moment; else ``None``."""
     inertial = link.find("inertial")
     if inertial is None:
-        return
+        return None
     _check_origin(path, link, inertial)
     mass_el = inertial.find("mass")
     if mass_el is None:
@@ -192,14 +278,17 @@ def _check_inertial(path: Path, link: etree._Element) -> None:
     where = _where(path, link, inertia_el)
     if not np.isfinite(eig).all():
         raise UrdfError(f"{where}: inertia too large to use (eigenvalues {eig.tolist()})")
-    tol = 1e-9 * max(1.0, float(np.abs(eig).max()))
+    tol = INERTIA_RTOL * float(np.abs(eig).max())
+    moments = ", ".join(f"{e:.6g}" for e in eig)
     if eig[0] < -tol:
-        raise UrdfError(f"{where}: inertia is not positive semi-definite (eigenvalues {eig.tolist()})")
+        return f"{where}: inertia is not positive semi-definite (principal moments {moments})", float(eig.mean())
     if eig[0] + eig[1] < eig[2] - tol:
-        raise UrdfError(
+        return (
             f"{where}: inertia violates the triangle inequality "
-            f"(principal moments {eig.tolist()}: {eig[0]:.6g} + {eig[1]:.6g} < {eig[2]:.6g})"
+            f"(principal moments {moments}: {eig[0]:.6g} + {eig[1]:.6g} < {eig[2]:.6g})",
+            float(eig.mean()),
         )
+    return None
 
 
 def _check_material(path: Path, owner: etree._Element, material: etree._Element) -> None:
@@ -237,11 +326,14 @@ def _check_shape(path: Path, link: etree._Element, el: etree._Element) -> None:
         _check_material(path, link, material)
 
 
-def _check_links(path: Path, robot: etree._Element) -> list[etree._Element]:
-    """Every ``<link>``: a unique name, its inertial, visuals and collisions."""
+def _check_links(path: Path, robot: etree._Element) -> tuple[list[etree._Element], dict[str, tuple[str, float]], list[str]]:
+    """Every ``<link>``: a unique name, its inertial, visuals and collisions. Returns the links,
+    the inertias no rigid body has (link -> what is wrong, mean principal moment) and what is
+    wrong with incomplete visuals and collisions."""
     links, seen = robot.findall("link"), set()
     if not links:
         raise UrdfError(f"{_where(path, robot)}: the robot has no <link>")
+    bad_inertias, bad_visuals = {}, []
     for link in links:
         name = link.get("name")
         if not name:
@@ -249,10 +341,21 @@ def _check_links(path: Path, robot: etree._Element) -> list[etree._Element]:
         if name in seen:
             raise UrdfError(f"{_where(path, link)}: duplicate link name")
         seen.add(name)
-        _check_inertial(path, link)
+        bad = _check_inertial(path, link)
+        if bad is not None:
+            bad_inertias[name] = bad
         for el in link.findall("visual") + link.findall("collision"):
-            _check_shape(path, link, el)
-    return links
+            bad_visuals += _visual_problem(_check_shape, path, link, el)
+    return links, bad_inertias, bad_visuals
+
+
+def _visual_problem(check: Callable[..., None], *args) -> list[str]:
+    """What ``check(*args)`` of a visual-only element refuses (``[]`` if nothing)."""
+    try:
+        check(*args)
+    except UrdfError as exc:
+        return [str(exc)]
+    return []
 
 
 def _check_joint(path: Path, j: etree._Element, link_names: set[str]) -> None:
@@ -332,9 +435,24 @@ def _check_tree(path: Path, robot: etree._Element, links: list[etree._Element], 
     return root
 
 
-def _check_urdf(path: Path) -> tuple[str, list[etree._Element], list[etree._Element], str]:
-    """Check the whole file before any parser sees it. Returns the root link, the ``<joint>`` and
-    ``<link>`` elements and the robot's name; raises :class:`UrdfError` for the first problem."""
+@dataclass(frozen=True)
+class _Checked:
+    """What :func:`_check_urdf` finds: the ``<robot>``, its name and root link, the ``<link>``
+    and ``<joint>`` elements; the inertias no rigid body has (link -> what is wrong, mean
+    principal moment) and what is wrong with incomplete visual elements, in file order."""
+
+    robot: etree._Element
+    name: str
+    root: str
+    links: list[etree._Element]
+    joints: list[etree._Element]
+    bad_inertias: dict[str, tuple[str, float]]
+    bad_visuals: list[str]
+
+
+def _check_urdf(path: Path) -> _Checked:
+    """Check the whole file before any parser sees it; raises :class:`UrdfError` for the first
+    problem that leaves the model undefined."""
     try:
         robot = etree.parse(str(path)).getroot()
     except etree.XMLSyntaxError as e:
@@ -343,7 +461,7 @@ def _check_urdf(path: Path) -> tuple[str, list[etree._Element], list[etree._Elem
         raise UrdfError(f"{_where(path, robot)}: the root element must be <robot>")
     if robot.get("name") is None:
         raise UrdfError(f"{_where(path, robot)}: missing attribute 'name'")
-    links = _check_links(path, robot)
+    links, bad_inertias, bad_visuals = _check_links(path, robot)
     link_names = {link.get("name") for link in links}
     joints, seen = robot.findall("joint"), set()
     for j in joints:
@@ -354,9 +472,28 @@ def _check_urdf(path: Path) -> tuple[str, list[etree._Element], list[etree._Elem
         seen.add(j.get("name"))
         _check_joint(path, j, link_names)
     for material in robot.findall("material"):
-        _check_material(path, material, material)
+        bad_visuals += _visual_problem(_check_material, path, material, material)
     root = _check_tree(path, robot, links, joints)
-    return root, joints, links, robot.get("name") or path.stem
+    return _Checked(robot, robot.get("name") or path.stem, root, links, joints, bad_inertias, bad_visuals)
+
+
+def _dynamics_only(robot: etree._Element) -> bytes:
+    """The part of the file the dynamics use, for the parsers (``_DYNAMICS``: the links'
+    inertials, the joints' links, origins, axes and limits), in file order; visual and collision
+    elements, transmissions, gazebo tags and unknown attributes are left out."""
+
+    def copy(el: etree._Element, parent: etree._Element) -> None:
+        attrs, children = _DYNAMICS[el.tag]
+        out = etree.SubElement(parent, el.tag, {k: el.get(k) for k in attrs if el.get(k) is not None})
+        for child in el:
+            if child.tag in children:
+                copy(child, out)
+
+    out = etree.Element("robot", name=robot.get("name"))
+    for el in robot:
+        if el.tag in ("link", "joint"):
+            copy(el, out)
+    return etree.tostring(out, xml_declaration=True, encoding="utf-8")
 
 
 def _check_mass_matrix(tree: UrdfTree, model: RigidBodyModel, allow_singular: bool) -> None:
@@ -405,11 +542,12 @@ def _with_parser(library: str, path: Path, read: Callable[[], _T]) -> _T:
         raise UrdfError(f"{path}: {library} could not read the file: {type(exc).__name__}: {exc}") from exc
 
 
-def _read_numbers(path: Path, joint_els, link_els) -> tuple[list[Joint], dict[str, Inertial]]:
-    """Joints and link inertials (float64) as yourdfpy reads them, in file order."""
+def _read_numbers(xml: bytes, joint_els, link_els) -> tuple[list[Joint], dict[str, Inertial]]:
+    """Joints and link inertials (float64) as yourdfpy reads them from the dynamics-only ``xml``,
+    in file order."""
     import yourdfpy
 
-    urdf = yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False)
+    urdf = yourdfpy.URDF.load(io.BytesIO(xml), build_scene_graph=False, load_meshes=False)
     joints = []
     for el in joint_els:
         j = urdf.joint_map[el.get("name")]
@@ -448,9 +586,9 @@ def _read_numbers(path: Path, joint_els, link_els) -> tuple[list[Joint], dict[st
     return joints, inertials
 
 
-def _chain_joint_order(path: Path) -> list[str]:
-    """Order of the moving joints in pytorch-kinematics' chain (depth-first)."""
+def _chain_joint_order(xml: bytes) -> list[str]:
+    """Order of the moving joints in pytorch-kinematics' chain (depth-first) of ``xml``."""
     import pytorch_kinematics as pk
 
-    chain = pk.build_chain_from_urdf(path.read_bytes())
+    chain = pk.build_chain_from_urdf(xml)
     return list(chain.get_joint_parameter_names())
