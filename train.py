@@ -34,20 +34,18 @@ from omegaconf.errors import OmegaConfBaseException
 
 from torchvm import distributed
 from torchvm.config import (
-    HELDOUT_SEED,
     Config,
     ConfigError,
-    build_heldout,
     build_metric,
     build_scenarios,
     build_system,
     check_against_system,
+    evaluate_heldout,
     parse_config,
 )
 from torchvm.io import save_figure, save_tuned_params
 from torchvm.rollout import DivergenceError
-from torchvm.system import select_scenarios
-from torchvm.tuning import TuningResult, all_costs, tune, write_history_csv
+from torchvm.tuning import TuningResult, tune, write_history_csv
 
 log = logging.getLogger("train")
 
@@ -122,25 +120,14 @@ def build(config: Config):
     return system, scenarios, metric
 
 
-@torch.no_grad()
-def evaluate_heldout(config: Config, system, result: TuningResult) -> dict:
-    """The tuned point on ``tuner.heldout`` fresh scenarios of the run's distribution
-    (:func:`torchvm.config.build_heldout`): their worst case and mean beside the training ones."""
-    fresh, signals = build_heldout(config, config.tuner.heldout)
-    with torch.no_grad():
-        for name, p in fresh.tunable.items():
-            p.theta.copy_(system.tunable[name].theta)
-    costs = all_costs(fresh, signals, build_metric(config.metric, fresh), config.integrator,
-                      select_scenarios(fresh, distributed.shard(signals.batch)) if distributed.world()[1] > 1 else None)
+def heldout_report(config: Config, system, result: TuningResult) -> dict:
+    """The tuned point on ``tuner.heldout`` fresh scenarios (:func:`torchvm.config.evaluate_heldout`),
+    beside the training worst case and mean."""
     final = result.history[-1]
-    info = {"count": signals.batch, "seed": config.seed + HELDOUT_SEED, "worst_cost": float(costs.max()),
-            "mean_cost": float(costs.mean()), "training_worst_cost": final["worst_cost"],
+    info = {**evaluate_heldout(config, system, config.tuner.heldout), "training_worst_cost": final["worst_cost"],
             "training_mean_cost": final.get("mean_cost")}
-    rejected = getattr(fresh, "build_info", {}).get("rcm_draws_rejected")
-    if rejected is not None:
-        info["rcm_draws_rejected"] = rejected
     log.info("held out: worst %.6g, mean %.6g over %d fresh scenarios (training: worst %.6g, mean %.6g)",
-             info["worst_cost"], info["mean_cost"], signals.batch, info["training_worst_cost"], info["training_mean_cost"])
+             info["worst_cost"], info["mean_cost"], info["count"], info["training_worst_cost"], info["training_mean_cost"])
     return info
 
 
@@ -182,7 +169,7 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
         fingerprint=fingerprint,
         progress=config.progress and distributed.is_writer(),
     )
-    heldout = evaluate_heldout(config, system, result) if config.tuner.heldout else None
+    heldout = heldout_report(config, system, result) if config.tuner.heldout else None
     if not distributed.is_writer():
         return {}
     log.info("stopped: %s", result.stop_reason)
@@ -209,7 +196,8 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
         result.signals.batch,
         config_dict,
         extra={"name": config.name, "method": config.tuner.method, "stop_reason": result.stop_reason,
-               "steps": final["step"], "mean_cost": final.get("mean_cost"), "certificate": result.certificate,
+               "steps": final["step"], "wall_s": final["elapsed_s"], "mean_cost": final.get("mean_cost"),
+               "certificate": result.certificate,
                "starts": result.starts, "heldout": heldout, "hinf": hinf, "system_info": getattr(system, "build_info", {})},
     )
     if config.figures:

@@ -44,6 +44,13 @@ from torchvm.io import write_atomic  # noqa: E402
 from torchvm.rollout import final_state, rollout_costs, trajectory  # noqa: E402
 from torchvm.signals import Sines  # noqa: E402
 
+#: The runs: ``name: (experiment, extra overrides)``; the ``_adam`` runs are the paper's method.
+RUNS = {
+    "laparoscopy_7": ("laparoscopy_7", ()),
+    "laparoscopy_50": ("laparoscopy_50", ()),
+    "laparoscopy_7_adam": ("laparoscopy_7", ("tuner.method=adam", "tuner.steps=400")),
+    "laparoscopy_50_adam": ("laparoscopy_50", ("tuner.method=adam", "tuner.steps=1000", "tuner.starts=1", "tuner.halve_every=0")),
+}
 NAMES = {"laparoscopy_7": "paper Table II (7 scenarios)", "laparoscopy_50": "paper Table V (50 scenarios)"}
 ORDER = ["ee_ref_spring.stiffness", "base_vi_spring.stiffness", "ee_vi_spring.stiffness", "ee_ref_damper.damping",
          "base_vi_damper.damping", "ee_vi_damper.damping", "j1_damper.damping", "j4_damper.damping"]
@@ -52,17 +59,25 @@ PAPER = {
     "laparoscopy_50": (3040.2, 3002.4, 252.7, 30.1, 28.1, 30.4, 21.6, 3.44),
 }
 QUICK = {"laparoscopy_7": ["tuner.steps=3", "integrator.horizon=0.2"],
-         "laparoscopy_50": ["tuner.steps=2", "integrator.horizon=0.2", "scenarios.count=4"]}
+         "laparoscopy_50": ["tuner.steps=2", "integrator.horizon=0.2", "scenarios.count=4", "tuner.starts=2",
+                            "tuner.heldout=4"]}
 
 
-def run_all(out: Path, quick: bool, jobs: int = 1) -> dict[str, Path]:
-    """Run (or reuse, or resume) both experiments; ``{name: run folder}``."""
-    dirs = {n: out / "runs" / n for n in NAMES}
+def experiment(name: str) -> str:
+    """The experiment (``laparoscopy_7`` or ``laparoscopy_50``) of a run name."""
+    return RUNS[name][0]
+
+
+def run_all(out: Path, quick: bool, jobs: int = 1, names=None) -> dict[str, Path]:
+    """Run (or reuse, or resume) the experiments; ``{name: run folder}``."""
+    dirs = {n: out / "runs" / n for n in (names or RUNS)}
     pending = [n for n, d in dirs.items() if not (d / "tuned_params.json").exists()]
     procs = []
     for name in pending:
-        cmd = [sys.executable, str(ROOT / "train.py"), f"experiment={name}", f"hydra.run.dir={dirs[name]}", "progress=false",
-               "resume=true", *(QUICK[name] if quick else [])]
+        exp, extra = RUNS[name]
+        quick_args = [a for a in QUICK[exp] if not any(a.split("=")[0] == e.split("=")[0] for e in extra)] if quick else []
+        cmd = [sys.executable, str(ROOT / "train.py"), f"experiment={exp}", *extra, f"hydra.run.dir={dirs[name]}",
+               "progress=false", "resume=true", *quick_args]
         procs.append((name, subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)))
         if len(procs) >= jobs:
             _wait(procs.pop(0))
@@ -85,6 +100,7 @@ def load(d: Path):
     fresh = _fresh(doc["config"])
     initial = {name: p.theta.detach().clone() for name, p in fresh.tunable.items()}
     rows = list(csv.DictReader((d / "history.csv").open()))
+    doc.setdefault("wall_s", next(float(r["elapsed_s"]) for r in reversed(rows) if r.get("elapsed_s")))  # older runs
     signals = Sines.from_dict(torch.load(d / "scenarios.pt", weights_only=True))
     integrator = parse_config(doc["config"]).integrator
     return system, initial, doc, rows, signals, integrator
@@ -143,7 +159,9 @@ def errors_over_time(system, signals: Sines, integrator: Integrator, every: int 
     return ts.numpy(), tip.numpy(), rcm.numpy()
 
 
-def figures(name: str, rows, before, after, out: Path) -> None:
+def figures(name: str, rows, before, after, out: Path, best: int = 0) -> None:
+    """Worst case per controller step (one line per SQP start, the tuned one bold) and the
+    per-scenario costs before and after."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -151,11 +169,14 @@ def figures(name: str, rows, before, after, out: Path) -> None:
 
     from common import save_figure
 
-    steps = [int(r["step"]) + 1 for r in rows if r["phase"] == "controller"]
-    worst = [float(r["worst_cost"]) for r in rows if r["phase"] == "controller"]
+    controller = [r for r in rows if r["phase"] == "controller"]
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8), layout="constrained")
-    a.loglog(steps, worst)
-    a.set(xlabel="training step", ylabel="worst-case cost ||y||/||w||", title=f"{name}: cost vs step")
+    for start in sorted({r.get("start") or "0" for r in controller}, key=int):
+        path = [r for r in controller if (r.get("start") or "0") == start]
+        tuned = int(start) == best
+        a.loglog([int(r["step"]) + 1 for r in path], [float(r["worst_cost"]) for r in path],
+                 lw=2 if tuned else 0.8, color="tab:blue" if tuned else "0.6")
+    a.set(xlabel="iteration (SQP) or step (Adam) + 1", ylabel="worst-case cost ||y||/||w||", title=f"{name}: cost vs step")
     idx = np.arange(len(before))
     b.bar(idx - 0.2, before, 0.4, label="initial")
     b.bar(idx + 0.2, after, 0.4, label="tuned")
@@ -201,51 +222,137 @@ def sensitivity(system, signals: Sines, integrator: Integrator, name: str, tuned
             + ", ".join(f"{system.tunable[k].name} {c}" for k, c in zip(ORDER, cells)) + ".", ""]
 
 
-def report(name: str, d: Path, out: Path) -> list[str]:
+def method_line(doc: dict, signals: Sines, integrator: Integrator) -> str:
+    """How the run was tuned: the solver, its iterations, starts and stop, and the wall time."""
+    tuner = doc["config"]["tuner"]
+    where = (f"{signals.batch} scenarios, horizon {integrator.horizon:.4g} s, {integrator.method} dt = "
+             f"{integrator.dt * 1e3:g} ms, ")
+    if doc.get("method", "adam") == "adam":
+        how = f"{doc['steps']} Adam steps (lr {tuner['lr']})"
+    else:
+        starts = doc.get("starts") or []
+        halving = f", successive halving every {tuner['halve_every']}" if tuner.get("halve_every") else ""
+        how = (f"the SQP min–max solver from {len(starts)} start(s){halving}, {doc['steps']} iterations; "
+               f"stop: {doc['stop_reason']}")
+    return f"{where}{how}; wall time {float(doc['wall_s']):.0f} s on {machine()} ({doc['config']['threads']} thread(s))."
+
+
+def certificate_lines(doc: dict) -> list[str]:
+    cert = doc.get("certificate")
+    if not cert:
+        return ["No stationarity certificate (Adam has none).", ""]
+    lines = [f"Certificate: stationarity ω = {cert['measure']:.2e} {'≤' if cert['converged'] else '>'} tolerance "
+             f"{cert['tolerance']:g} (θ units); active scenarios {', '.join(str(i + 1) for i in cert['active'])} with "
+             f"multipliers {', '.join(f'{v:.3g}' for v in cert['multipliers'])}.", ""]
+    if len(doc.get("starts") or []) > 1:
+        lines += ["Every start's end (worst case, status, iterations): " + "; ".join(
+            f"{s['start']}: {s['worst_cost']:.5f} {s['status']} {s['iterations']}" for s in doc["starts"]) + ".", ""]
+    return lines
+
+
+def branch_stats(system) -> tuple[float, float, float]:
+    """Start poses of a laparoscopy loop: ``(smallest margin to a joint limit, largest |q0 − q_nominal|∞,
+    largest distance between two start poses)`` [rad]."""
+    from torchvm.systems.laparoscopy import RCM, REFERENCE_OFFSET, initial_configurations, panda_with_instrument
+
+    robot = panda_with_instrument()
+    rcm = torch.tensor(RCM, dtype=torch.float64)
+    nominal, _, _ = initial_configurations(robot, rcm, rcm + torch.tensor(REFERENCE_OFFSET, dtype=torch.float64))
+    q0 = system.q0.reshape(-1, 7)
+    margin = torch.minimum(q0 - robot.lower.double(), robot.upper.double() - q0).min()
+    return float(margin), float((q0 - nominal).abs().max()), float(torch.cdist(q0, q0).max())
+
+
+@torch.no_grad()
+def heldout_lines(name: str, system, doc: dict) -> list[str]:
+    """The tuned point and the paper's parameters on the run's held-out draws, and the start poses."""
+    from torchvm.config import build_heldout
+
+    info = doc.get("heldout")
+    if not info:
+        return []
+    cfg = parse_config(doc["config"])
+    fresh, signals = build_heldout(cfg, info["count"])
+    costs = {}
+    for label, thetas in (("tuned", {n: p.theta for n, p in system.tunable.items()}),
+                          ("paper", paper_thetas(fresh, dict(zip(ORDER, PAPER[experiment(name)]))))):
+        with thetas_at(fresh, thetas):
+            costs[label] = rollout_costs(fresh, signals, Metric(), cfg.integrator)
+    lines = [f"Held out: {signals.batch} fresh draws of the same distribution (seeds {info['seed']}…): tuned worst case "
+             f"{float(costs['tuned'].max()):.5f}, mean {float(costs['tuned'].mean()):.5f}; the paper's parameters worst "
+             f"{float(costs['paper'].max()):.5f}, mean {float(costs['paper'].mean()):.5f}; training worst "
+             f"{info['training_worst_cost']:.5f}, mean {info['training_mean_cost']:.5f}."]
+    if hasattr(system, "q0") and system.q0.ndim == 2:
+        for label, loop in (("training", system), ("held-out", fresh)):
+            margin, far, pair = branch_stats(loop)
+            lines.append(f"Start poses ({label}): one IK branch, every joint ≥ {margin:.2f} rad inside its limits, at most "
+                         f"{far:.2f} rad from the nominal pose in any joint, at most {pair:.2f} rad apart.")
+    return lines + [""]
+
+
+def report(name: str, d: Path, out: Path) -> tuple[list[str], dict]:
+    """The run's section of ``table.md`` and its row of the method comparison."""
+    exp = experiment(name)
     system, initial, doc, rows, signals, integrator = load(d)
     with torch.no_grad():
         after = rollout_costs(system, signals, Metric(), integrator).numpy()
         with thetas_at(system, initial):
             before = rollout_costs(system, signals, Metric(), integrator).numpy()
-        with thetas_at(system, paper_thetas(system, dict(zip(ORDER, PAPER[name])))):
+        with thetas_at(system, paper_thetas(system, dict(zip(ORDER, PAPER[exp])))):
             paper_costs = rollout_costs(system, signals, Metric(), integrator).numpy()
-    figures(name, rows, before, after, out)
+    figures(name, rows, before, after, out, (doc.get("certificate") or {}).get("start", 0))
     dE, supplied, dissipated = audit(system, signals, integrator)
     residual = float(((dE - (supplied - dissipated)).abs() / supplied.clamp(min=1e-12)).max())
     passive = bool((dE <= supplied + 1e-9 * supplied.abs().max()).all())
-    final = rows[-1]
-    lines = [f"### {name} ({NAMES[name]})", "",
-             f"{signals.batch} scenarios, horizon {integrator.horizon:.4g} s, {integrator.method} dt = {integrator.dt * 1e3:g} ms, "
-             f"{doc['steps']} Adam steps (lr {doc['config']['tuner']['lr']}); wall time {float(final['elapsed_s']):.0f} s on "
-             f"{machine()} ({doc['config']['threads']} thread(s)).",
-             "", "| parameter | initial | tuned θ | tuned | paper final |", "|---|---:|---:|---:|---:|"]
-    for key, paper in zip(ORDER, PAPER[name]):
+    method = "Adam (the paper's method)" if doc.get("method", "adam") == "adam" else "SQP"
+    lines = [f"### {name}: {NAMES[exp]}, {method}", "", method_line(doc, signals, integrator), "",
+             "| parameter | initial | tuned θ | tuned | paper final |", "|---|---:|---:|---:|---:|"]
+    for key, paper in zip(ORDER, PAPER[exp]):
         p = system.tunable[key]
         lines.append(f"| {p.name} [{p.unit}] | {float(positive(initial[key], p.scale)):.4g} | {p.theta.item():.3f} | {p.value.item():.4g} | {paper:g} |")
     lines += ["", f"Worst-case cost: initial {before.max():.5f}, tuned {after.max():.5f} "
               f"({100 * (after.max() / before.max() - 1):+.1f} %); the paper's final parameters give {paper_costs.max():.5f} "
-              "in this model.", ""]
-    lines += sensitivity(system, signals, integrator, name, after.max())
+              f"in this model (tuned / paper: {after.max() / paper_costs.max():.3f}).", ""]
+    lines += certificate_lines(doc)
+    lines += sensitivity(system, signals, integrator, exp, after.max())
     if signals.batch <= 10:
         lines += ["| scenario | " + " | ".join(str(i + 1) for i in range(signals.batch)) + " |",
                   "|---|" + "---:|" * signals.batch,
                   "| initial cost | " + " | ".join(f"{c:.5f}" for c in before) + " |",
                   "| tuned cost | " + " | ".join(f"{c:.5f}" for c in after) + " |",
-                  "| paper's parameters | " + " | ".join(f"{c:.5f}" for c in paper_costs) + " |"]
+                  "| paper's parameters | " + " | ".join(f"{c:.5f}" for c in paper_costs) + " |", ""]
     else:
         better = int((after < before).sum())
         lines += [f"Per scenario: tuned below initial in {better} of {signals.batch}; initial costs "
-                  f"{before.min():.5f}–{before.max():.5f}, tuned {after.min():.5f}–{after.max():.5f}."]
+                  f"{before.min():.5f}–{before.max():.5f}, tuned {after.min():.5f}–{after.max():.5f}.", ""]
+    lines += heldout_lines(name, system, doc)
     info = doc.get("system_info") or {}
     if "rcm_draws_rejected" in info:
-        lines += ["", f"RCM draws rejected because no start pose reached them (redrawn): {info['rcm_draws_rejected']}."]
-    lines += ["", f"Energy audit of the tuned final rollouts: E(T) − E(0) ≤ ∫P_supplied in every scenario: "
+        lines += [f"RCM draws rejected because no start pose in the nominal IK branch reached them (redrawn): "
+                  f"{info['rcm_draws_rejected']}.", ""]
+    lines += [f"Energy audit of the tuned final rollouts: E(T) − E(0) ≤ ∫P_supplied in every scenario: "
               f"{'yes' if passive else 'NO'}; |E(T) − E(0) − (∫P_supplied − ∫P_dissipated)| / ∫P_supplied ≤ {residual:.1e}.", ""]
     if name == "laparoscopy_7":
         with thetas_at(system, initial):
             before_errors = errors_over_time(system, signals, integrator)
         error_figure({"initial": before_errors, "tuned": errors_over_time(system, signals, integrator)}, out)
-    return lines
+    cert = doc.get("certificate")
+    held = doc.get("heldout")
+    row = {"experiment": exp, "method": "SQP" if cert else "Adam", "worst": float(after.max()), "paper": float(paper_costs.max()),
+           "heldout": f"{held['worst_cost']:.5f} / {held['mean_cost']:.5f}" if held else "-",
+           "iterations": doc["steps"], "wall": float(doc["wall_s"]),
+           "certificate": f"{cert['measure']:.1e} {'≤' if cert['converged'] else '>'} {cert['tolerance']:g}" if cert else "-"}
+    return lines, row
+
+
+def comparison(rows: list[dict]) -> list[str]:
+    """The two methods side by side on both experiments."""
+    lines = ["| experiment | method | worst case | vs. the paper's parameters | held out: worst / mean | iterations | wall [s] "
+             "| certificate |", "|---|---|---:|---:|---:|---:|---:|---|"]
+    for r in rows:
+        lines.append(f"| {r['experiment']} | {r['method']} | {r['worst']:.5f} | {r['worst'] / r['paper']:.3f} × {r['paper']:.5f} "
+                     f"| {r['heldout']} | {r['iterations']} | {r['wall']:.0f} | {r['certificate']} |")
+    return lines + [""]
 
 
 def main(argv=None) -> str:
@@ -258,9 +365,12 @@ def main(argv=None) -> str:
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)
     dirs = run_all(args.out, args.quick, args.jobs)
-    lines = ["## Laparoscopy: the optimal virtual instrument", ""]
+    sections, rows = [], []
     for name, d in dirs.items():
-        lines += report(name, d, args.out)
+        section, row = report(name, d, args.out)
+        sections += section
+        rows.append(row)
+    lines = ["## Laparoscopy: the optimal virtual instrument", "", *comparison(rows), *sections]
     text = "\n".join(lines) + "\n"
     write_atomic(args.out / "table.md", text.encode())
     print(text)

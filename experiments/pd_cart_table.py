@@ -65,20 +65,38 @@ class Run:
 SEEDS = (0, 1, 2, 3, 4)
 PAPER_SAMPLED = {24: (4.9681, 231.11, 48.51), 40: (4.9675, 230.91, 48.56), 80: (4.9299, 259.91, 47.61),
                  400: (4.9692, 254.18, 48.26)}
+#: The paper's method: Adam with a fixed step (150 steps on the sampled banks, 30 per adversarial round).
+ADAM = ("tuner.method=adam", "tuner.starts=1")
+ADAM_SAMPLED = (*ADAM, "tuner.steps=150")
+
+
+def _sampled(n: int, s: int, adam: bool) -> Run:
+    suffix = (f"_seed{s}" if s else "") + ("_adam" if adam else "")
+    label = f"{n} Scenarios" + (f" (seed {s})" if s else "")
+    return Run(f"l2_sampled_{n}{suffix}", label, "pd_cart_l2_sampled",
+               (f"scenarios.count={n}", f"seed={s}", *(ADAM_SAMPLED if adam else ())), PAPER_SAMPLED[n] if not s else None)
+
+
 RUNS = (
-    *(Run(f"l2_sampled_{n}" + (f"_seed{s}" if s else ""), f"{n} Scenarios" + (f" (seed {s})" if s else ""),
-          "pd_cart_l2_sampled", (f"scenarios.count={n}", f"seed={s}"), PAPER_SAMPLED[n] if not s else None)
-      for n in PAPER_SAMPLED for s in SEEDS),
+    *(_sampled(n, s, adam) for adam in (False, True) for n in PAPER_SAMPLED for s in SEEDS),
     # the paper's Adam step (footnote: 1.0) instead of 0.05, for the small banks
     *(Run(f"l2_sampled_{n}_paper_step", f"{n} Scenarios, Adam step 1.0", "pd_cart_l2_sampled",
-          (f"scenarios.count={n}", "seed=0", "tuner.lr=1.0"), None) for n in (24, 40)),
+          (f"scenarios.count={n}", "seed=0", *ADAM_SAMPLED, "tuner.lr=1.0"), None) for n in (24, 40)),
     Run("l2_adversarial", "Adversarial", "pd_cart_l2_adversarial", (), (5.4942, 244.24, 49.63)),
     Run("linf_adversarial", "Adversarial (L-inf cost)", "pd_cart_linf_adversarial", (), None),
+    Run("l2_adversarial_adam", "Adversarial", "pd_cart_l2_adversarial", ADAM, (5.4942, 244.24, 49.63)),
+    Run("linf_adversarial_adam", "Adversarial (L-inf cost)", "pd_cart_linf_adversarial", ADAM, None),
 )
-#: The runs of the main table (seed 0 of each experiment); the others measure the spread.
+
+
+def is_adam(r: Run) -> bool:
+    return "tuner.method=adam" in r.overrides
+
+
+#: The runs of the main tables (seed 0 of each experiment, per method); the others measure the spread.
 MAIN = [r for r in RUNS if "_seed" not in r.name and "paper_step" not in r.name]
 
-QUICK = ("integrator.horizon=0.3", "tuner.steps=2", "tuner.lr=0.2")
+QUICK = ("integrator.horizon=0.3", "tuner.steps=2", "tuner.lr=0.2", "tuner.heldout=0")
 QUICK_ADVERSARY = ("tuner.adversary.rounds=1", "tuner.adversary.iterations=2", "tuner.adversary.candidates=4",
                    "tuner.adversary.restarts=1")
 
@@ -89,7 +107,7 @@ def _commands(out: Path, runs: list[Run], quick: bool) -> list[tuple[str, list[s
     cmds = []
     for r in runs:
         extra = [*QUICK, *(QUICK_ADVERSARY if r.adversarial else ())] if quick else []
-        overrides = [o for o in r.overrides if not (quick and o.startswith("tuner.lr"))]
+        overrides = [o for o in r.overrides if not (quick and o.startswith(("tuner.lr", "tuner.steps")))]
         args = [f"experiment={r.experiment}", *overrides, f"hydra.run.dir={out / 'runs' / r.name}", "progress=false",
                 "resume=true", *extra]
         cmds.append((r.name, train + args))
@@ -123,63 +141,95 @@ class RunResult:
     path: list[tuple[float, float]]
     config: dict
     signals: Sines
+    doc: dict
+
+    @property
+    def iterations(self) -> int:
+        return int(self.doc["steps"])
+
+    @property
+    def wall(self) -> float:
+        return float(self.doc["wall_s"])
+
+    def certificate(self) -> str:
+        cert = self.doc.get("certificate")
+        if not cert:
+            return "-"
+        return f"{cert['measure']:.1e} {'≤' if cert['converged'] else '>'} {cert['tolerance']:g}"
 
 
 def load_run(run: Run, d: Path) -> RunResult:
     doc = json.loads((d / "tuned_params.json").read_text())
-    rows = [r for r in csv.DictReader((d / "history.csv").open()) if r["phase"] in ("controller", "final")]
+    best = (doc.get("certificate") or {}).get("start", 0)
+    history = list(csv.DictReader((d / "history.csv").open()))
+    doc.setdefault("wall_s", next(float(r["elapsed_s"]) for r in reversed(history) if r.get("elapsed_s")))  # older runs
+    rows = [r for r in history if r["phase"] in ("controller", "final") and int(r.get("start") or best) == best]
     signals = Sines.from_dict(torch.load(d / "scenarios.pt", weights_only=True))
     p = doc["parameters"]
     return RunResult(run, doc["cost"], p[K]["value"], p[B]["value"], doc["scenarios"],
-                     [(float(r[K]), float(r[B])) for r in rows], doc["config"], signals)
+                     [(float(r[K]), float(r[B])) for r in rows], doc["config"], signals, doc)
+
+
+def _heldout(r: RunResult) -> str:
+    h = r.doc.get("heldout")
+    return f"{h['worst_cost']:.4f} / {h['mean_cost']:.4f}" if h else "-"
 
 
 def table(results: list[RunResult], optimum: tuple[float, float, float]) -> str:
-    """Markdown: the main runs beside the paper's Table I, the spread over seeds of the sampled runs
-    and the runs with the paper's Adam step, and the accuracy checks of the adversarial L2 run."""
+    """Markdown: the main runs of both methods beside the paper's Table I (with iterations, wall time,
+    certificate and the held-out worst case / mean), the spread over seeds of the sampled runs (and
+    whether the SQP ends no higher than Adam on each bank), the runs with the paper's Adam step, and
+    the accuracy checks of the adversarial L2 runs."""
     h_opt, k_opt, b_opt = optimum
-    lines = [
-        "| Run | Scenarios | Cost (estimated) | k [N/m] | b [N s/m] | True H-inf at (k, b) | vs. H-inf optimum "
-        "| Paper cost | Paper k | Paper b |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-        f"| True gain (H-inf optimum, python-control) | - | {h_opt:.4f} | {k_opt:.2f} | {b_opt:.2f} | {h_opt:.4f} | - "
-        f"| {PAPER_TRUE_GAIN[0]:.4f} | {PAPER_TRUE_GAIN[1]:.2f} | {PAPER_TRUE_GAIN[2]:.2f} |",
-    ]
     by_name = {r.run.name: r for r in results}
-    for r in (by_name[m.name] for m in MAIN if m.name in by_name):
-        true = pd_cart_hinf(r.k, r.b)
-        paper = r.run.paper
-        pc = " | ".join(f"{v:.4f}" if i == 0 else f"{v:.2f}" for i, v in enumerate(paper)) if paper else "- | - | -"
-        rel = f"{100 * (true / h_opt - 1):+.2f} %"
-        lines.append(f"| {r.run.label} | {r.scenarios} | {r.cost:.4f} | {r.k:.2f} | {r.b:.2f} | {true:.4f} | {rel} | {pc} |")
-    lines += ["", f"Paper's true-gain point (k, b) = ({PAPER_TRUE_GAIN[1]}, {PAPER_TRUE_GAIN[2]}) has true H-inf norm "
+    lines = []
+    for adam in (False, True):
+        title = "Adam, the paper's method" if adam else "SQP min–max solver (the default)"
+        lines += [f"**{title}**", "",
+                  "| Run | Scenarios | Cost (estimated) | k [N/m] | b [N s/m] | True H-inf at (k, b) | vs. H-inf optimum "
+                  "| held out: worst / mean | iterations | wall [s] | certificate | Paper cost | Paper k | Paper b |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|",
+                  f"| True gain (H-inf optimum, python-control) | - | {h_opt:.4f} | {k_opt:.2f} | {b_opt:.2f} | {h_opt:.4f} "
+                  f"| - | - | - | - | - | {PAPER_TRUE_GAIN[0]:.4f} | {PAPER_TRUE_GAIN[1]:.2f} | {PAPER_TRUE_GAIN[2]:.2f} |"]
+        for r in (by_name[m.name] for m in MAIN if m.name in by_name and is_adam(m) == adam):
+            true = pd_cart_hinf(r.k, r.b)
+            paper = r.run.paper
+            pc = " | ".join(f"{v:.4f}" if i == 0 else f"{v:.2f}" for i, v in enumerate(paper)) if paper else "- | - | -"
+            rel = f"{100 * (true / h_opt - 1):+.2f} %"
+            lines.append(f"| {r.run.label} | {r.scenarios} | {r.cost:.4f} | {r.k:.2f} | {r.b:.2f} | {true:.4f} | {rel} "
+                         f"| {_heldout(r)} | {r.iterations} | {r.wall:.1f} | {r.certificate()} | {pc} |")
+        lines.append("")
+    lines += [f"Paper's true-gain point (k, b) = ({PAPER_TRUE_GAIN[1]}, {PAPER_TRUE_GAIN[2]}) has true H-inf norm "
               f"{pd_cart_hinf(PAPER_TRUE_GAIN[1], PAPER_TRUE_GAIN[2]):.4f} (its 5.5362 equals the feedthrough ||D||)."]
-    spread = ["", "Sampled runs over seeds (the seed draws the directions η of the sinusoids; the frequencies are fixed):", "",
-              "| Scenarios | seeds | k [N/m] min–max | b [N s/m] min–max | true H-inf vs optimum: each seed | mean |",
-              "|---:|---:|---|---|---|---:|"]
+    spread = ["", "Sampled runs over seeds (the seed draws the directions η of the sinusoids; the frequencies are fixed); "
+              "each cell: estimated worst case, SQP / Adam, and the SQP point's true H-inf vs the optimum:", "",
+              "| Scenarios | seed | SQP cost | Adam cost | SQP <= Adam | SQP true H-inf vs optimum | Adam true H-inf vs optimum |",
+              "|---:|---:|---:|---:|---|---:|---:|"]
     for n in PAPER_SAMPLED:
-        group = [by_name[r.name] for r in RUNS if r.name in by_name
-                 and (r.name == f"l2_sampled_{n}" or r.name.startswith(f"l2_sampled_{n}_seed"))]
-        if not group:
-            continue
-        rel = [100 * (pd_cart_hinf(g.k, g.b) / h_opt - 1) for g in group]
-        spread.append(f"| {n} | {len(group)} | {min(g.k for g in group):.1f}–{max(g.k for g in group):.1f} | "
-                      f"{min(g.b for g in group):.1f}–{max(g.b for g in group):.1f} | "
-                      f"{', '.join(f'{x:+.1f} %' for x in rel)} | {np.mean(rel):+.1f} % |")
+        for seed in SEEDS:
+            tail = f"_seed{seed}" if seed else ""
+            sqp, adam = by_name.get(f"l2_sampled_{n}{tail}"), by_name.get(f"l2_sampled_{n}{tail}_adam")
+            if sqp is None or adam is None:
+                continue
+            rel = [f"{100 * (pd_cart_hinf(g.k, g.b) / h_opt - 1):+.1f} %" for g in (sqp, adam)]
+            spread.append(f"| {n} | {seed} | {sqp.cost:.5f} | {adam.cost:.5f} | {'yes' if sqp.cost <= adam.cost else 'NO'} "
+                          f"| {rel[0]} | {rel[1]} |")
     for r in (by_name[m.name] for m in RUNS if "paper_step" in m.name and m.name in by_name):
         true = pd_cart_hinf(r.k, r.b)
-        spread.append(f"| {r.run.label} | 1 | {r.k:.1f} | {r.b:.1f} | {100 * (true / h_opt - 1):+.1f} % | - |")
+        spread.append(f"| {r.run.label} | 0 | - | {r.cost:.5f} | - | - | {100 * (true / h_opt - 1):+.1f} % |")
     lines += spread
     for r in results:
         if r.run.adversarial and r.run.l2:
             true = pd_cart_hinf(r.k, r.b)
-            ok1 = true <= 1.01 * h_opt
+            target = 0.0025 if not is_adam(r.run) else 0.01
+            ok1 = true <= (1 + target) * h_opt
             ok2 = abs(r.cost / h_opt - 1) <= 0.02
             lines += [
                 "",
-                f"Adversarial L2 check: true H-inf at tuned (k, b) = {true:.4f}, {100 * (true / h_opt - 1):+.2f} % "
-                f"of the minimum {h_opt:.4f} (target within 1 %): {'PASS' if ok1 else 'FAIL'}; estimated cost "
-                f"{r.cost:.4f}, {100 * (r.cost / h_opt - 1):+.2f} % (target within 2 %): {'PASS' if ok2 else 'FAIL'}.",
+                f"Adversarial L2 check ({'Adam' if is_adam(r.run) else 'SQP'}): true H-inf at tuned (k, b) = {true:.4f}, "
+                f"{100 * (true / h_opt - 1):+.2f} % of the minimum {h_opt:.4f} (target within {100 * target:g} %): "
+                f"{'PASS' if ok1 else 'FAIL'}; estimated cost {r.cost:.4f}, {100 * (r.cost / h_opt - 1):+.2f} % "
+                f"(target within 2 %): {'PASS' if ok2 else 'FAIL'}.",
             ]
     return "\n".join(lines) + "\n"
 
@@ -259,7 +309,7 @@ def main(argv: list[str] | None = None) -> str:
     ap.add_argument("--runs", nargs="*", default=None, help="subset of run names")
     args = ap.parse_args(argv)
 
-    names = args.runs or ([r.name for r in MAIN] if args.quick else None)
+    names = args.runs or ([r.name for r in MAIN if not is_adam(r)] + ["l2_sampled_24_adam"] if args.quick else None)
     dirs = run_all(args.out, args.quick, args.jobs, names)
     results = [load_run(r, dirs[r.name]) for r in RUNS if r.name in dirs]
     optimum = pd_cart_hinf_optimum(starts=((237.68, 50.0),) if args.quick else ((237.68, 50.0), (100.0, 20.0)))
@@ -268,7 +318,7 @@ def main(argv: list[str] | None = None) -> str:
     ks, bs = grid(args.quick, args.grid)
     true = pd_cart_hinf_landscape(ks, bs)
     for r in results:
-        if r.run in MAIN:
+        if r.run in MAIN and not is_adam(r.run):
             est = cached_landscape(args.out / f"landscape_{r.run.name}.npz", dirs[r.run.name], r, ks, bs)
             plot_landscape(r, ks, bs, est, true, optimum, args.out / f"landscape_{r.run.name}.png")
     print(text)

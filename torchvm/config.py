@@ -10,7 +10,7 @@ system (channels, parameter names) before anything is simulated.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 from torch import nn
@@ -19,7 +19,7 @@ from torchvm import registry
 from torchvm.metrics import Metric
 from torchvm.rollout import Integrator
 from torchvm.signals import Sines
-from torchvm.system import check_system, scenario_buffers
+from torchvm.system import check_system, join_scenarios, scenario_buffers
 from torchvm.tuning import AdversarySettings, TunerSettings
 
 __all__ = [
@@ -35,6 +35,7 @@ __all__ = [
     "check_against_system",
     "HELDOUT_SEED",
     "build_heldout",
+    "evaluate_heldout",
 ]
 
 #: Held-out scenarios are drawn with ``seed + HELDOUT_SEED`` (never the training draws).
@@ -403,10 +404,46 @@ def check_against_system(cfg: Config, system: nn.Module) -> None:
 
 
 def build_heldout(cfg: Config, count: int) -> tuple[nn.Module, Sines]:
-    """``count`` fresh scenarios of the run's own distribution, drawn with ``cfg.seed + HELDOUT_SEED``,
-    and the system built for them (a system with per-scenario data, e.g. one RCM per scenario, is
-    rebuilt for the new draws). A builder that ignores its seed (a fixed bank) gives the training
-    scenarios again."""
-    seed = cfg.seed + HELDOUT_SEED
-    system = build_system(cfg.system, count, seed)
-    return system, build_scenarios(replace(cfg.scenarios, count=count), system, seed)
+    """At least ``count`` fresh scenarios of the run's own distribution: whole banks of
+    ``scenarios.count`` drawn as the training bank is, with the seeds ``cfg.seed + HELDOUT_SEED + i``
+    (never the training draws), and the system built for them (a system with per-scenario data,
+    e.g. one RCM per scenario, is built for each bank and joined). A builder that ignores its seed
+    (a fixed bank) gives the training scenarios again."""
+    banks = -(-count // cfg.scenarios.count)
+    systems, signals = [], []
+    for i in range(banks):
+        seed = cfg.seed + HELDOUT_SEED + i
+        system = build_system(cfg.system, cfg.scenarios.count, seed)
+        systems.append(system)
+        signals.append(build_scenarios(cfg.scenarios, system, seed))
+    joined = join_scenarios(systems)
+    infos = [getattr(s, "build_info", None) or {} for s in systems]
+    if banks > 1 and infos[0]:  # counts add up, per-scenario lists are joined
+        joined.build_info = {k: sum(i[k] for i in infos) if isinstance(v, int) else
+                             [x for i in infos for x in i[k]] if isinstance(v, list) else v for k, v in infos[0].items()}
+    return joined, Sines.cat(signals)
+
+
+def evaluate_heldout(cfg: Config, system: nn.Module, count: int) -> dict:
+    """``system``'s tuned parameters judged on at least ``count`` fresh scenarios
+    (:func:`build_heldout`): ``{"count", "seed", "worst_cost", "mean_cost"}`` (plus
+    ``rcm_draws_rejected`` where the system draws RCMs); with a process group each rank simulates
+    its shard."""
+    import torch
+
+    from torchvm import distributed
+    from torchvm.system import select_scenarios
+    from torchvm.tuning import all_costs
+
+    fresh, signals = build_heldout(cfg, count)
+    with torch.no_grad():
+        for name, p in fresh.tunable.items():
+            p.theta.copy_(system.tunable[name].theta)
+        local = select_scenarios(fresh, distributed.shard(signals.batch)) if distributed.world()[1] > 1 else None
+        costs = all_costs(fresh, signals, build_metric(cfg.metric, fresh), cfg.integrator, local)
+    info = {"count": signals.batch, "seed": cfg.seed + HELDOUT_SEED, "worst_cost": float(costs.max()),
+            "mean_cost": float(costs.mean())}
+    rejected = (getattr(fresh, "build_info", None) or {}).get("rcm_draws_rejected")
+    if rejected is not None:
+        info["rcm_draws_rejected"] = rejected
+    return info

@@ -212,7 +212,8 @@ class Start:
         status: ``"running"``, ``"converged"``, ``"budget"`` (iterations used up),
             ``"collapsed"`` (trust radius below ``radius_min``, or no predicted decrease, before the
             certificate), ``"diverged"`` (its rollout diverged at the start point), ``"failed"``
-            (a QP subproblem could not be solved) or ``"pruned"`` (stopped by :meth:`MinimaxSQP.halve`).
+            (a QP subproblem could not be solved) or ``"pruned"`` (stopped by :meth:`MinimaxSQP.halve`
+            or :meth:`MinimaxSQP.settle`).
         iterations: iterations taken; accepted: steps accepted.
         scaled: whether ``H`` has had its first (Shanno–Phua) scaling.
     """
@@ -446,6 +447,17 @@ class MinimaxSQP:
                       key=lambda n: self.starts[n].phi)
         keep = set(live[: -(-len(live) // 2)])
         pruned = [n for n in running if n not in keep]
+        for n in pruned:
+            self.starts[n].status = "pruned"
+        return pruned
+
+    def settle(self) -> list[int]:
+        """Once the lowest-φ start is certified, stop the running ones (status ``"pruned"``): with a
+        budget, a certified best point ends the search. Returns them."""
+        best = self.starts[self.best()]
+        if best.status != "converged":
+            return []
+        pruned = [n for n, s in enumerate(self.starts) if s.status == "running"]
         for n in pruned:
             self.starts[n].status = "pruned"
         return pruned

@@ -12,11 +12,13 @@ import copy
 from collections.abc import Mapping
 from typing import Protocol, runtime_checkable
 
+import torch
 from torch import Tensor, nn
 
 from .components import PositiveParameter
 
-__all__ = ["ClosedLoopSystem", "check_system", "register_scenario_buffer", "scenario_buffers", "select_scenarios"]
+__all__ = ["ClosedLoopSystem", "check_system", "register_scenario_buffer", "scenario_buffers", "select_scenarios",
+           "join_scenarios"]
 
 
 @runtime_checkable
@@ -84,6 +86,25 @@ def select_scenarios(system: nn.Module, rows) -> nn.Module:
     for module in new.modules():
         for name in getattr(module, "_scenario_buffers", ()):
             module._buffers[name] = module._buffers[name][rows].clone()
+    return new
+
+
+def join_scenarios(systems: list[nn.Module]) -> nn.Module:
+    """One system for the scenarios of several builds of the same system (e.g. RCMs drawn with
+    different seeds): a copy of the first whose per-scenario buffers are the concatenation of every
+    system's, in order (the first system itself if there is no per-scenario data). The copy shares
+    the first system's parameters; the others must have the same buffers apart from those rows."""
+    first = systems[0]
+    rows = scenario_buffers(first)
+    if not rows or len(systems) == 1:
+        return first
+    shared = {id(t): t for t in list(first.parameters()) + list(first.buffers())}
+    new = copy.deepcopy(first, memo=shared)
+    parts = [scenario_buffers(s) for s in systems]
+    for prefix, module in new.named_modules():
+        for name in getattr(module, "_scenario_buffers", ()):
+            key = f"{prefix}.{name}" if prefix else name
+            module._buffers[name] = torch.cat([part[key] for part in parts])
     return new
 
 

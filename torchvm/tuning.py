@@ -148,7 +148,8 @@ class TunerSettings:
         starts: SQP starts: the configured point and ``starts − 1`` log-uniform draws within the limits
             (see :func:`start_points`); adversarial runs keep the best after the first round.
         halve_every: with several starts, every this many iterations the worse half of the running
-            starts (by objective) is stopped (successive halving; 0: every start runs to its end).
+            starts (by objective) is stopped, and once the best start is certified the others stop
+            (successive halving on a budget; 0: every start runs to its end).
         start_decades: how far below a parameter's soft limit (or around its configured value, where
             it has none) the random starts are drawn, in decades of the physical value.
         radius: the SQP's initial trust radius (∞-norm, θ units).
@@ -650,8 +651,10 @@ class _Run:
                 raise self.diverged(e, f"controller step {st.step}, round {st.round}") from None
             st.step += 1
             st.phase_step += 1
-            if s.halve_every and st.phase_step % s.halve_every == 0:
-                sqp.halve()
+            if s.halve_every:
+                if st.phase_step % s.halve_every == 0:
+                    sqp.halve()
+                sqp.settle()
             for record in records:
                 self.sqp_row(record["start"], sqp.starts[record["start"]], record)
             best = sqp.starts[sqp.best()]

@@ -1,5 +1,5 @@
 # @package _global_
-# paper Sec. VI.B: one parameter set for the seven scenarios of Table III. L2 cost, max over the scenarios, Adam on the eight log-parameters with the paper's soft limits
+# paper Sec. VI.B: one parameter set for the seven scenarios of Table III. L2 cost, max over the scenarios, the SQP min-max solver on the eight log-parameters with the paper's soft limits
 # (3000 N/m, 30 N s/m: weight * sum max(0, theta - ln limit)^2). Horizon 2 pi s: two whole periods of the
 # slowest signal of Table III (the 2 rad/s disturbance), three of the reference; RK4 at dt = 2 ms
 # (see experiments/benchmarks/integrator_accuracy.py for the cost error this keeps).
@@ -16,9 +16,11 @@ integrator:
   dt: 0.002
   horizon: 6.283185307179586
 tuner:
-  lr: 0.05      # Adam step; 0.3 (best for laparoscopy_50) ends at a 24 % higher worst case here (README)
-  steps: 400
-  checkpoint_every: 20
+  method: sqp
+  steps: 100        # SQP iterations at most (it stops at its certificate)
+  tolerance: 1.0e-6
+  lr: 0.05          # the paper's method (tuner.method=adam tuner.steps=400): 0.3 ends 24 % higher here (README)
+  checkpoint_every: 10
   limit_weight: 1.0
   limits:
     ee_ref_spring.stiffness: 3000.0

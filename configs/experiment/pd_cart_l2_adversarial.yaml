@@ -11,8 +11,8 @@ name: pd_cart_l2_adversarial
 scenarios:
   count: 3
 tuner:
-  lr: 0.05
-  steps: 30
+  steps: 30         # SQP iterations per round at most (warm-started as signals are added)
+  lr: 0.05          # the paper's method: tuner.method=adam (30 Adam steps per round)
   adversary:
     rounds: 19
     iterations: 500    # the paper's 500 Adam iterations per search

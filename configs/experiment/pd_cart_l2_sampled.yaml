@@ -11,5 +11,7 @@ name: pd_cart_l2_sampled
 scenarios:
   count: 24
 tuner:
-  lr: 0.05
-  steps: 150
+  steps: 80
+  starts: 4         # the configured point + 3 log-uniform draws
+  heldout: 400      # fresh banks of the same size and frequencies, other directions
+  lr: 0.05          # the paper's method: tuner.method=adam tuner.steps=150

@@ -11,7 +11,7 @@ checkpoint_every: 10
 tolerance: 1.0e-6
 starts: 1            # sqp: first round only; later rounds continue from the best start
 start_decades: 2.0
-halve_every: 0        # sqp: every this many iterations the worse half of the running starts stops (0: never)
+halve_every: 0        # sqp: every this many iterations the worse half of the running starts stops, and all stop once the best is certified (0: never)
 radius: 0.5
 active_radius: null
 lr: 0.05             # adam: step size

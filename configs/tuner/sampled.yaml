@@ -12,7 +12,7 @@ adversary: null
 tolerance: 1.0e-6    # sqp: stop when the stationarity measure (theta units) is at most this
 starts: 1            # sqp: the configured point + (starts - 1) log-uniform draws within the limits
 start_decades: 2.0   # sqp: the draws span this many decades below each soft limit
-halve_every: 0        # sqp: every this many iterations the worse half of the running starts stops (0: never)
+halve_every: 0        # sqp: every this many iterations the worse half of the running starts stops, and all stop once the best is certified (0: never)
 radius: 0.5          # sqp: initial trust radius (theta units)
 active_radius: null  # sqp: a scenario is active if it reaches the max within this theta distance (null: = tolerance)
 lr: 0.05             # adam: step size
