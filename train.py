@@ -34,8 +34,10 @@ from omegaconf.errors import OmegaConfBaseException
 
 from torchvm import distributed
 from torchvm.config import (
+    POOL_SEED,
     Config,
     ConfigError,
+    build_fresh,
     build_metric,
     build_scenarios,
     build_system,
@@ -157,6 +159,8 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
     system, scenarios, metric = build(config)
     fingerprint = {k: v for k, v in config_dict.items() if k not in RUNTIME_KEYS}
     out = Path(distributed.broadcast_object(str(out)))  # every rank reads rank 0's checkpoint; only rank 0 writes
+    robust = config.tuner.robust
+    pool = build_fresh(config, robust.pool, POOL_SEED) if robust else None
     result = tune(
         system,
         scenarios,
@@ -168,6 +172,7 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
         resume=config.resume,
         fingerprint=fingerprint,
         progress=config.progress and distributed.is_writer(),
+        pool=pool,
     )
     heldout = heldout_report(config, system, result) if config.tuner.heldout else None
     if not distributed.is_writer():
@@ -198,6 +203,7 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
         extra={"name": config.name, "method": config.tuner.method, "stop_reason": result.stop_reason,
                "steps": final["step"], "wall_s": final["elapsed_s"], "mean_cost": final.get("mean_cost"),
                "certificate": result.certificate,
+               "robust": {"pool": pool[1].batch, "seed": config.seed + POOL_SEED, "added": result.pool_added} if robust else None,
                "starts": result.starts, "heldout": heldout, "hinf": hinf, "system_info": getattr(system, "build_info", {})},
     )
     if config.figures:

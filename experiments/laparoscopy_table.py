@@ -38,9 +38,9 @@ from common import machine  # noqa: E402
 from torchvm import Integrator, Metric  # noqa: E402
 from torchvm.closed_loop import EnergyAudit  # noqa: E402
 from torchvm.components import positive  # noqa: E402
-from torchvm.config import parse_config  # noqa: E402
+from torchvm.config import parse_config, training_system  # noqa: E402
 from torchvm.deploy import load_system  # noqa: E402
-from torchvm.io import write_atomic  # noqa: E402
+from torchvm.io import load_tuned_params, write_atomic  # noqa: E402
 from torchvm.rollout import final_state, rollout_costs, trajectory  # noqa: E402
 from torchvm.signals import Sines  # noqa: E402
 
@@ -94,9 +94,11 @@ def _wait(item) -> None:
 
 
 def load(d: Path):
-    """The tuned system, the initial parameters ``{name: θ}``, its document, history rows, scenarios
-    and integrator."""
-    system, doc = load_system(d)
+    """The tuned system (on the scenarios it was tuned on, the robust loop's added ones included), the
+    initial parameters ``{name: θ}``, its document, history rows, scenarios and integrator."""
+    _, doc = load_system(d)
+    system, _ = training_system(parse_config(doc["config"]), doc)
+    load_tuned_params(d / "tuned_params.json", system)
     fresh = _fresh(doc["config"])
     initial = {name: p.theta.detach().clone() for name, p in fresh.tunable.items()}
     rows = list(csv.DictReader((d / "history.csv").open()))

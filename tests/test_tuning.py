@@ -462,6 +462,7 @@ def interrupting_gradients(after):
             raise Interrupt
         return real(*args, **kwargs)
 
+    fake.calls = calls
     return fake
 
 
@@ -480,5 +481,81 @@ def test_interrupted_sqp_run_resumes_to_identical_result(tmp_path, monkeypatch, 
     res = tune(system, bank(3), Metric(), TINY, settings, seed=1, checkpoint=ck, resume=True, progress=False)
     assert all(torch.equal(a, b) for a, b in zip(thetas(system), thetas(ref_system)))
     assert res.cost == ref.cost and res.certificate == ref.certificate and res.starts == ref.starts
+    strip = lambda h: [{k: v for k, v in r.items() if k != "elapsed_s"} for r in h]  # noqa: E731
+    assert strip(res.history) == strip(ref.history)
+
+
+# ------------------------------------------------------------------------ the robust loop
+
+
+class Offsets(nn.Module):
+    """A 1-DOF loop with per-scenario data ``c_b`` (B, 1), as the laparoscopy loop has its RCMs:
+    ``ẋ = −k x + w + c_b``, ``y = x``."""
+
+    n_w, n_y = 1, 1
+    channels = {"w": slice(0, 1)}
+    uses_input_rate = False
+
+    def __init__(self, offsets):
+        super().__init__()
+        from torchvm.system import register_scenario_buffer
+
+        self.tunable = nn.ModuleDict({"k": tuning_positive(2.0)})
+        register_scenario_buffer(self, "c", torch.as_tensor(offsets, dtype=torch.float64).reshape(-1, 1))
+
+    def initial_state(self, batch):
+        return torch.zeros(batch, 1, dtype=torch.float64)
+
+    def dynamics(self, t, x, w):
+        return -self.tunable["k"].value * x + w + self.c, x
+
+
+def offset_problem(n, seed):
+    g = torch.Generator().manual_seed(seed)
+    c = torch.rand(n, generator=g, dtype=torch.float64) * 0.5
+    f = torch.rand(n, 1, generator=g, dtype=torch.float64) * 3 + 0.5
+    return Offsets(c), Sines(torch.ones(n, 1, 1, dtype=torch.float64), f, torch.zeros_like(f))
+
+
+ROBUST = TunerSettings(steps=30, checkpoint_every=2, limits={"k": 20.0},
+                       robust=tuning.RobustSettings(pool=16, rounds=2, add=2))
+
+
+def test_robust_loop_adds_the_worst_pool_scenarios_and_resolves_warm():
+    from torchvm.system import join_scenarios, select_scenarios
+
+    system, signals = offset_problem(3, 0)
+    pool = offset_problem(16, 1)
+    res = tune(system, signals, Metric(), TINY, ROBUST, pool=pool, progress=False)
+    pools = [r for r in res.history if r["phase"] == "pool"]
+    assert pools and res.pool_added and len(res.pool_added) <= 4
+    assert res.signals.batch == 3 + len(res.pool_added)
+    # each round added the worst pool scenarios above the training worst case at that point
+    first = [int(i) for i in pools[0]["added"].split(";")]
+    assert pools[0]["pool_violators"] >= len(first) and res.pool_added[: len(first)] == first
+    # the final cost is the worst case over the training and the added scenarios
+    joined = join_scenarios([system, select_scenarios(pool[0], res.pool_added)])
+    costs = rollout_costs(joined, res.signals, Metric(), TINY)
+    assert res.cost == pytest.approx(costs.max().item(), rel=1e-12)
+    assert res.certificate is not None
+
+
+def test_interrupted_robust_run_resumes_to_identical_result(tmp_path, monkeypatch):
+    system, signals = offset_problem(3, 0)
+    counted = interrupting_gradients(10**9)
+    monkeypatch.setattr(tuning, "scenario_gradients", counted)
+    ref = tune(system, signals, Metric(), TINY, ROBUST, seed=1, pool=offset_problem(16, 1), progress=False)
+    calls = counted.calls["n"]
+    ck = tmp_path / "checkpoint.pt"
+    monkeypatch.setattr(tuning, "scenario_gradients", interrupting_gradients(calls - 1))  # in the last round
+    system, signals = offset_problem(3, 0)
+    with pytest.raises(Interrupt):
+        tune(system, signals, Metric(), TINY, ROBUST, seed=1, checkpoint=ck, pool=offset_problem(16, 1), progress=False)
+    monkeypatch.undo()
+    assert torch.load(ck, weights_only=False)["pool_added"]  # interrupted after pool scenarios were added
+    system, signals = offset_problem(3, 0)
+    res = tune(system, signals, Metric(), TINY, ROBUST, seed=1, checkpoint=ck, resume=True, pool=offset_problem(16, 1),
+               progress=False)
+    assert res.pool_added == ref.pool_added and res.cost == ref.cost
     strip = lambda h: [{k: v for k, v in r.items() if k != "elapsed_s"} for r in h]  # noqa: E731
     assert strip(res.history) == strip(ref.history)

@@ -20,7 +20,7 @@ from torchvm.metrics import Metric
 from torchvm.rollout import Integrator
 from torchvm.signals import Sines
 from torchvm.system import check_system, join_scenarios, scenario_buffers
-from torchvm.tuning import AdversarySettings, TunerSettings
+from torchvm.tuning import AdversarySettings, RobustSettings, TunerSettings
 
 __all__ = [
     "ConfigError",
@@ -34,12 +34,17 @@ __all__ = [
     "build_metric",
     "check_against_system",
     "HELDOUT_SEED",
+    "POOL_SEED",
+    "build_fresh",
     "build_heldout",
+    "training_system",
     "evaluate_heldout",
 ]
 
-#: Held-out scenarios are drawn with ``seed + HELDOUT_SEED`` (never the training draws).
+#: Held-out scenarios are drawn with ``seed + HELDOUT_SEED + i`` and the robust loop's candidate pool
+#: with ``seed + POOL_SEED + i`` (never the training draws, never each other's).
 HELDOUT_SEED = 1_000_003
+POOL_SEED = 2_000_003
 
 #: Scenario kinds whose parameters are the typed fields of :class:`ScenarioConfig`.
 GENERIC_KINDS = {"sine_bank": ("f_min", "f_max"), "sum_of_sines": ("ranges", "terms", "amplitude_max"),
@@ -277,6 +282,12 @@ def _adversary(where: str, value: Any) -> AdversarySettings | None:
     return _section(where, value, AdversarySettings, kinds)
 
 
+def _robust(where: str, value: Any) -> RobustSettings | None:
+    if value is None:
+        return None
+    return _section(where, value, RobustSettings, {"pool": int, "rounds": int, "add": int, "tol": float})
+
+
 def parse_config(d: Mapping[str, Any]) -> Config:
     """Validate a resolved config dict (e.g. ``OmegaConf.to_container(cfg, resolve=True)``).
 
@@ -318,7 +329,7 @@ def parse_config(d: Mapping[str, Any]) -> Config:
         {"kind": str, "method": str, "lr": float, "steps": int, "max": str, "temperature": float, "limits": _limits,
          "limit_weight": float, "bounds": _bounds, "checkpoint_every": int, "adversary": _adversary,
          "tolerance": float, "starts": int, "halve_every": int, "start_decades": float, "radius": float, "active_radius": _optional_float,
-         "heldout": int},
+         "heldout": int, "robust": _robust},
     )
     kwargs = {k: _convert(k, d[k], kind) for k, kind in top.items() if k in d}
     if "name" not in kwargs:
@@ -403,16 +414,17 @@ def check_against_system(cfg: Config, system: nn.Module) -> None:
             raise ConfigError(f"scenarios.count: the system holds data for {count} scenarios, got {cfg.scenarios.count}")
 
 
-def build_heldout(cfg: Config, count: int) -> tuple[nn.Module, Sines]:
+def build_fresh(cfg: Config, count: int, offset: int = HELDOUT_SEED) -> tuple[nn.Module, Sines]:
     """At least ``count`` fresh scenarios of the run's own distribution: whole banks of
-    ``scenarios.count`` drawn as the training bank is, with the seeds ``cfg.seed + HELDOUT_SEED + i``
-    (never the training draws), and the system built for them (a system with per-scenario data,
-    e.g. one RCM per scenario, is built for each bank and joined). A builder that ignores its seed
-    (a fixed bank) gives the training scenarios again."""
+    ``scenarios.count`` drawn as the training bank is, with the seeds ``cfg.seed + offset + i``
+    (:data:`HELDOUT_SEED` for held-out draws, :data:`POOL_SEED` for the robust loop's pool; never the
+    training draws), and the system built for them (a system with per-scenario data, e.g. one RCM per
+    scenario, is built for each bank and joined). A builder that ignores its seed (a fixed bank)
+    gives the training scenarios again."""
     banks = -(-count // cfg.scenarios.count)
     systems, signals = [], []
     for i in range(banks):
-        seed = cfg.seed + HELDOUT_SEED + i
+        seed = cfg.seed + offset + i
         system = build_system(cfg.system, cfg.scenarios.count, seed)
         systems.append(system)
         signals.append(build_scenarios(cfg.scenarios, system, seed))
@@ -422,6 +434,11 @@ def build_heldout(cfg: Config, count: int) -> tuple[nn.Module, Sines]:
         joined.build_info = {k: sum(i[k] for i in infos) if isinstance(v, int) else
                              [x for i in infos for x in i[k]] if isinstance(v, list) else v for k, v in infos[0].items()}
     return joined, Sines.cat(signals)
+
+
+def build_heldout(cfg: Config, count: int) -> tuple[nn.Module, Sines]:
+    """:func:`build_fresh` with the held-out seeds."""
+    return build_fresh(cfg, count, HELDOUT_SEED)
 
 
 def evaluate_heldout(cfg: Config, system: nn.Module, count: int) -> dict:
@@ -447,3 +464,17 @@ def evaluate_heldout(cfg: Config, system: nn.Module, count: int) -> dict:
     if rejected is not None:
         info["rcm_draws_rejected"] = rejected
     return info
+
+
+def training_system(cfg: Config, doc: Mapping) -> tuple[nn.Module, int]:
+    """The system a run was tuned on, rebuilt from its configuration and its ``tuned_params.json``
+    document: with the robust loop's added pool scenarios (``doc["robust"]["added"]``) joined to the
+    training ones. Returns ``(system, scenario count)``."""
+    system = build_system(cfg.system, cfg.scenarios.count, cfg.seed)
+    added = ((doc.get("robust") or {}).get("added")) or []
+    if not added or not scenario_buffers(system):
+        return system, cfg.scenarios.count + len(added)
+    pool, _ = build_fresh(cfg, cfg.tuner.robust.pool, POOL_SEED)
+    from torchvm.system import select_scenarios
+
+    return join_scenarios([system, select_scenarios(pool, added)]), cfg.scenarios.count + len(added)

@@ -57,10 +57,11 @@ from torchvm.rollout import (
     tunable_vector,
 )
 from torchvm.signals import Sines, random_sine_parameters, sines_from_parameters
-from torchvm.system import select_scenarios
+from torchvm.system import join_scenarios, select_scenarios
 
 __all__ = [
     "AdversarySettings",
+    "RobustSettings",
     "TunerSettings",
     "TuningResult",
     "soft_limit_penalty",
@@ -125,6 +126,34 @@ class AdversarySettings:
             raise ValueError(f"tuner.adversary.tol: must be >= 0, got {self.tol}")
 
 
+@dataclass(frozen=True)
+class RobustSettings:
+    """The robust-tuning loop of a sampled run (as MATLAB's systune does with its "hard" samples):
+    after a solve, the tuned point is judged on a pool of fresh candidate scenarios (forward only,
+    batched), the worst ``add`` of those above the training worst case join the training set, and
+    the solver continues warm; at most ``rounds`` times, or until no candidate is above it.
+
+    Attributes:
+        pool: candidate scenarios (drawn as the training bank is, with other seeds than the
+            training and held-out draws).
+        rounds: most re-solves.
+        add: candidates added per round.
+        tol: a candidate violates when its cost exceeds ``(1 + tol)`` times the training worst case.
+    """
+
+    pool: int = 400
+    rounds: int = 3
+    add: int = 5
+    tol: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("pool", "rounds", "add"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"tuner.robust.{name}: must be >= 1, got {getattr(self, name)}")
+        if self.tol < 0:
+            raise ValueError(f"tuner.robust.tol: must be >= 0, got {self.tol}")
+
+
 METHODS = ("sqp", "adam")
 
 
@@ -156,6 +185,7 @@ class TunerSettings:
         active_radius: a scenario is active in the certificate when it reaches the max within this
             θ distance, to first order (``None``: the tolerance's value).
         heldout: fresh scenarios drawn (other seeds) to judge the tuned point on (``train.py``; 0: none).
+        robust: the robust-tuning loop (:class:`RobustSettings`; sampled SQP runs only; ``None``: off).
     """
 
     kind: str = "sampled"
@@ -176,6 +206,7 @@ class TunerSettings:
     radius: float = 0.5
     active_radius: float | None = None
     heldout: int = 0
+    robust: RobustSettings | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ("sampled", "adversarial"):
@@ -216,11 +247,15 @@ class TunerSettings:
             raise ValueError("tuner.adversary: required by the adversarial tuner")
         if self.kind == "sampled" and self.adversary is not None:
             raise ValueError("tuner.adversary: only used by the adversarial tuner (kind is 'sampled')")
+        if self.robust is not None and (self.kind != "sampled" or self.method != "sqp"):
+            raise ValueError("tuner.robust: the robust loop needs a sampled run with method 'sqp'")
         self.solver()  # validates the solver's own settings
 
     @property
     def rounds(self) -> int:
-        return 0 if self.adversary is None else self.adversary.rounds
+        if self.adversary is not None:
+            return self.adversary.rounds
+        return 0 if self.robust is None else self.robust.rounds
 
     def solver(self) -> SolverSettings:
         """The :class:`~torchvm.minimax.SolverSettings` of these settings."""
@@ -241,6 +276,8 @@ class TuningResult:
             ``converged``, ``active`` scenarios and their ``multipliers`` (``None`` for Adam).
         starts: the end of every SQP start (``start``, ``objective``, ``worst_cost``, ``status``,
             ``iterations``, ``stationarity``); the tuned point is the best.
+        pool_added: the robust loop's pool scenarios added to the training set, in order (their
+            signals are the last rows of ``signals``).
     """
 
     cost: float
@@ -249,6 +286,7 @@ class TuningResult:
     stop_reason: str
     certificate: dict | None = None
     starts: list[dict] = field(default_factory=list)
+    pool_added: list[int] = field(default_factory=list)
 
 
 def _entry_vector(tunable: Mapping[str, PositiveParameter], values: Mapping[str, float], fill: float) -> Tensor:
@@ -429,9 +467,11 @@ class _State:
     elapsed: float = 0.0
     stale: int = 0  # consecutive adversary searches that did not grow the worst case
     solver: list[dict] | None = None  # the SQP's starts (``Start.to_dict``) once it has begun
+    pool_added: list[int] = field(default_factory=list)  # the robust loop's pool scenarios in the training set
 
 
-_STATE_FIELDS = ("round", "phase_step", "step", "history", "done", "stop_reason", "elapsed", "stale", "solver")
+_STATE_FIELDS = ("round", "phase_step", "step", "history", "done", "stop_reason", "elapsed", "stale", "solver",
+                 "pool_added")
 
 
 def _values(tunable: Mapping[str, PositiveParameter], thetas: Mapping[str, Tensor]) -> dict[str, float | str]:
@@ -482,6 +522,8 @@ class _Run:
     fingerprint: dict | None
     seed: int
     t_start: float
+    pool: tuple[nn.Module, Sines] | None = None
+    base: tuple[nn.Module, Sines] | None = None  # the caller's system and scenarios (before any pool rows)
     _local: nn.Module | None = None
     _solver: MinimaxSQP | None = None
     _hard: dict = field(default_factory=dict)  # hard max of the costs at the points the SQP saw (logsumexp runs)
@@ -693,6 +735,58 @@ class _Run:
                   for k, start in enumerate(sqp.starts)]
         return reasons.get(best.status, best.status) + where, cert, starts
 
+    def use_pool_rows(self) -> None:
+        """The training system and scenarios: the caller's, with the pool rows added so far."""
+        system, signals = self.base
+        added = self.state.pool_added
+        if added:
+            pool_system, pool_signals = self.pool
+            system = join_scenarios([system, select_scenarios(pool_system, added)])
+            signals = Sines.cat([signals, pool_signals[added]])
+        self.system, self.state.signals, self._local = system, signals, None
+
+    def robust_phase(self) -> None:
+        """Judge the tuned point on the pool; add its worst violators and continue warm, or stop."""
+        st, rob = self.state, self.settings.robust
+        pool_system, pool_signals = self.pool
+        set_tunable_vector(pool_system, tunable_vector(self.system))
+        local = select_scenarios(pool_system, distributed.shard(pool_signals.batch)) if distributed.world()[1] > 1 else None
+        try:
+            current = float(self.costs(grad=False).max())
+            with torch.no_grad():
+                costs = all_costs(pool_system, pool_signals, self.metric, self.integrator, local)
+        except DivergenceError as e:
+            raise self.diverged(e, f"robust loop, round {st.round}") from None
+        order = [int(i) for i in costs.argsort(descending=True) if int(i) not in st.pool_added]
+        violators = [i for i in order if float(costs[i]) > current * (1.0 + rob.tol)][: rob.add]
+        self.row("pool", worst_cost=current, pool_worst=float(costs.max()), pool_mean=float(costs.mean()),
+                 pool_violators=int((costs > current * (1.0 + rob.tol)).sum()), added=_joined(violators))
+        if not violators:
+            st.done = True
+            st.stop_reason = f"no pool scenario above the training worst case {current:.6g} (round {st.round})"
+        else:
+            st.pool_added = st.pool_added + violators
+            self.use_pool_rows()
+            st.round += 1
+            st.phase_step = 0
+            self._warm_restart(f"robust loop, round {st.round}")
+        self.save()
+
+    def _warm_restart(self, where: str) -> None:
+        """Re-evaluate the SQP at its point on the grown scenario set, from the best start only."""
+        if self._solver is None:
+            return
+        sqp = self._solver
+        sqp.starts = [sqp.starts[sqp.best()]]
+        try:
+            sqp.rescenario(lambda X: self.evaluate(X, strict=0))
+        except DivergenceError as e:
+            raise self.diverged(e, where) from None
+        self.sqp_row(0, sqp.starts[0])
+
+    def grow_phase(self) -> None:
+        (self.adversary_phase if self.settings.kind == "adversarial" else self.robust_phase)()
+
     def adversary_phase(self) -> None:
         """Search the worst signal for the frozen controller; add it, or stop when the worst case stopped growing."""
         st, adv = self.state, self.settings.adversary
@@ -713,14 +807,7 @@ class _Run:
             st.signals = Sines.cat([st.signals, sines_from_parameters(omega)])
             st.round += 1
             st.phase_step = 0
-            if self._solver is not None:  # warm start on the grown set, from the best start only
-                sqp = self._solver
-                sqp.starts = [sqp.starts[sqp.best()]]
-                try:
-                    sqp.rescenario(lambda X: self.evaluate(X, strict=0))
-                except DivergenceError as e:
-                    raise self.diverged(e, f"controller, round {st.round}") from None
-                self.sqp_row(0, sqp.starts[0])
+            self._warm_restart(f"controller, round {st.round}")
         self.save()
 
 
@@ -736,6 +823,7 @@ def tune(
     resume: bool = False,
     fingerprint: dict | None = None,
     progress: bool = True,
+    pool: tuple[nn.Module, Sines] | None = None,
 ) -> TuningResult:
     """Tune ``system.tunable`` in place (sampled or adversarial, per ``settings.kind``; SQP or Adam,
     per ``settings.method``).
@@ -751,6 +839,8 @@ def tune(
         resume: continue from ``checkpoint`` if it exists.
         fingerprint: settings stored in the checkpoint; a resume with different ones is refused.
         progress: show a tqdm progress bar.
+        pool: the robust loop's candidates ``(system built for them, their signals)``
+            (``settings.robust``; :func:`torchvm.config.build_fresh`).
 
     Raises:
         DivergenceError: a rollout diverged (for the SQP: at the configured start, or on the grown
@@ -761,6 +851,8 @@ def tune(
         unknown = sorted(set(names) - set(system.tunable))
         if unknown:
             raise ValueError(f"tuner.{key}.{unknown[0]}: unknown parameter (tunable: {', '.join(system.tunable)})")
+    if settings.robust is not None and pool is None:
+        raise ValueError("tuner.robust: the robust loop needs its candidate pool (tune(..., pool=(system, signals)))")
     ck_path = Path(checkpoint) if checkpoint is not None else None
     opt = torch.optim.Adam(list(tunable_thetas(system).values()), lr=settings.lr)
     if resume and ck_path is not None and ck_path.exists():
@@ -768,7 +860,9 @@ def tune(
     else:
         state = _State(signals=scenarios)
     run = _Run(system, metric, integrator, settings, opt, state, ck_path, fingerprint, seed,
-               time.perf_counter() - state.elapsed)
+               time.perf_counter() - state.elapsed, pool, (system, scenarios))
+    if state.pool_added:
+        run.use_pool_rows()
     total = settings.steps * (settings.rounds + 1)
     with tqdm(total=total, initial=min(state.step, total), disable=not progress, desc="tuning",
               dynamic_ncols=True) as bar:
@@ -776,17 +870,20 @@ def tune(
             run.controller_phase(bar)
             if state.round >= settings.rounds:
                 state.done = True
-                state.stop_reason = "steps done" if settings.kind == "sampled" else f"{settings.rounds} rounds done"
+                state.stop_reason = ("steps done" if settings.rounds == 0 else
+                                     f"{settings.rounds} rounds done" if settings.kind == "adversarial" else
+                                     f"{settings.rounds} robust rounds done")
             else:
-                run.adversary_phase()
+                run.grow_phase()
     if settings.method == "sqp":
         set_tunable_vector(system, run.solver().starts[run.solver().best()].x)
     reason, cert, starts = run.summary()
     if reason:
-        state.stop_reason = reason if settings.kind == "sampled" else f"{state.stop_reason}; last round {reason}"
+        state.stop_reason = reason if settings.rounds == 0 else f"{state.stop_reason}; last round {reason}"
     final = run.costs(grad=False)
     if not state.history or state.history[-1]["phase"] != "final":
         run.row("final", worst_cost=float(final.max()), worst_scenario=int(final.argmax()),
                 mean_cost=float(final.mean()))
         run.save()
-    return TuningResult(float(final.max()), state.signals, state.history, state.stop_reason, cert, starts)
+    return TuningResult(float(final.max()), state.signals, state.history, state.stop_reason, cert, starts,
+                        list(state.pool_added))

@@ -26,3 +26,4 @@ adversary:
   frequency_max: 500.0
   tol: 0.0           # a search grows the worst case if it finds > (1 + tol) * current worst case
   patience: 1        # stop after this many consecutive searches without growth
+robust: null         # sampled sqp: {pool: 400, rounds: 3, add: 5, tol: 0.0}: add the worst of a fresh candidate pool, re-solve warm

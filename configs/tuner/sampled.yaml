@@ -17,3 +17,4 @@ radius: 0.5          # sqp: initial trust radius (theta units)
 active_radius: null  # sqp: a scenario is active if it reaches the max within this theta distance (null: = tolerance)
 lr: 0.05             # adam: step size
 heldout: 0           # fresh scenarios (other seeds) the tuned point is judged on
+robust: null         # sampled sqp: {pool: 400, rounds: 3, add: 5, tol: 0.0}: add the worst of a fresh candidate pool, re-solve warm
