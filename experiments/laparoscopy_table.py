@@ -48,6 +48,9 @@ from torchvm.signals import Sines  # noqa: E402
 RUNS = {
     "laparoscopy_7": ("laparoscopy_7", ()),
     "laparoscopy_50": ("laparoscopy_50", ()),
+    # the robust-tuning loop: 400 candidates (other seeds than the held-out ones), the 5 worst above the
+    # training worst case added per round, 3 rounds
+    "laparoscopy_50_robust": ("laparoscopy_50", ("tuner.robust={pool:400,rounds:3,add:5}",)),
     "laparoscopy_7_adam": ("laparoscopy_7", ("tuner.method=adam", "tuner.steps=400")),
     "laparoscopy_50_adam": ("laparoscopy_50", ("tuner.method=adam", "tuner.steps=1000", "tuner.starts=1", "tuner.halve_every=0")),
 }
@@ -61,6 +64,8 @@ PAPER = {
 QUICK = {"laparoscopy_7": ["tuner.steps=3", "integrator.horizon=0.2"],
          "laparoscopy_50": ["tuner.steps=2", "integrator.horizon=0.2", "scenarios.count=4", "tuner.starts=2",
                             "tuner.heldout=4"]}
+#: In quick mode a run's own overrides are replaced by these.
+QUICK_OWN = {"laparoscopy_50_robust": ("tuner.robust={pool:4,rounds:1,add:1}",)}
 
 
 def experiment(name: str) -> str:
@@ -75,6 +80,7 @@ def run_all(out: Path, quick: bool, jobs: int = 1, names=None) -> dict[str, Path
     procs = []
     for name in pending:
         exp, extra = RUNS[name]
+        extra = QUICK_OWN.get(name, extra) if quick else extra
         quick_args = [a for a in QUICK[exp] if not any(a.split("=")[0] == e.split("=")[0] for e in extra)] if quick else []
         cmd = [sys.executable, str(ROOT / "train.py"), f"experiment={exp}", *extra, f"hydra.run.dir={dirs[name]}",
                "progress=false", "resume=true", *quick_args]

@@ -65,7 +65,8 @@ class Run:
 SEEDS = (0, 1, 2, 3, 4)
 PAPER_SAMPLED = {24: (4.9681, 231.11, 48.51), 40: (4.9675, 230.91, 48.56), 80: (4.9299, 259.91, 47.61),
                  400: (4.9692, 254.18, 48.26)}
-#: The paper's method: Adam with a fixed step (150 steps on the sampled banks, 30 per adversarial round).
+#: The paper's method: Adam with a fixed step (150 steps on the sampled banks, 30 per adversarial round),
+#: and the paper's adversarial signal eta sin(Omega t).
 ADAM = ("tuner.method=adam", "tuner.starts=1")
 ADAM_SAMPLED = (*ADAM, "tuner.steps=150")
 
@@ -84,8 +85,13 @@ RUNS = (
           (f"scenarios.count={n}", "seed=0", *ADAM_SAMPLED, "tuner.lr=1.0"), None) for n in (24, 40)),
     Run("l2_adversarial", "Adversarial", "pd_cart_l2_adversarial", (), (5.4942, 244.24, 49.63)),
     Run("linf_adversarial", "Adversarial (L-inf cost)", "pd_cart_linf_adversarial", (), None),
-    Run("l2_adversarial_adam", "Adversarial", "pd_cart_l2_adversarial", ADAM, (5.4942, 244.24, 49.63)),
-    Run("linf_adversarial_adam", "Adversarial (L-inf cost)", "pd_cart_linf_adversarial", ADAM, None),
+    Run("l2_adversarial_adam", "Adversarial", "pd_cart_l2_adversarial", (*ADAM, "tuner.adversary.phases=false"),
+        (5.4942, 244.24, 49.63)),
+    Run("linf_adversarial_adam", "Adversarial (L-inf cost)", "pd_cart_linf_adversarial",
+        (*ADAM, "tuner.adversary.phases=false"), None),
+    # the SQP with the paper's adversarial signal, to separate the solver from the signal class
+    Run("l2_adversarial_paper_signal", "Adversarial, paper's signal", "pd_cart_l2_adversarial",
+        ("tuner.adversary.phases=false",), None),
 )
 
 
@@ -221,12 +227,12 @@ def table(results: list[RunResult], optimum: tuple[float, float, float]) -> str:
     for r in results:
         if r.run.adversarial and r.run.l2:
             true = pd_cart_hinf(r.k, r.b)
-            target = 0.0025 if not is_adam(r.run) else 0.01
+            target = 0.0025 if r.run.name == "l2_adversarial" else 0.01
             ok1 = true <= (1 + target) * h_opt
             ok2 = abs(r.cost / h_opt - 1) <= 0.02
             lines += [
                 "",
-                f"Adversarial L2 check ({'Adam' if is_adam(r.run) else 'SQP'}): true H-inf at tuned (k, b) = {true:.4f}, "
+                f"Adversarial L2 check ({r.run.label}, {'Adam' if is_adam(r.run) else 'SQP'}): true H-inf at tuned (k, b) = {true:.4f}, "
                 f"{100 * (true / h_opt - 1):+.2f} % of the minimum {h_opt:.4f} (target within {100 * target:g} %): "
                 f"{'PASS' if ok1 else 'FAIL'}; estimated cost {r.cost:.4f}, {100 * (r.cost / h_opt - 1):+.2f} % "
                 f"(target within 2 %): {'PASS' if ok2 else 'FAIL'}.",

@@ -559,3 +559,39 @@ def test_interrupted_robust_run_resumes_to_identical_result(tmp_path, monkeypatc
     assert res.pool_added == ref.pool_added and res.cost == ref.cost
     strip = lambda h: [{k: v for k, v in r.items() if k != "elapsed_s"} for r in h]  # noqa: E731
     assert strip(res.history) == strip(ref.history)
+
+
+class LagPlusFeedthrough(nn.Module):
+    """``ẋ = −x + w_1``, ``y = x + w_2``: at 1 rad/s ``G = [(1 − j)/2, 1]``, whose gain over complex
+    directions is √1.5 = 1.2247, over real ones (one phase for both channels) only 1.1441."""
+
+    n_w, n_y = 2, 1
+    channels = {"w": slice(0, 2)}
+    uses_input_rate = False
+
+    def __init__(self):
+        super().__init__()
+        self.tunable = nn.ModuleDict({"a": tuning_positive(1.0)})
+
+    def initial_state(self, batch):
+        return torch.zeros(batch, 1, dtype=torch.float64)
+
+    def dynamics(self, t, x, w):
+        return -self.tunable["a"].value * x + w[:, :1], x + w[:, 1:]
+
+
+def test_adversary_with_phases_finds_the_complex_worst_direction():
+    from torchvm.signals import sines_from_parameters
+
+    omega = torch.tensor([[1.0, 0.3, -0.2, 0.5, 0.1]], dtype=torch.float64)
+    sig = sines_from_parameters(omega, phases=True)
+    t = torch.tensor(0.7, dtype=torch.float64)
+    expected = omega[0, 1:3] * math.sin(0.7) + omega[0, 3:5] * math.cos(0.7)
+    torch.testing.assert_close(sig(t)[0], expected)
+    horizon = Integrator(dt=0.02, horizon=15.0)
+    found = {}
+    for phases in (False, True):
+        s = AdversarySettings(iterations=60, lr=0.2, candidates=16, restarts=2, frequency_min=1.0, frequency_max=1.0,
+                              phases=phases)
+        found[phases] = find_worst_signal(LagPlusFeedthrough(), Metric(), horizon, s, torch.Generator().manual_seed(0))[1]
+    assert found[False] < 1.16 and found[True] > 1.20, found  # real directions cannot reach √1.5

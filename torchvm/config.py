@@ -278,7 +278,7 @@ def _adversary(where: str, value: Any) -> AdversarySettings | None:
     if value is None:
         return None
     kinds = {"rounds": int, "iterations": int, "lr": float, "candidates": int, "restarts": int,
-             "frequency_min": float, "frequency_max": float, "tol": float, "patience": int}
+             "frequency_min": float, "frequency_max": float, "tol": float, "patience": int, "phases": bool}
     return _section(where, value, AdversarySettings, kinds)
 
 

@@ -243,16 +243,24 @@ def random_sine_parameters(
     return torch.cat([torch.exp(u), eta], 1)
 
 
-def sines_from_parameters(omega: Tensor) -> Sines:
-    """The parameterised signal ``w(omega) = eta sin(Omega t)``, ``Omega = omega[:, 0]``, ``eta = omega[:, 1:]``.
+def sines_from_parameters(omega: Tensor, phases: bool = False) -> Sines:
+    """The parameterised signal ``w(omega) = eta sin(Omega t)``, ``Omega = omega[:, 0]``, ``eta = omega[:, 1:]``
+    (the paper's); with ``phases``, ``w = eta sin(Omega t) + zeta cos(Omega t)``, ``omega = (Omega, eta,
+    zeta)``: every channel its own amplitude and phase at the one frequency (two terms).
 
     Args:
-        omega: ``(B, 1 + n_w)``; differentiable.
+        omega: ``(B, 1 + n_w)``, or ``(B, 1 + 2 n_w)`` with ``phases``; differentiable.
     """
-    if omega.ndim != 2 or omega.shape[1] < 2:
-        raise ValueError(f"sines_from_parameters: omega must have shape (B, 1 + n_w), got {tuple(omega.shape)}")
+    if omega.ndim != 2 or omega.shape[1] < 2 or (phases and (omega.shape[1] - 1) % 2):
+        shape = "(B, 1 + 2 n_w)" if phases else "(B, 1 + n_w)"
+        raise ValueError(f"sines_from_parameters: omega must have shape {shape}, got {tuple(omega.shape)}")
     freq = omega[:, :1]
-    return Sines(omega[:, None, 1:], freq, torch.zeros_like(freq))
+    if not phases:
+        return Sines(omega[:, None, 1:], freq, torch.zeros_like(freq))
+    n_w = (omega.shape[1] - 1) // 2
+    amplitude = torch.stack([omega[:, 1 : 1 + n_w], omega[:, 1 + n_w :]], 1)  # (B, 2, n_w): sin, cos
+    phase = torch.cat([torch.zeros_like(freq), torch.full_like(freq, math.pi / 2)], 1)
+    return Sines(amplitude, torch.cat([freq, freq], 1), phase)
 
 
 def _check_count(n: int, what: str) -> None:

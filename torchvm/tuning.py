@@ -92,6 +92,9 @@ class AdversarySettings:
         tol: a search "grows" the worst case if its signal costs more than ``(1 + tol)`` times the
             worst case on the set.
         patience: stop after this many consecutive searches that did not grow the worst case.
+        phases: search ``w = eta sin(Omega t) + zeta cos(Omega t)`` (every channel its own phase)
+            instead of the paper's ``eta sin(Omega t)``: the worst input of a loop with several
+            channels at one frequency is a complex direction, which one real ``eta`` cannot take.
     """
 
     rounds: int = 19
@@ -103,6 +106,7 @@ class AdversarySettings:
     frequency_max: float = 500.0
     tol: float = 0.0
     patience: int = 1
+    phases: bool = False
 
     def __post_init__(self) -> None:
         for name in ("rounds",):
@@ -395,15 +399,17 @@ def find_worst_signal(
     """Adam ascent on ``omega`` for the worst ``w(omega)`` with the controller frozen.
 
     Returns:
-        ``omega (1, 1 + n_w)`` of the best signal seen, and its cost.
+        ``omega (1, 1 + n_w)`` (``(1, 1 + 2 n_w)`` with ``settings.phases``) of the best signal seen,
+        and its cost.
     """
     dtype = next(system.parameters()).dtype
     n_w = system.n_w
     with frozen(system):
-        omega = random_sine_parameters(settings.candidates, n_w, settings.frequency_max, generator, dtype)
+        omega = random_sine_parameters(settings.candidates, n_w * (2 if settings.phases else 1), settings.frequency_max,
+                                       generator, dtype)
         if settings.candidates > settings.restarts:
             with torch.no_grad():
-                costs = all_costs(system, sines_from_parameters(omega), metric, integrator)
+                costs = all_costs(system, sines_from_parameters(omega, settings.phases), metric, integrator)
             omega = omega[costs.argsort(descending=True)[: settings.restarts]]
         rows = distributed.shard(omega.shape[0])  # with a process group, each rank refines its share
         everyone = omega
@@ -415,7 +421,7 @@ def find_worst_signal(
         best_cost = torch.full((omega.shape[0],), -math.inf, dtype=dtype)
         best_omega = omega.detach().clone()
         for _ in range(settings.iterations):
-            costs = rollout_costs(system, sines_from_parameters(omega), metric, integrator)
+            costs = rollout_costs(system, sines_from_parameters(omega, settings.phases), metric, integrator)
             better = costs.detach() > best_cost
             best_cost = torch.where(better, costs.detach(), best_cost)
             best_omega[better] = omega.detach()[better]
@@ -804,7 +810,7 @@ class _Run:
             st.stop_reason = (f"worst case stopped growing in round {st.round} "
                               f"({st.stale} search(es) without growth; last {found:.6g} <= {current:.6g})")
         else:
-            st.signals = Sines.cat([st.signals, sines_from_parameters(omega)])
+            st.signals = Sines.cat([st.signals, sines_from_parameters(omega, adv.phases)])
             st.round += 1
             st.phase_step = 0
             self._warm_restart(f"controller, round {st.round}")

@@ -26,4 +26,5 @@ adversary:
   frequency_max: 500.0
   tol: 0.0           # a search grows the worst case if it finds > (1 + tol) * current worst case
   patience: 1        # stop after this many consecutive searches without growth
+  phases: false      # true: w = eta sin(Omega t) + zeta cos(Omega t), every channel its own phase (the paper: eta sin(Omega t))
 robust: null         # sampled sqp: {pool: 400, rounds: 3, add: 5, tol: 0.0}: add the worst of a fresh candidate pool, re-solve warm
