@@ -21,6 +21,7 @@ import torch
 import torchdiffeq
 from torch import Tensor, nn
 
+from torchvm.errors import DivergenceError
 from torchvm.fast import rollout as fast
 from torchvm.metrics import Metric
 from torchvm.signals import Sines
@@ -39,28 +40,6 @@ __all__ = [
 
 FIXED_STEP_METHODS = ("euler", "midpoint", "heun2", "heun3", "rk4", "explicit_adams", "implicit_adams", "fixed_adams")
 ADAPTIVE_METHODS = ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")
-
-
-class DivergenceError(RuntimeError):
-    """A rollout left the admissible state region.
-
-    Attributes:
-        scenario: batch index of the first offending scenario.
-        time: simulation time [s] at which it was detected.
-        detail: what was wrong; context: where it happened (e.g. the tuning step).
-    """
-
-    def __init__(self, scenario: int, time: float, detail: str, context: str = ""):
-        self.scenario = scenario
-        self.time = time
-        self.detail = detail
-        self.context = context
-        where = f" ({context})" if context else ""
-        super().__init__(f"rollout diverged in scenario {scenario} at t = {time:.6g} s{where}: {detail}")
-
-    def with_context(self, context: str) -> DivergenceError:
-        """The same error with a description of where it happened."""
-        return DivergenceError(self.scenario, self.time, self.detail, context)
 
 
 @dataclass(frozen=True)
@@ -109,8 +88,8 @@ class Integrator:
                 raise ValueError(f"integrator.{field}: must be > 0, got {v}")
         if self.fixed_step and self.dt > self.horizon:
             raise ValueError(f"integrator.dt: must be <= horizon ({self.horizon}), got {self.dt}")
-        if self.gradient not in ("auto", "adjoint", "forward"):
-            raise ValueError(f"integrator.gradient: must be 'auto', 'adjoint' or 'forward', got {self.gradient!r}")
+        if self.gradient not in fast.GRADIENTS:
+            raise ValueError(f"integrator.gradient: must be one of {', '.join(map(repr, fast.GRADIENTS))}, got {self.gradient!r}")
 
     @property
     def fixed_step(self) -> bool:

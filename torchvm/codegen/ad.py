@@ -1,124 +1,86 @@
 """Algorithmic differentiation of scalar programs (:mod:`torchvm.codegen.expr`).
 
 :func:`vjp` (reverse mode) and :func:`jvp` (forward mode) build the derivative as new nodes of the
-same program, so it folds and shares subexpressions with the primal. The rules follow PyTorch's
-autograd formulas where those make a choice: ``where`` sends the gradient to the selected branch
-only, ``maximum``/``minimum`` split it evenly on ties, ``abs`` has derivative 0 at 0, and the
-``nsqrt`` of a vector norm has derivative 0 where the norm is 0.
+same program, so it folds and shares subexpressions with the primal. Each operation's rule is its
+entry in :data:`~torchvm.codegen.ops.OPS` (PyTorch's autograd formula for it); contributions to
+one value are summed as autograd sums them. Derivatives are built with every fold exact
+(:meth:`~torchvm.codegen.expr.Program.exactly`), so they need no run-time assumption of their own.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 from .expr import Node, Program, topological
+from .ops import OPS
 
 __all__ = ["vjp", "jvp"]
 
 
-def _partials(p: Program, node: Node) -> list:
-    """``∂node/∂arg`` for each argument (``None`` for arguments without a derivative)."""
-    op, args = node.op, node.args
-    x = args[0] if args else None
-    if op == "add":
-        return [1.0, 1.0]
-    if op == "sub":
-        return [1.0, -1.0]
-    if op == "mul":
-        return [args[1], args[0]]
-    if op == "div":
-        return [p.div(1.0, args[1]), p.neg(p.div(node, args[1]))]
-    if op == "neg":
-        return [-1.0]
-    if op == "exp":
-        return [node]
-    if op == "sqrt":
-        return [p.div(0.5, node)]
-    if op == "nsqrt":
-        return [p.where(p.compare("lt", 0.0, node), p.div(0.5, node), 0.0)]
-    if op == "sin":
-        return [p.unary("cos", x)]
-    if op == "cos":
-        return [p.neg(p.unary("sin", x))]
-    if op == "tan":
-        return [p.add(1.0, p.mul(node, node))]
-    if op == "tanh":
-        return [p.sub(1.0, p.mul(node, node))]
-    if op == "sinh":
-        return [p.unary("cosh", x)]
-    if op == "cosh":
-        return [p.unary("sinh", x)]
-    if op == "log":
-        return [p.div(1.0, x)]
-    if op == "log1p":
-        return [p.div(1.0, p.add(1.0, x))]
-    if op == "expm1":
-        return [p.add(node, 1.0)]
-    if op == "atan":
-        return [p.div(1.0, p.add(1.0, p.mul(x, x)))]
-    if op in ("asin", "acos"):
-        d = p.div(1.0, p.unary("sqrt", p.sub(1.0, p.mul(x, x))))
-        return [d if op == "asin" else p.neg(d)]
-    if op == "abs":
-        return [p.where(p.compare("lt", 0.0, x), 1.0, p.where(p.compare("lt", x, 0.0), -1.0, 0.0))]
-    if op == "pow":
-        return [p.mul(args[1], p.pow(x, args[1] - 1.0)), None]
-    if op in ("max", "min"):
-        a, b = args
-        first = p.compare("lt", b, a) if op == "max" else p.compare("lt", a, b)
-        second = p.compare("lt", a, b) if op == "max" else p.compare("lt", b, a)
-        tie = p.compare("eq", a, b)
-        return [p.where(first, 1.0, p.where(tie, 0.5, 0.0)), p.where(second, 1.0, p.where(tie, 0.5, 0.0))]
-    if op in ("in", "lt", "le", "eq", "and", "or", "not"):
-        return [None] * len(args)
-    raise NotImplementedError(f"no derivative rule for {op!r}")
+def _accumulate(p: Program, table: dict, node, contribution) -> None:
+    if contribution is None or not isinstance(node, Node) or node.kind != "v":
+        return
+    old = table.get(node.idx)
+    table[node.idx] = contribution if old is None else p.apply("add", old, contribution)
 
 
 def vjp(outputs: Sequence, cotangents: Sequence, wrt: Sequence[Node], program: Program) -> list:
-    """``[Σ_k cotangents[k] · ∂outputs[k]/∂w for w in wrt]`` (reverse mode).
+    """``[Σ_k cotangents[k] · ∂outputs[k]/∂w for w in wrt]`` (reverse mode); ``0.0`` where a ``w``
+    does not reach the outputs.
 
     ``outputs`` and ``cotangents`` are values (nodes or constants) of ``program``; ``wrt`` are
     input nodes."""
     p = program
     adjoint: dict[int, object] = {}
-    for out, seed in zip(outputs, cotangents):
-        if isinstance(out, Node):
-            adjoint[out.idx] = p.add(adjoint.get(out.idx, 0.0), seed)
-    for node in reversed(topological(list(outputs))):
-        a = adjoint.get(node.idx)
-        if a is None or (not isinstance(a, Node) and a == 0) or node.op == "in":
-            continue
-        if node.op == "where":  # the gradient goes to the selected branch only
-            c, x, y = node.args
-            contributions = [(x, p.where(c, a, 0.0)), (y, p.where(c, 0.0, a))]
-        else:
-            contributions = [(arg, p.mul(a, d)) for arg, d in zip(node.args, _partials(p, node)) if d is not None]
-        for arg, contribution in contributions:
-            if isinstance(arg, Node) and not arg.is_condition:
-                adjoint[arg.idx] = p.add(adjoint.get(arg.idx, 0.0), contribution)
+    arrays: dict[int, list] = {}  # the cotangents of a gemm's outputs
+    with p.exactly():
+        for out, seed in zip(outputs, cotangents):
+            _accumulate(p, adjoint, out, seed)
+        for node in reversed(topological(list(outputs))):
+            if node.op == "elem":
+                g = adjoint.get(node.idx)
+                if g is not None:
+                    (gemm,) = node.args
+                    m, _, n = gemm.params
+                    slot = arrays.setdefault(gemm.idx, [0.0] * (m * n))
+                    slot[node.params[0]] = g
+                continue
+            g = arrays.get(node.idx) if node.op == "gemm" else adjoint.get(node.idx)
+            if g is None or node.op == "in" or node.kind == "m":
+                continue
+            rule = OPS[node.op].vjp
+            if rule is None:
+                raise NotImplementedError(f"no derivative rule for {node.op!r}")
+            for arg, contribution in zip(node.args, rule(p, node, g)):
+                _accumulate(p, adjoint, arg, contribution)
     return [adjoint.get(w.idx, 0.0) for w in wrt]
 
 
-def jvp(outputs: Sequence, tangents: dict[int, object], program: Program) -> list:
+def jvp(outputs: Sequence, tangents: Mapping[int, object], program: Program) -> list:
     """``[Σ_w ∂out/∂w · tangents[w.idx] for out in outputs]`` (forward mode); ``tangents`` maps
     input node indices to their tangent values (absent inputs have tangent 0)."""
     p = program
-    tangent = dict(tangents)
-    for node in topological(list(outputs)):
-        if node.op == "in" or node.is_condition:
-            continue
-        if node.op == "where":
-            c, x, y = node.args
-            tx = tangent.get(x.idx, 0.0) if isinstance(x, Node) else 0.0
-            ty = tangent.get(y.idx, 0.0) if isinstance(y, Node) else 0.0
-            total = p.where(c, tx, ty)
-        else:
-            total = 0.0
-            for arg, partial in zip(node.args, _partials(p, node)):
-                if isinstance(arg, Node) and partial is not None and not arg.is_condition:
-                    t = tangent.get(arg.idx, 0.0)
-                    if isinstance(t, Node) or t != 0:
-                        total = p.add(total, p.mul(partial, t))
-        if isinstance(total, Node) or total != 0:
-            tangent[node.idx] = total
-    return [tangent.get(o.idx, 0.0) if isinstance(o, Node) else 0.0 for o in outputs]
+    tangent: dict[int, object] = dict(tangents)
+    with p.exactly():
+        for node in topological(list(outputs)):
+            if node.op == "in" or node.kind == "m" or node.idx in tangent:
+                continue
+            if node.op == "elem":
+                t = tangent.get(node.args[0].idx)
+                if t is not None:
+                    tangent[node.idx] = t[node.params[0]]
+                continue
+            ts = [tangent.get(a.idx) if isinstance(a, Node) and a.kind == "v" else None for a in node.args]
+            if all(t is None for t in ts):
+                continue
+            rule = OPS[node.op].jvp
+            if rule is None:
+                raise NotImplementedError(f"no derivative rule for {node.op!r}")
+            t = rule(p, node, ts)
+            if t is not None:
+                tangent[node.idx] = t
+    out = []
+    for o in outputs:
+        t = tangent.get(o.idx) if isinstance(o, Node) else None
+        out.append(0.0 if t is None else t)
+    return out

@@ -10,7 +10,8 @@ signal ``w`` a sum of sinusoids. :func:`trace_rhs` traces it once with fake tens
 * ``rc``: the scenario's rows of the system's per-scenario buffers,
 
 while the other buffers (geometry, inertias, weights) are folded into the program as constants.
-Checks made with :func:`torchvm.checks.require` become extra boolean outputs.
+Checks made with :func:`torchvm.checks.require` become extra boolean outputs. A program larger
+than :data:`MAX_OPERATIONS` is refused (:class:`Unavailable`).
 """
 
 from __future__ import annotations
@@ -24,13 +25,18 @@ from torch import Tensor, nn
 from torch.func import functional_call
 
 from ..checks import recording
-from ..codegen.expr import Node, Program
-from ..codegen.lower import Unsupported, lower
+from ..codegen.expr import Node, Program, Unsupported
+from ..codegen.lower import lower
 from ..metrics import Metric
 from ..signals import Sines
 from ..system import scenario_buffers
 
-__all__ = ["RhsProgram", "trace_rhs", "Unavailable"]
+__all__ = ["RhsProgram", "trace_rhs", "Unavailable", "MAX_OPERATIONS"]
+
+#: The node budget of a rollout program (right-hand side and its derivatives, scalar operations);
+#: a larger one is not compiled (its compile would take minutes) and the rollout runs eagerly.
+#: Dense products (``nn.Linear``, ``matmul``) count once, as loops.
+MAX_OPERATIONS = 150_000
 
 
 class Unavailable(Exception):
@@ -150,7 +156,7 @@ def trace_rhs(system: nn.Module, metric: Metric, n_terms: int, n_x: int) -> RhsP
             m._parameters.update(originals[id(m)][0])
             m._buffers.update(originals[id(m)][1])
 
-    program = Program()
+    program = Program(limit=MAX_OPERATIONS)
     symbolic = lambda kind, n, shape: np.array([program.input((kind, i)) for i in range(n)], dtype=object).reshape(shape)  # noqa: E731
     inputs = [np.array(program.input(("t", 0)), dtype=object), symbolic("z", n_z, (1, n_z)),
               symbolic("theta", n_theta, (1, n_theta)), symbolic("sig", n_terms * (n_w + 2), (1, n_terms * (n_w + 2))),
@@ -168,6 +174,6 @@ def trace_rhs(system: nn.Module, metric: Metric, n_terms: int, n_x: int) -> RhsP
     for ok, (_, message) in zip(oks, checks):
         flag = True
         for v in np.asarray(ok).ravel():
-            flag = program.logical_and(flag, v)
+            flag = program.apply("and", flag, v)
         flat_checks.append((flag, message))
     return RhsProgram(program, list(np.asarray(zdot).ravel()), flat_checks, layout, row_layout, n_x, n_z, n_w, n_terms)

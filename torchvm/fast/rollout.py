@@ -1,42 +1,54 @@
 """Rollouts on the fast path: the compiled kernel of :mod:`torchvm.fast.kernel` behind an autograd
 function, with the same results, errors and gradients as the eager torchdiffeq rollout.
 
-:func:`final_state` is what :func:`torchvm.rollout.final_state` calls when
-``Integrator.fast`` is set; it returns ``None`` where the fast path does not apply (adaptive
-or non-CPU/non-float64 rollouts, torchdiffeq's adjoint, a system that cannot be traced — the
-last one is said once per system), and the caller then runs the eager path.
+:func:`final_state` is what :func:`torchvm.rollout.final_state` calls when ``Integrator.fast`` is
+set; it returns ``None`` where the fast path does not apply, and the caller then runs the eager
+path. Why is said once per system, in one line naming the setting, parameter or buffer at fault:
+an adaptive method or torchdiffeq's adjoint; a tensor that is not float64 or not on the CPU; a
+system whose code cannot be traced or is too large a program; no kernel can be built here (no
+compiler, an unusable kernel cache). A rollout in which a value that the compiled program's
+folding assumed finite was not (``x * 0 = 0``, :mod:`torchvm.codegen.expr`) is run again eagerly,
+also with one line.
 
-Kernels are cached per system object and per everything the compiled program depends on (the
-buffers' values, the modules' settings, the metric, the number of signal terms, the scheme), so
-a changed system is traced again; the compiled library itself is cached on disk
-(:func:`torchvm.codegen.cpp.build`).
+Kernels are cached per system object under a digest of everything its code can read besides the
+parameter values — the metric, the signal terms, the scheme, and every module's attributes, walked
+deeply: settings, lists, dicts, tensors that are not parameters (their values), nested objects,
+and the code, defaults and closures of the functions they hold. A system changed in any of these
+is traced again; the compiled library itself is cached on disk by its source
+(:func:`torchvm.codegen.build.build`), so a trace that gives the program already compiled loads it.
+Module-level globals that the system's code reads are not watched.
 """
 
 from __future__ import annotations
 
 import hashlib
 import math
-import sys
+import types
 import weakref
+from collections.abc import Mapping
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
+from ..codegen.build import notice
+from ..errors import DivergenceError
 from ..metrics import Metric
 from ..signals import Sines
 from ..system import scenario_buffers
-from ..codegen.cpp import LANES
 from .kernel import SCHEMES, Kernel, compile_kernel
 from .program import Unavailable, trace_rhs
 
-__all__ = ["final_state", "kernel_for", "time_grid", "Unavailable", "GRADIENTS"]
+__all__ = ["final_state", "kernel_for", "time_grid", "Unavailable", "GRADIENTS", "why_not"]
 
-#: Gradient routes of the fast path: ``"adjoint"`` (reverse mode, stores the step states) and
-#: ``"forward"`` (forward sensitivities of every parameter, no storage; parameters only).
-GRADIENTS = ("adjoint", "forward")
+#: ``Integrator.gradient`` values: ``"adjoint"`` (reverse mode, stores the step states),
+#: ``"forward"`` (forward sensitivities of every parameter, no storage; parameters only) and
+#: ``"auto"`` (forward up to :data:`FORWARD_MAX_PARAMETERS` parameters, adjoint above).
+GRADIENTS = ("auto", "adjoint", "forward")
 
 _KERNELS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-_REFUSED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_SAID: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_KEEP = 8  # kernels kept per system (one per variant of its settings)
 
 
 def time_grid(horizon: float, dt: float, dtype: torch.dtype = torch.float64) -> Tensor:
@@ -48,33 +60,250 @@ def time_grid(horizon: float, dt: float, dtype: torch.dtype = torch.float64) -> 
     return grid
 
 
+def _say_once(system: nn.Module, message: str) -> None:
+    said = _SAID.setdefault(system, set())
+    if message not in said:
+        said.add(message)
+        notice(message)
+
+
+# ------------------------------------------------------------------------------ the digest
+class _Digest:
+    """A digest of an object graph for :func:`_fingerprint` (see the module docstring)."""
+
+    def __init__(self, parameters: set[int], rows: set[int]):
+        self.h = hashlib.sha256()
+        self.parameters, self.rows = parameters, rows
+        self.seen: dict[int, int] = {}
+        self.keep: list = []  # objects seen, alive until the digest is done (ids stay unique)
+
+    def put(self, *parts) -> None:
+        self.h.update(repr(parts).encode())
+
+    def add(self, obj) -> None:
+        if obj is None or isinstance(obj, (bool, int, float, complex, str, bytes)):
+            self.put(type(obj).__name__, obj)
+            return
+        if id(obj) in self.seen:
+            self.put("seen", self.seen[id(obj)])
+            return
+        self.seen[id(obj)] = len(self.seen)
+        self.keep.append(obj)
+        if isinstance(obj, Tensor):
+            self.tensor(obj)
+        elif isinstance(obj, np.ndarray):
+            self.put("ndarray", obj.dtype.str, obj.shape)
+            self.h.update(np.ascontiguousarray(obj).tobytes() if obj.dtype != object else repr(obj.tolist()).encode())
+        elif isinstance(obj, (list, tuple)):
+            self.put(type(obj).__qualname__, len(obj))
+            for x in obj:
+                self.add(x)
+        elif isinstance(obj, Mapping):
+            self.put(type(obj).__qualname__, len(obj))
+            for k in sorted(obj, key=repr):
+                self.add(k)
+                self.add(obj[k])
+        elif isinstance(obj, (set, frozenset)):
+            self.put(type(obj).__qualname__, sorted(repr(x) for x in obj))
+        elif isinstance(obj, types.FunctionType):
+            self.function(obj)
+        elif isinstance(obj, types.MethodType):
+            self.put("method")
+            self.add(obj.__func__)
+            self.add(obj.__self__)
+        elif isinstance(obj, types.CodeType):
+            self.code(obj)
+        elif isinstance(obj, (type, types.ModuleType, types.BuiltinFunctionType)):
+            self.put(type(obj).__name__, getattr(obj, "__qualname__", getattr(obj, "__name__", "")))
+        elif isinstance(obj, torch.dtype | torch.device):
+            self.put(str(obj))
+        else:
+            self.put("object", type(obj).__module__, type(obj).__qualname__)
+            state = getattr(obj, "__dict__", None)
+            if isinstance(obj, nn.Module):
+                state = {k: v for k, v in vars(obj).items() if k not in ("_parameters",)}
+                self.put("parameters", sorted(obj._parameters))
+            if state is not None:
+                self.add(dict(state))
+            for slot in getattr(type(obj), "__slots__", ()):
+                if hasattr(obj, slot):
+                    self.add(getattr(obj, slot))
+            if state is None and not getattr(type(obj), "__slots__", ()):
+                self.put(repr(obj))
+
+    def tensor(self, t: Tensor) -> None:
+        if id(t) in self.parameters:
+            self.put("parameter", tuple(t.shape), str(t.dtype), str(t.device))
+        elif id(t) in self.rows:
+            self.put("rows", tuple(t.shape[1:]), str(t.dtype), str(t.device))
+        else:
+            self.put("tensor", tuple(t.shape), str(t.dtype), str(t.device))
+            self.h.update(t.detach().cpu().contiguous().numpy().tobytes() if t.dtype != torch.bfloat16 else repr(t.tolist()).encode())
+
+    def code(self, c: types.CodeType) -> None:
+        self.put("code", c.co_qualname if hasattr(c, "co_qualname") else c.co_name, c.co_names)
+        self.h.update(c.co_code)
+        for const in c.co_consts:
+            self.add(const)
+
+    def function(self, f: types.FunctionType) -> None:
+        self.put("function", f.__module__, f.__qualname__)
+        self.code(f.__code__)
+        self.add(f.__defaults__)
+        self.add(f.__kwdefaults__)
+        for cell in f.__closure__ or ():
+            try:
+                self.add(cell.cell_contents)
+            except ValueError:  # an empty cell
+                self.put("empty cell")
+
+
 def _fingerprint(system: nn.Module, metric: Metric, n_terms: int, method: str) -> str:
     """A digest of everything the traced program depends on besides the parameter values."""
-    h = hashlib.sha256(repr((metric, n_terms, method)).encode())
-    rows = set(scenario_buffers(system))
-    for name, m in system.named_modules():
-        settings = sorted((k, v) for k, v in vars(m).items() if isinstance(v, (bool, int, float, str, tuple)) and not k.startswith("_"))
-        h.update(repr((name, type(m).__qualname__, settings, sorted(m._parameters), sorted(m._buffers))).encode())
-    for name, p in system.named_parameters():
-        h.update(repr((name, tuple(p.shape), p.dtype)).encode())
-    for name, b in system.named_buffers():
-        h.update(repr((name, tuple(b.shape), b.dtype)).encode())
-        if name not in rows:
-            h.update(b.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()
+    parameters = {id(p) for p in system.parameters()}
+    rows = {id(b) for b in scenario_buffers(system).values()}
+    d = _Digest(parameters, rows)
+    d.add((repr(metric), n_terms, method))
+    d.add(system)
+    return d.h.hexdigest()
 
 
 def kernel_for(system: nn.Module, metric: Metric, n_terms: int, method: str, n_x: int) -> Kernel:
     """The compiled rollout of ``system`` (traced and compiled on first use; raises
-    :class:`Unavailable` if the system cannot be traced)."""
+    :class:`Unavailable` if the system cannot be traced or no kernel can be built)."""
     key = _fingerprint(system, metric, n_terms, method)
     cache = _KERNELS.setdefault(system, {})
     kernel = cache.get(key)
     if kernel is None:
-        kernel = cache[key] = compile_kernel(trace_rhs(system, metric, n_terms, n_x), method)
+        try:
+            kernel = compile_kernel(trace_rhs(system, metric, n_terms, n_x), method)
+        except Unavailable as exc:  # remembered: the same system is not traced again
+            kernel = exc
+        while len(cache) >= _KEEP:
+            cache.pop(next(iter(cache)))
+        cache[key] = kernel
+    if isinstance(kernel, Unavailable):
+        raise kernel
     return kernel
 
 
+# ------------------------------------------------------------------------- applicability
+def why_not(system: nn.Module, integrator, signals: Sines | None = None, z0: Tensor | None = None) -> str | None:
+    """Why the fast path cannot run this rollout at all (before tracing), naming the setting or
+    tensor at fault; ``None`` if it can."""
+    if integrator.adjoint:
+        return "integrator.adjoint=true: torchdiffeq's continuous adjoint runs eagerly"
+    if integrator.method not in SCHEMES:
+        return f"integrator.method={integrator.method!r}: the fast path compiles {', '.join(SCHEMES)}"
+    named = [("parameter", n, t) for n, t in system.named_parameters()] + [("buffer", n, t) for n, t in system.named_buffers()]
+    if signals is not None:
+        named += [("signal tensor", n, t) for n, t in zip(("amplitude", "frequency", "phase"), signals.tensors())]
+    if z0 is not None:
+        named.append(("initial state", "z0", z0))
+    for kind, name, t in named:
+        if t.device.type != "cpu":
+            return f"{kind} {name!r} is on {t.device}: the fast path runs on the CPU"
+        if t.is_floating_point() and t.dtype != torch.float64:
+            return (f"{kind} {name!r} is {str(t.dtype).removeprefix('torch.')}: the fast path runs float64 systems "
+                    f"(build it under torch.set_default_dtype(torch.float64), or call .double())")
+    return None
+
+
+def _kernel_or_none(system: nn.Module, signals: Sines, metric: Metric, integrator, z0: Tensor) -> Kernel | None:
+    """The system's kernel, or ``None`` where the fast path does not apply (said once per system)."""
+    reason = why_not(system, integrator, signals, z0)
+    if reason is None:
+        try:
+            return kernel_for(system, metric, signals.amplitude.shape[1], integrator.method, z0.shape[-1] - metric.n_states)
+        except Unavailable as exc:
+            reason = str(exc)
+    _say_once(system, f"the fast path does not apply ({reason}); using the eager path")
+    return None
+
+
+class _Assumed(Exception):
+    """A value the compiled program assumed finite was not (the rollout runs eagerly)."""
+
+
+#: ``gradient="auto"`` takes forward sensitivities up to this many parameters, the discrete adjoint
+#: above. A forward-sensitivity step costs about (1 + P) tangent evaluations, an adjoint step one
+#: forward and one (≈ 3× as costly) reverse evaluation plus the stored states; measured on the
+#: tuning-step benchmark (1 thread): forward 1.5–3× faster on the PD cart (P = 2), adjoint 4×
+#: faster on the laparoscopy loop (P = 8).
+FORWARD_MAX_PARAMETERS = 2
+
+
+def gradient_route(gradient: str, parameters: int) -> str:
+    """``"adjoint"`` or ``"forward"``: the route ``gradient`` (one of :data:`GRADIENTS`) takes for
+    a system with ``parameters`` tunable scalars."""
+    if gradient == "auto":
+        return "forward" if parameters <= FORWARD_MAX_PARAMETERS else "adjoint"
+    return gradient
+
+
+class _Rollout(torch.autograd.Function):
+    """``z(T)`` of the kernel's rollout as a differentiable function of ``(z0, theta, sig)``."""
+
+    @staticmethod
+    def forward(ctx, kernel: Kernel, grid: Tensor, bound: float, gradient: str, system: nn.Module, z0: Tensor,
+                theta: Tensor, sig: Tensor, rc: Tensor) -> Tensor:
+        threads = torch.get_num_threads()
+        needs = ctx.needs_input_grad
+        differentiate = any(needs[5:8])
+        ST = states = None
+        if differentiate and gradient == "forward" and not (needs[5] or needs[7]):
+            try:
+                zT, ST, fail, bad = kernel.forward_sensitivity(grid, z0, theta, sig, rc, bound, threads)
+            except Unavailable as exc:
+                _say_once(system, f"no forward-sensitivity kernel ({exc}); the gradients take the adjoint route")
+        if ST is None:
+            B, N = z0.shape[0], grid.shape[0] - 1
+            states = kernel.state_storage(B, N) if differentiate else None
+            zT, fail, bad = kernel.forward(grid, z0, theta, sig, rc, bound, states, threads)
+        _raise_for(kernel, grid, bound, z0, theta, sig, rc, fail, bad)
+        ctx.kernel, ctx.grid, ctx.threads = kernel, grid, threads
+        ctx.save_for_backward(theta.detach(), sig.detach(), rc, states, ST)
+        return zT.to(z0.dtype)
+
+    @staticmethod
+    def backward(ctx, gzT: Tensor):
+        theta, sig, rc, states, ST = ctx.saved_tensors
+        gz0 = gth = gsg = None
+        if ST is not None:
+            gth = torch.einsum("bzp,bz->bp", ST, gzT.to(torch.float64))
+        else:
+            gz0, gth, gsg = ctx.kernel.backward(ctx.grid, states, theta, sig, rc, gzT, ctx.threads)
+        return None, None, None, None, None, gz0, gth, gsg, None
+
+
+def _raise_for(kernel: Kernel, grid, bound, z0, theta, sig, rc, fail: Tensor, bad: Tensor) -> None:
+    """Raise :class:`_Assumed` if a folding assumption failed in any scenario; else the error of the
+    first scenario that diverged (the earliest, then the lowest index) or violated a check."""
+    if kernel.assumed is not None and bool((bad == kernel.assumed).any()):
+        raise _Assumed(f"scenario {int((bad == kernel.assumed).nonzero()[0])}")
+    diverged = (fail >= 0).nonzero().flatten()
+    if len(diverged):
+        steps = fail[diverged]
+        b = int(diverged[steps == steps.min()][0])
+        s = int(fail[b])
+        one = slice(b, b + 1)
+        states = kernel.state_storage(1, grid.shape[0] - 1)
+        kernel.forward(grid, z0[one], theta[one], sig[one], rc[one], bound, states)
+        n_x, n_z = kernel.rhs.n_x, kernel.rhs.n_z
+        x = states.view(grid.shape[0], n_z, kernel.lanes)[s, :n_x, 0]
+        detail = "non-finite state" if not bool(torch.isfinite(x).all()) else f"|x| exceeds bound {bound:g}"
+        raise DivergenceError(b, float(grid[s]), f"{detail} (x = {x.tolist()})")
+    violated = (bad >= 0).nonzero().flatten()
+    if len(violated):
+        b = int(violated[0])
+        raise ValueError(f"{kernel.rhs.checks[int(bad[b])][1]} (violated in scenario {b} during the rollout)")
+
+
+def _assumption_failed(system: nn.Module, where: str) -> None:
+    _say_once(system, f"a value the compiled program assumed finite was not ({where}); this rollout runs eagerly")
+
+
+# ------------------------------------------------------------------------------- rollouts
 def _parameter_rows(system: nn.Module, batch: int, thetas: Tensor | None) -> Tensor:
     """``(B, P)``: every parameter of the system flattened, the same for every scenario (or the
     given per-scenario rows ``thetas``)."""
@@ -103,117 +332,27 @@ def _row_constants(system: nn.Module, batch: int, repeats: int) -> Tensor:
     return table
 
 
-#: ``gradient="auto"`` takes forward sensitivities up to this many parameters, the discrete adjoint
-#: above. A forward-sensitivity step costs about (1 + P) tangent evaluations, an adjoint step one
-#: forward and one (≈ 3× as costly) reverse evaluation plus the stored states; measured on the
-#: tuning-step benchmark (1 thread): forward 1.5–3× faster on the PD cart (P = 2), adjoint 4×
-#: faster on the laparoscopy loop (P = 8).
-FORWARD_MAX_PARAMETERS = 2
-
-
-def gradient_route(gradient: str, parameters: int) -> str:
-    """``"adjoint"`` or ``"forward"``: the route ``gradient`` ("auto", "adjoint", "forward") takes
-    for a system with ``parameters`` tunable scalars."""
-    if gradient == "auto":
-        return "forward" if parameters <= FORWARD_MAX_PARAMETERS else "adjoint"
-    return gradient
-
-
-class _Rollout(torch.autograd.Function):
-    """``z(T)`` of the kernel's rollout as a differentiable function of ``(z0, theta, sig)``."""
-
-    @staticmethod
-    def forward(ctx, kernel: Kernel, grid: Tensor, bound: float, gradient: str, z0: Tensor, theta: Tensor, sig: Tensor,
-                rc: Tensor) -> Tensor:
-        threads = torch.get_num_threads()
-        needs = ctx.needs_input_grad
-        differentiate = any(needs[4:7])
-        ST = states = None
-        if differentiate and gradient == "forward" and not (needs[4] or needs[6]):
-            zT, ST, fail, bad = kernel.forward_sensitivity(grid, z0, theta, sig, rc, bound, threads)
-        else:
-            B, N = z0.shape[0], grid.shape[0] - 1
-            states = kernel.state_storage(B, N) if differentiate else None
-            zT, fail, bad = kernel.forward(grid, z0, theta, sig, rc, bound, states, threads)
-        _raise_for(kernel, grid, bound, z0, theta, sig, rc, fail, bad)
-        ctx.kernel, ctx.grid, ctx.threads = kernel, grid, threads
-        ctx.save_for_backward(theta.detach(), sig.detach(), rc, states, ST)
-        return zT.to(z0.dtype)
-
-    @staticmethod
-    def backward(ctx, gzT: Tensor):
-        theta, sig, rc, states, ST = ctx.saved_tensors
-        gz0 = gth = gsg = None
-        if ST is not None:
-            gth = torch.einsum("bzp,bz->bp", ST, gzT.to(torch.float64))
-        else:
-            gz0, gth, gsg = ctx.kernel.backward(ctx.grid, states, theta, sig, rc, gzT, ctx.threads)
-        return None, None, None, None, gz0, gth, gsg, None
-
-
-def _raise_for(kernel: Kernel, grid, bound, z0, theta, sig, rc, fail: Tensor, bad: Tensor) -> None:
-    """Raise the error of the first scenario that diverged (the earliest, then the lowest index)
-    or violated a check."""
-    from ..rollout import DivergenceError
-
-    diverged = (fail >= 0).nonzero().flatten()
-    if len(diverged):
-        steps = fail[diverged]
-        b = int(diverged[steps == steps.min()][0])
-        s = int(fail[b])
-        one = slice(b, b + 1)
-        states = kernel.state_storage(1, grid.shape[0] - 1)
-        kernel.forward(grid, z0[one], theta[one], sig[one], rc[one], bound, states)
-        n_x, n_z, lanes = kernel.rhs.n_x, kernel.rhs.n_z, states.numel() // ((grid.shape[0]) * kernel.rhs.n_z)
-        x = states.view(grid.shape[0], n_z, lanes)[s, :n_x, 0]
-        detail = "non-finite state" if not bool(torch.isfinite(x).all()) else f"|x| exceeds bound {bound:g}"
-        raise DivergenceError(b, float(grid[s]), f"{detail} (x = {x.tolist()})")
-    violated = (bad >= 0).nonzero().flatten()
-    if len(violated):
-        b = int(violated[0])
-        raise ValueError(f"{kernel.rhs.checks[int(bad[b])][1]} (violated in scenario {b} during the rollout)")
-
-
-def applies(system: nn.Module, integrator) -> bool:
-    """Whether the fast path can run this rollout at all (before tracing)."""
-    if not integrator.fast or integrator.adjoint or integrator.method not in SCHEMES:
-        return False
-    tensors = list(system.parameters()) + list(system.buffers())
-    return all(t.device.type == "cpu" for t in tensors) and all(
-        t.dtype == torch.float64 for t in tensors if t.is_floating_point())
-
-
-def _kernel_or_none(system: nn.Module, signals: Sines, metric: Metric, integrator, z0: Tensor) -> Kernel | None:
-    """The system's kernel, or ``None`` where the fast path does not apply (a system that cannot be
-    traced is said once and then left to the eager path)."""
-    if not applies(system, integrator) or signals.amplitude.dtype != torch.float64 or z0.dtype != torch.float64:
-        return None
-    if system in _REFUSED:
-        return None
-    try:
-        return kernel_for(system, metric, signals.amplitude.shape[1], integrator.method, z0.shape[-1] - metric.n_states)
-    except Unavailable as exc:
-        _REFUSED[system] = str(exc)
-        print(f"torchvm: the fast path does not apply ({exc}); using the eager path", file=sys.stderr, flush=True)
-        return None
-
-
 def final_state(system: nn.Module, signals: Sines, metric: Metric, integrator, z0: Tensor,
                 thetas: Tensor | None = None, repeats: int = 1) -> Tensor | None:
-    """``z(T)`` (B, n_z) on the fast path, differentiable in the system's parameters and the
-    signals; ``None`` where the fast path does not apply (see the module docstring).
+    """``z(T)`` (B, n_z) on the fast path, differentiable in the system's parameters (or in
+    ``thetas``) and the signals; ``None`` where the fast path does not apply (see the module
+    docstring).
 
-    ``thetas`` (B, P) gives every scenario its own flattened parameters (parameter sweeps, where
-    the scenarios are ``repeats`` copies of the system's own)."""
+    ``thetas`` (B, P) gives every scenario its own flattened parameters (the order of
+    ``system.parameters()``): parameter sweeps, where the scenarios are ``repeats`` copies of the
+    system's own, and per-scenario parameter rows; the gradient then flows to ``thetas``."""
     kernel = _kernel_or_none(system, signals, metric, integrator, z0)
     if kernel is None:
         return None
     B = z0.shape[0]
     grid = time_grid(integrator.horizon, integrator.dt)
     theta = _parameter_rows(system, B, thetas)
-    return _Rollout.apply(kernel, grid, integrator.bound, gradient_route(integrator.gradient, theta.shape[1]), z0, theta,
-                          _signal_rows(signals),
-                          _row_constants(system, B, repeats))
+    try:
+        return _Rollout.apply(kernel, grid, integrator.bound, gradient_route(integrator.gradient, theta.shape[1]), system,
+                              z0, theta, _signal_rows(signals), _row_constants(system, B, repeats))
+    except _Assumed as exc:
+        _assumption_failed(system, str(exc))
+        return None
 
 
 @torch.no_grad()
@@ -228,9 +367,12 @@ def states(system: nn.Module, signals: Sines, metric: Metric, integrator, z0: Te
     theta, sig, rc = _parameter_rows(system, B, None), _signal_rows(signals), _row_constants(system, B, 1)
     storage = kernel.state_storage(B, grid.shape[0] - 1)
     _, fail, bad = kernel.forward(grid, z0, theta, sig, rc, integrator.bound, storage, torch.get_num_threads())
-    _raise_for(kernel, grid, integrator.bound, z0, theta, sig, rc, fail, bad)
-    lanes = storage.numel() // (grid.shape[0] * kernel.rhs.n_z * -(-B // LANES))
-    blocks = storage.view(grid.shape[0], -1, kernel.rhs.n_z, lanes)
+    try:
+        _raise_for(kernel, grid, integrator.bound, z0, theta, sig, rc, fail, bad)
+    except _Assumed as exc:
+        _assumption_failed(system, str(exc))
+        return None
+    blocks = storage.view(grid.shape[0], -1, kernel.rhs.n_z, kernel.lanes)
     return blocks.permute(0, 1, 3, 2).reshape(grid.shape[0], -1, kernel.rhs.n_z)[:, :B].clone()
 
 

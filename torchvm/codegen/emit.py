@@ -1,0 +1,268 @@
+"""C++ for scalar programs: a small structured writer and the translation of a program into the
+body of a C++ function over the SIMD vector type ``V`` (one scenario per lane).
+
+:class:`Source` holds lines with indentation (``with src.block("for (...)"):``), so the
+hand-written parts of a kernel stay real C++ files (``prelude.h``, the drivers) and only the
+generated functions are written here. :func:`write_function` writes one function: each node of
+the program becomes one ``const V``/``const M`` statement whose right-hand side is its entry of
+the op table (:data:`~torchvm.codegen.ops.OPS`); a dense ``gemm`` becomes a loop over its
+operands (read in place when they are an input array or a constant table); runs of outputs that
+copy a ``gemm`` result become loops too.
+
+The values that the program's folding assumed finite (``x * 0 = 0``) are checked: the function
+writes, for each lane, whether all of them were finite, into the mask its caller passes. Checks are
+thinned by implication: a value whose finiteness follows from that of a checked value (through
+operations that turn any non-finite operand into a non-finite result) is not checked again.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from .expr import Node, Program, topological
+from .ops import OPS, VMATH
+
+__all__ = ["Source", "Output", "literal", "write_function", "head"]
+
+PRELUDE = Path(__file__).with_name("prelude.h")
+#: Runs of this many consecutive outputs of one dense product are written as a loop.
+_LOOP_MIN = 8
+
+
+class Source:
+    """C++ source text under construction: lines with indentation."""
+
+    def __init__(self):
+        self._lines: list[str] = []
+        self._depth = 0
+
+    def line(self, text: str = "") -> None:
+        self._lines.append("  " * self._depth + text if text else "")
+
+    @contextlib.contextmanager
+    def block(self, head: str, tail: str = "") -> Iterator[None]:
+        """``head {`` ... ``}tail`` with the lines inside indented."""
+        self.line(head + " {")
+        self._depth += 1
+        try:
+            yield
+        finally:
+            self._depth -= 1
+            self.line("}" + tail)
+
+    def verbatim(self, text: str) -> None:
+        """Hand-written C++ (a file's contents), as it is."""
+        self._lines.extend(text.rstrip("\n").split("\n"))
+
+    def text(self) -> str:
+        return "\n".join(self._lines) + "\n"
+
+
+def literal(c) -> str:
+    """A constant as C++: ``MTRUE``/``MFALSE`` for masks, ``C(...)`` (broadcast) for values."""
+    if isinstance(c, bool):
+        return "MTRUE" if c else "MFALSE"
+    c = float(c)
+    if math.isnan(c):
+        return "C(NAN)"
+    if math.isinf(c):
+        return "C(INFINITY)" if c > 0 else "C(-INFINITY)"
+    return f"C({c!r})"
+
+
+def head(lanes: int, mvec_prefix: str | None, programs: Sequence[Program] = ()) -> Source:
+    """The start of a kernel source: the vector types (``prelude.h``), the vector math functions
+    and the helpers of every operation of the op table (unused ones cost nothing)."""
+    src = Source()
+    src.line(f"#define TVM_LANES {lanes}")
+    if mvec_prefix:
+        src.line(f"#define TVM_MVEC_PREFIX {mvec_prefix}")
+    src.verbatim(PRELUDE.read_text())
+    for f in VMATH:
+        src.line(f"TVM_VMATH({f})")
+    seen = set()
+    for op in OPS.values():
+        for part in op.helper.split("\n") if op.helper else []:
+            if part not in seen:
+                seen.add(part)
+                src.line(part)
+    return src
+
+
+@dataclass(frozen=True)
+class Output:
+    """``array[index] = value`` (or ``+=`` when ``accumulate``; a zero is then skipped)."""
+
+    array: str
+    index: int
+    value: object
+    accumulate: bool = False
+
+
+class _Writer:
+    """The statements of one function (see :func:`write_function`)."""
+
+    def __init__(self, src: Source, arrays: Mapping[str, str], scalars: Mapping[object, str], prefix: str):
+        self.src, self.arrays, self.scalars, self.prefix = src, arrays, scalars, prefix
+        self.names: dict[int, str] = {}
+        self.workspace = 0
+
+    def ref(self, a) -> str:
+        return self.names[a.idx] if isinstance(a, Node) else literal(a)
+
+    def _scratch(self, name: str, size: int) -> str:
+        self.src.line(f"V* const {name} = ws + {self.workspace};")
+        self.workspace += size
+        return name
+
+    def _input_ref(self, name) -> str:
+        if name in self.scalars:
+            return self.scalars[name]
+        kind, i = name
+        return f"{self.arrays[kind]}[{i}]"
+
+    def node(self, n: Node) -> None:
+        if n.op == "in":
+            self.names[n.idx] = self._input_ref(n.params[0])
+            return
+        if n.op == "elem":
+            self.names[n.idx] = f"{self.names[n.args[0].idx]}[{n.params[0]}]"
+            return
+        op = OPS[n.op]
+        if op.statement is not None:
+            self.names[n.idx] = op.statement(self, n)
+            return
+        name = f"{self.prefix}{n.idx}"
+        self.names[n.idx] = name
+        kind = "M" if n.kind == "m" else "V"
+        self.src.line(f"const {kind} {name} = {op.c([self.ref(a) for a in n.args], n.params)};")
+
+    def _operand(self, entries: Sequence, rows: int, cols: int, label: str):
+        """How a loop reads a (rows, cols) operand: ``f(i, l) -> C++`` for loop variables named i, l."""
+        if not any(isinstance(e, Node) for e in entries):
+            table = f"{label}_c"
+            values = ", ".join(repr(float(e)) for e in entries)
+            self.src.line(f"static const double {table}[{len(entries)}] = {{ {values} }};")
+            return lambda i, l: f"C({table}[{i} * {cols} + {l}])"
+        strides = _affine(entries, rows, cols)
+        if strides is not None and strides[0] in self.arrays:
+            kind, base, s0, s1 = strides
+            array = self.arrays[kind]
+            return lambda i, l: f"{array}[{base} + {i} * {s0} + {l} * {s1}]"
+        array = self._scratch(f"{label}_m", len(entries))
+        for r, e in enumerate(entries):
+            self.src.line(f"{array}[{r}] = {self.ref(e)};")
+        return lambda i, l: f"{array}[{i} * {cols} + {l}]"
+
+    def _array_of(self, n: Node) -> tuple[str, int] | None:
+        """``(C array, index)`` a value reads from, if it reads one in place."""
+        if n.op == "in" and n.params[0] not in self.scalars:
+            kind, i = n.params[0]
+            return self.arrays[kind], i
+        if n.op == "elem":
+            return self.names[n.args[0].idx], n.params[0]
+        return None
+
+    def gemm(self, n: Node) -> str:
+        m, k, nn = n.params
+        label = f"{self.prefix}{n.idx}"
+        self.src.line(f"// dense product ({m} x {k}) @ ({k} x {nn})")
+        a = self._operand(n.args[: m * k], m, k, label + "a")
+        b = self._operand(n.args[m * k :], k, nn, label + "b")
+        out = self._scratch(label, m * nn)
+        with self.src.block(f"for (int i = 0; i < {m}; i++)"):
+            with self.src.block(f"for (int j = 0; j < {nn}; j++)"):
+                self.src.line(f"V acc = {a('i', '0')} * {b('0', 'j')};")
+                self.src.line(f"for (int l = 1; l < {k}; l++) acc += {a('i', 'l')} * {b('l', 'j')};")
+                self.src.line(f"{out}[i * {nn} + j] = acc;")
+        return out
+
+    def outputs(self, outputs: Sequence[Output]) -> None:
+        i = 0
+        while i < len(outputs):
+            o = outputs[i]
+            run = 1
+            source = self._array_of(o.value) if isinstance(o.value, Node) and o.value.op == "elem" else None
+            if source is not None:
+                while i + run < len(outputs):
+                    nxt = outputs[i + run]
+                    s = self._array_of(nxt.value) if isinstance(nxt.value, Node) and nxt.value.op == "elem" else None
+                    if (nxt.array, nxt.index, nxt.accumulate) != (o.array, o.index + run, o.accumulate) or s != (source[0], source[1] + run):
+                        break
+                    run += 1
+            if run >= _LOOP_MIN:
+                assign = "+=" if o.accumulate else "="
+                self.src.line(f"for (int r = 0; r < {run}; r++) {o.array}[{o.index} + r] {assign} {source[0]}[{source[1]} + r];")
+            else:
+                for o in outputs[i : i + run]:
+                    if o.accumulate:
+                        if isinstance(o.value, Node) or o.value != 0.0:
+                            self.src.line(f"{o.array}[{o.index}] += {self.ref(o.value)};")
+                    else:
+                        self.src.line(f"{o.array}[{o.index}] = {self.ref(o.value)};")
+            i += run
+
+
+def _affine(entries: Sequence, rows: int, cols: int):
+    """``(array kind, base, row stride, col stride)`` if ``entries`` (row-major (rows, cols)) are
+    the inputs ``(kind, base + i s0 + l s1)`` of one input array, else ``None``."""
+    first = entries[0]
+    if not (isinstance(first, Node) and first.op == "in" and isinstance(first.params[0], tuple)):
+        return None
+    kind, base = first.params[0]
+    s0 = (entries[cols].params[0][1] - base) if rows > 1 and isinstance(entries[cols], Node) and entries[cols].op == "in" else 0
+    s1 = (entries[1].params[0][1] - base) if cols > 1 and isinstance(entries[1], Node) and entries[1].op == "in" else 0
+    for i in range(rows):
+        for l in range(cols):
+            e = entries[i * cols + l]
+            if not (isinstance(e, Node) and e.op == "in" and e.params[0] == (kind, base + i * s0 + l * s1)):
+                return None
+    return kind, base, s0, s1
+
+
+def _checked(program: Program, needed: Sequence[Node]) -> list[Node]:
+    """The values to test for finiteness so that every one of ``needed`` is known finite."""
+    implied: set[int] = set()
+    checks = []
+    for node in sorted(needed, key=lambda n: -n.idx):  # descendants first
+        if node.idx in implied:
+            continue
+        checks.append(node)
+        stack = [node]
+        while stack:
+            x = stack.pop()
+            if x.idx in implied:
+                continue
+            implied.add(x.idx)
+            op = OPS[x.op]
+            stack.extend(a for i, a in enumerate(x.args) if isinstance(a, Node) and a.kind == "v" and op.propagates_from(i))
+    return checks
+
+
+def write_function(src: Source, signature: str, outputs: Sequence[Output], arrays: Mapping[str, str],
+                   scalars: Mapping[object, str] | None = None, finite: str | None = None, prefix: str = "t") -> int:
+    """Write ``static void <signature> { ... }`` computing ``outputs``; returns the workspace
+    (``V ws[]``, a parameter of the signature when used) it needs, in vectors.
+
+    Inputs ``(kind, i)`` of the program are read as ``arrays[kind][i]``; ``scalars`` maps whole
+    input names to C++ expressions. With ``finite`` (a C++ mask lvalue), the values the program
+    assumed finite are checked into it (see the module docstring)."""
+    scalars = dict(scalars or {})
+    values = [o.value for o in outputs]
+    program = next((v.program for v in values if isinstance(v, Node)), None)
+    assumed = list(program.assumed.values()) if (finite and program is not None) else []
+    checks = _checked(program, assumed) if assumed else []
+    writer = _Writer(src, arrays, scalars, prefix)
+    with src.block(f"static void {signature}"):
+        for n in topological(values + checks):
+            writer.node(n)
+        if finite:
+            tests = [f"(({writer.ref(c)} - {writer.ref(c)}) == C(0.0))" for c in checks]
+            src.line(f"{finite} = {' & '.join(tests) if tests else 'MTRUE'};")
+        writer.outputs(outputs)
+    return writer.workspace
+

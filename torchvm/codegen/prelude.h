@@ -1,0 +1,27 @@
+// The head of every generated kernel (torchvm.codegen.emit): the SIMD vector types and the vector
+// math functions. Before it, the generated part defines TVM_LANES (doubles per vector) and, where
+// glibc's libmvec has the vector functions, TVM_MVEC_PREFIX (their name prefix, e.g. _ZGVdN4v_).
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+#define LANES TVM_LANES
+typedef double V __attribute__((vector_size(LANES * 8)));  // one double per scenario of a block
+typedef long long M __attribute__((vector_size(LANES * 8)));  // a condition per scenario: -1 true, 0 false
+#define C(x) ((V){} + (x))
+#define MTRUE ((M){} - 1)
+#define MFALSE ((M){})
+
+#define TVM_CAT2(a, b) a##b
+#define TVM_CAT(a, b) TVM_CAT2(a, b)
+#ifdef TVM_MVEC_PREFIX
+#define TVM_VMATH(f) \
+  extern "C" V TVM_CAT(TVM_MVEC_PREFIX, f)(V); \
+  static inline V v_##f(V x) { return TVM_CAT(TVM_MVEC_PREFIX, f)(x); }
+#else
+#define TVM_VMATH(f) \
+  static inline V v_##f(V x) { V r; for (int i = 0; i < LANES; i++) r[i] = std::f(x[i]); return r; }
+#endif
+
+static inline V v_sqrt(V x) { V r; for (int i = 0; i < LANES; i++) r[i] = __builtin_sqrt(x[i]); return r; }

@@ -1,0 +1,228 @@
+// The rollout driver of the fast path (torchvm.fast.kernel): a fixed-step Runge-Kutta integration
+// of the augmented ODE of all scenarios over the time grid (tvm_forward), and either its discrete
+// adjoint (tvm_backward) or, with TVM_SENSITIVITY, the integration of the forward sensitivities
+// alongside the state (tvm_forward_sensitivity). LANES scenarios form a block, integrated in the SIMD
+// lanes over the whole horizon; blocks run over OpenMP threads, each with its arrays on the heap.
+//
+// Spliced after the generated part, which defines
+//   NX, NZ, NP, NS, NR: system states, augmented states, parameters, signal and per-scenario numbers;
+//   NC: conditions checked on every right-hand-side call (run-time checks, then the assumption
+//       check of the folding, see torchvm.codegen.emit); NSTAGE, CT, A, BW: the scheme's tableau;
+//   WS: the vectors of workspace the generated functions need;
+//   rhs(t, z, th, sg, rc, out, ok, ws) and rhs_vjp(t, z, th, sg, rc, lam, gz, gth, gsg, ws), or
+//   with TVM_SENSITIVITY rhs_jvp(t, z, th, sg, rc, S, out, Sdot, ok, ws).
+
+constexpr int NP1 = NP > 0 ? NP : 1, NR1 = NR > 0 ? NR : 1, NC1 = NC > 0 ? NC : 1;
+
+namespace {
+
+// Scenario b0 + l in lane l; lanes past the last scenario repeat it.
+inline void load(const double* src, int64_t B, int64_t b0, int n, V* dst) {
+  for (int j = 0; j < n; j++)
+    for (int l = 0; l < LANES; l++) {
+      const int64_t b = b0 + l < B ? b0 + l : B - 1;
+      dst[j][l] = src[b * n + j];
+    }
+}
+
+inline void store(double* dst, int64_t B, int64_t b0, int n, const V* src) {
+  for (int j = 0; j < n; j++)
+    for (int l = 0; l < LANES && b0 + l < B; l++) dst[(b0 + l) * n + j] = src[j][l];
+}
+
+inline double stage_time(int i, double t0, double t1, double dt) {
+  return CT[i] == 1.0 ? t1 : t0 + CT[i] * dt;
+}
+
+// y = z + dt * sum_m A[i][m] k[m] for the stage i (n entries per stage; k is [NSTAGE][n]).
+inline void stage_input(int i, double dt, const V* z, const V* k, int n, V* y) {
+  for (int j = 0; j < n; j++) {
+    V acc = C(0.0);
+    for (int m = 0; m < i; m++)
+      if (A[i][m] != 0.0) acc += A[i][m] * k[m * n + j];
+    y[j] = i ? z[j] + dt * acc : z[j];
+  }
+}
+
+// z += dt * sum_i BW[i] k[i] (n entries per stage).
+inline void step(double dt, const V* k, int n, V* z) {
+  for (int j = 0; j < n; j++) {
+    V acc = C(0.0);
+    for (int i = 0; i < NSTAGE; i++)
+      if (BW[i] != 0.0) acc += BW[i] * k[i * n + j];
+    z[j] = z[j] + dt * acc;
+  }
+}
+
+// Marks the lanes whose system state is non-finite or above the bound at step s; true if every
+// lane of a scenario has failed.
+inline bool check(const V* z, double bound, int64_t s, int64_t B, int64_t b0, int64_t* fail) {
+  bool all = true;
+  for (int l = 0; l < LANES && b0 + l < B; l++) {
+    if (fail[l] < 0)
+      for (int j = 0; j < NX; j++)
+        if (!(std::fabs(z[j][l]) <= bound)) {
+          fail[l] = s;
+          break;
+        }
+    all = all && fail[l] >= 0;
+  }
+  return all;
+}
+
+// The step each scenario diverged at (-1: never) and the first condition it violated (-1: none).
+inline void finish(int64_t B, int64_t b0, const int64_t* failv, const M* okacc, int64_t* fail, int64_t* bad) {
+  for (int l = 0; l < LANES && b0 + l < B; l++) {
+    fail[b0 + l] = failv[l];
+    bad[b0 + l] = -1;
+    for (int c = 0; c < NC; c++)
+      if (!okacc[c][l]) {
+        bad[b0 + l] = c;
+        break;
+      }
+  }
+}
+
+// Consecutive arrays carved out of one heap allocation.
+struct Arena {
+  std::vector<V> mem;
+  size_t used = 0;
+  explicit Arena(size_t n) : mem(n) {}
+  V* take(size_t n) {
+    V* p = mem.data() + used;
+    used += n;
+    return p;
+  }
+};
+
+}  // namespace
+
+extern "C" void tvm_forward(int64_t B, int64_t N, const double* grid, const double* z0, const double* th,
+                            const double* sg, const double* rc, double bound, double* zT, double* states,
+                            int64_t* fail, int64_t* bad, int threads) {
+  const int64_t nblk = (B + LANES - 1) / LANES;
+  #pragma omp parallel num_threads(threads)
+  {
+    Arena arena(NZ + NP1 + NS + NR1 + NSTAGE * NZ + NZ + WS + 1);
+    V *z = arena.take(NZ), *thv = arena.take(NP1), *sgv = arena.take(NS), *rcv = arena.take(NR1);
+    V *k = arena.take(NSTAGE * NZ), *y = arena.take(NZ), *ws = arena.take(WS + 1);
+    std::vector<M> ok(NC1), okacc(NC1);
+    #pragma omp for schedule(dynamic, 1)
+    for (int64_t blk = 0; blk < nblk; blk++) {
+      const int64_t b0 = blk * LANES;
+      int64_t failv[LANES];
+      for (int l = 0; l < LANES; l++) failv[l] = -1;
+      for (int c = 0; c < NC; c++) okacc[c] = MTRUE;
+      load(z0, B, b0, NZ, z);
+      load(th, B, b0, NP, thv);
+      load(sg, B, b0, NS, sgv);
+      load(rc, B, b0, NR, rcv);
+      for (int64_t s = 0; s <= N; s++) {
+        if (states) std::memcpy(states + (s * nblk + blk) * NZ * LANES, z, sizeof(V) * NZ);
+        if (check(z, bound, s, B, b0, failv) || s == N) break;
+        const double t0 = grid[s], t1 = grid[s + 1], dt = t1 - t0;
+        for (int i = 0; i < NSTAGE; i++) {
+          stage_input(i, dt, z, k, NZ, y);
+          rhs(stage_time(i, t0, t1, dt), y, thv, sgv, rcv, k + i * NZ, ok.data(), ws);
+          for (int c = 0; c < NC; c++) okacc[c] &= ok[c];
+        }
+        step(dt, k, NZ, z);
+      }
+      store(zT, B, b0, NZ, z);
+      finish(B, b0, failv, okacc.data(), fail, bad);
+    }
+  }
+}
+
+#ifndef TVM_SENSITIVITY
+
+extern "C" void tvm_backward(int64_t B, int64_t N, const double* grid, const double* states, const double* th,
+                             const double* sg, const double* rc, const double* lamT, double* lam0, double* gth,
+                             double* gsg, int threads) {
+  const int64_t nblk = (B + LANES - 1) / LANES;
+  #pragma omp parallel num_threads(threads)
+  {
+    Arena arena(NZ + NP1 + NS + NR1 + 3 * NSTAGE * NZ + NP1 + NS + NZ + WS + 1);
+    V *lam = arena.take(NZ), *thv = arena.take(NP1), *sgv = arena.take(NS), *rcv = arena.take(NR1);
+    V *Y = arena.take(NSTAGE * NZ), *k = arena.take(NSTAGE * NZ), *kbar = arena.take(NSTAGE * NZ);
+    V *gthv = arena.take(NP1), *gsgv = arena.take(NS), *ybar = arena.take(NZ), *ws = arena.take(WS + 1);
+    std::vector<M> ok(NC1);
+    #pragma omp for schedule(dynamic, 1)
+    for (int64_t blk = 0; blk < nblk; blk++) {
+      const int64_t b0 = blk * LANES;
+      load(lamT, B, b0, NZ, lam);
+      load(th, B, b0, NP, thv);
+      load(sg, B, b0, NS, sgv);
+      load(rc, B, b0, NR, rcv);
+      for (int j = 0; j < NP; j++) gthv[j] = C(0.0);
+      for (int j = 0; j < NS; j++) gsgv[j] = C(0.0);
+      for (int64_t s = N - 1; s >= 0; s--) {
+        const V* z = reinterpret_cast<const V*>(states + (s * nblk + blk) * NZ * LANES);
+        const double t0 = grid[s], t1 = grid[s + 1], dt = t1 - t0;
+        for (int i = 0; i < NSTAGE; i++) {  // the stages again (the last one's output is not needed)
+          stage_input(i, dt, z, k, NZ, Y + i * NZ);
+          if (i < NSTAGE - 1) rhs(stage_time(i, t0, t1, dt), Y + i * NZ, thv, sgv, rcv, k + i * NZ, ok.data(), ws);
+        }
+        for (int i = 0; i < NSTAGE; i++)
+          for (int j = 0; j < NZ; j++) kbar[i * NZ + j] = (dt * BW[i]) * lam[j];
+        for (int i = NSTAGE - 1; i >= 0; i--) {
+          rhs_vjp(stage_time(i, t0, t1, dt), Y + i * NZ, thv, sgv, rcv, kbar + i * NZ, ybar, gthv, gsgv, ws);
+          for (int j = 0; j < NZ; j++) {
+            lam[j] += ybar[j];
+            for (int m = 0; m < i; m++)
+              if (A[i][m] != 0.0) kbar[m * NZ + j] += (dt * A[i][m]) * ybar[j];
+          }
+        }
+      }
+      store(lam0, B, b0, NZ, lam);
+      store(gth, B, b0, NP, gthv);
+      store(gsg, B, b0, NS, gsgv);
+    }
+  }
+}
+
+#else
+
+extern "C" void tvm_forward_sensitivity(int64_t B, int64_t N, const double* grid, const double* z0, const double* th,
+                                        const double* sg, const double* rc, double bound, double* zT, double* ST,
+                                        int64_t* fail, int64_t* bad, int threads) {
+  const int64_t nblk = (B + LANES - 1) / LANES;
+  constexpr int NZP = NZ * NP;
+  #pragma omp parallel num_threads(threads)
+  {
+    Arena arena(NZ + NP1 + NS + NR1 + NSTAGE * NZ + NZ + (NSTAGE + 2) * NZP + WS + 1);
+    V *z = arena.take(NZ), *thv = arena.take(NP1), *sgv = arena.take(NS), *rcv = arena.take(NR1);
+    V *k = arena.take(NSTAGE * NZ), *y = arena.take(NZ), *S = arena.take(NZP), *kS = arena.take(NSTAGE * NZP);
+    V *yS = arena.take(NZP), *ws = arena.take(WS + 1);
+    std::vector<M> ok(NC1), okacc(NC1);
+    #pragma omp for schedule(dynamic, 1)
+    for (int64_t blk = 0; blk < nblk; blk++) {
+      const int64_t b0 = blk * LANES;
+      int64_t failv[LANES];
+      for (int l = 0; l < LANES; l++) failv[l] = -1;
+      for (int c = 0; c < NC; c++) okacc[c] = MTRUE;
+      load(z0, B, b0, NZ, z);
+      load(th, B, b0, NP, thv);
+      load(sg, B, b0, NS, sgv);
+      load(rc, B, b0, NR, rcv);
+      for (int j = 0; j < NZP; j++) S[j] = C(0.0);
+      for (int64_t s = 0; s <= N; s++) {
+        if (check(z, bound, s, B, b0, failv) || s == N) break;
+        const double t0 = grid[s], t1 = grid[s + 1], dt = t1 - t0;
+        for (int i = 0; i < NSTAGE; i++) {
+          stage_input(i, dt, z, k, NZ, y);
+          stage_input(i, dt, S, kS, NZP, yS);
+          rhs_jvp(stage_time(i, t0, t1, dt), y, thv, sgv, rcv, yS, k + i * NZ, kS + i * NZP, ok.data(), ws);
+          for (int c = 0; c < NC; c++) okacc[c] &= ok[c];
+        }
+        step(dt, k, NZ, z);
+        step(dt, kS, NZP, S);
+      }
+      store(zT, B, b0, NZ, z);
+      store(ST, B, b0, NZP, S);
+      finish(B, b0, failv, okacc.data(), fail, bad);
+    }
+  }
+}
+
+#endif
