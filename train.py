@@ -10,11 +10,18 @@ Each run writes into its hydra output directory: ``tuned_params.json``, ``histor
 ``parameters.png``). Every job's configuration is composed and validated before hydra starts (and
 before any run folder is made): a broken config — an unknown group option or key, or a bad value —
 fails with a message naming the field and exit status 2; a diverging rollout stops the run naming
-the scenario and time, after the last good state was checkpointed (exit status 3).
+the scenario and time, after the last good state was checkpointed (exit status 3); ``resume=true``
+with a ``checkpoint.pt`` that cannot be resumed from (truncated, of other settings) stops naming the
+file and why (exit status 4).
+
+Your own system: ``python train.py system=custom system.factory=my_pkg.my_module:factory
+system.params.k=30`` (the factory gets ``system.params`` as keyword arguments; see README).
+Systems are built in float64, the framework's dtype.
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 import logging
 import os
@@ -43,7 +50,7 @@ from torchvm.config import (
     parse_config,
 )
 from torchvm.io import save_figure, save_tuned_params
-from torchvm.rollout import DivergenceError
+from torchvm.errors import CheckpointError, DivergenceError
 from torchvm.tuning import TuningResult, tune, write_history_csv
 
 log = logging.getLogger("train")
@@ -118,9 +125,14 @@ def _hinf_optimum(config: Config) -> tuple[float, float] | None:
     """``(k, b)`` of the true H∞ optimum for the PD cart systems (python-control), else ``None``."""
     if config.system.name not in ("pd_cart", "pd_cart_closed_form"):
         return None
+    return _pd_cart_optimum(float(config.system.params.get("mass", 1.0)))
+
+
+@functools.lru_cache(maxsize=None)
+def _pd_cart_optimum(mass: float) -> tuple[float, float]:
     from torchvm.baselines import pd_cart_hinf_optimum
 
-    _, k, b = pd_cart_hinf_optimum(float(config.system.params.get("mass", 1.0)))
+    _, k, b = pd_cart_hinf_optimum(mass)
     return k, b
 
 
@@ -133,6 +145,9 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
     torch.set_num_threads(config.threads)
     if config.note:
         log.info("%s: %s", config.name, config.note)
+    optimum = _hinf_optimum(config)
+    if optimum is not None:
+        log.info("the true H-inf optimum of this cart: k = %.1f N/m, b = %.1f N s/m (marked in parameters.png)", *optimum)
     system, scenarios, metric = build(config)
     fingerprint = {k: v for k, v in config_dict.items() if k not in RUNTIME_KEYS}
     out = Path(distributed.broadcast_object(str(out)))  # every rank reads rank 0's checkpoint; only rank 0 writes
@@ -162,7 +177,7 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
                "system_info": getattr(system, "build_info", {})},
     )
     if config.figures:
-        write_figures(result, out, system, _hinf_optimum(config))
+        write_figures(result, out, system, optimum)
     return doc
 
 
@@ -213,6 +228,9 @@ def main(cfg: DictConfig) -> float:
     except DivergenceError as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(3)
+    except CheckpointError as exc:
+        print(f"checkpoint error: {exc}", file=sys.stderr)
+        sys.exit(4)
     if not doc:  # a rank other than 0 of a distributed run
         return float("nan")
     params = ", ".join(f"{n} = {p['value']:.6g} {p['unit']}" for n, p in doc["parameters"].items())

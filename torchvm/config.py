@@ -9,10 +9,12 @@ system (channels, parameter names) before anything is simulated.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import contextlib
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+import torch
 from torch import nn
 
 from torchvm import registry
@@ -44,16 +46,34 @@ class ConfigError(ValueError):
     """An invalid configuration; the message starts with the field at fault."""
 
 
+#: The ``system`` group option for a user's own factory: ``system=custom system.factory=pkg.mod:fn``.
+CUSTOM = "custom"
+
+
 @dataclass(frozen=True)
 class SystemConfig:
     """``name`` selects a system factory (:mod:`torchvm.registry`: a built-in name such as
     ``pd_cart`` or ``laparoscopy``, an installed entry point, or ``"package.module:factory"``);
-    ``params`` are its keyword arguments."""
+    ``params`` are its keyword arguments.
+
+    ``name = "custom"`` (the group option ``system=custom``) takes ``params = {"factory":
+    "package.module:function", "params": {...}}`` and becomes that factory with those arguments."""
 
     name: str
     params: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if self.name == CUSTOM:
+            unknown = sorted(set(self.params) - {"factory", "params"})
+            if unknown:
+                raise ConfigError(f"system.{unknown[0]}: unknown key for system=custom (known: factory, params)")
+            factory, params = self.params.get("factory"), self.params.get("params") or {}
+            if not isinstance(factory, str) or not factory:
+                raise ConfigError("system.factory: missing (system=custom needs system.factory=package.module:function)")
+            if not isinstance(params, Mapping):
+                raise ConfigError(f"system.params: must be a mapping of the factory's arguments, got {params!r}")
+            object.__setattr__(self, "name", factory)
+            object.__setattr__(self, "params", dict(params))
         try:
             registry.resolve("system", self.name, "system.name")
         except LookupError as exc:
@@ -305,13 +325,25 @@ def parse_config(d: Mapping[str, Any]) -> Config:
 # ---------------------------------------------------------------------------------- builders
 
 
+@contextlib.contextmanager
+def _default_dtype(dtype: torch.dtype) -> Iterator[None]:
+    saved = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(saved)
+
+
 def build_system(cfg: SystemConfig, scenario_count: int | None = None, seed: int = 0) -> nn.Module:
-    """Instantiate the system (the factory gets ``scenario_count`` and ``seed`` if it takes them);
+    """Instantiate the system, under float64 as the default dtype (the factory gets
+    ``scenario_count`` and ``seed`` if it takes them);
     bad arguments raise ``ConfigError`` naming ``system.<arg>``; the result is checked against
     the closed-loop system protocol."""
     factory = registry.resolve("system", cfg.name, "system.name")
     try:
-        system = registry.call_factory(factory, dict(cfg.params), scenario_count=scenario_count, seed=seed)
+        with _default_dtype(torch.float64):  # the framework's dtype, whatever the caller's default
+            system = registry.call_factory(factory, dict(cfg.params), scenario_count=scenario_count, seed=seed)
     except TypeError as exc:
         raise ConfigError(f"system: bad parameters for {cfg.name!r}: {exc}") from None
     except ValueError as exc:

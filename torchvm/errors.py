@@ -1,8 +1,9 @@
-"""Errors shared by the eager and the fast rollouts (below both, so neither imports the other for them)."""
+"""Errors shared across layers: the rollouts' divergence (below both the eager and the fast rollout, so
+neither imports the other for it) and an unusable checkpoint."""
 
 from __future__ import annotations
 
-__all__ = ["DivergenceError"]
+__all__ = ["DivergenceError", "CheckpointError"]
 
 
 class DivergenceError(RuntimeError):
@@ -25,3 +26,8 @@ class DivergenceError(RuntimeError):
     def with_context(self, context: str) -> DivergenceError:
         """The same error with a description of where it happened."""
         return DivergenceError(self.scenario, self.time, self.detail, context)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be resumed from: unreadable (truncated, not a checkpoint), of another
+    version, written with other settings or for other parameters. The message names the file."""

@@ -34,6 +34,7 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from torchvm import distributed
+from torchvm.errors import CheckpointError
 from torchvm.components import PositiveParameter
 from torchvm.io import write_atomic
 from torchvm.metrics import Metric
@@ -330,22 +331,26 @@ def _load_checkpoint(path: Path, system: nn.Module, opt: torch.optim.Optimizer, 
     try:
         ck = torch.load(path, weights_only=False)
     except Exception as exc:  # noqa: BLE001 - any unreadable file
-        raise ValueError(f"{path}: cannot read checkpoint ({exc})") from exc
-    if ck.get("version") != CHECKPOINT_VERSION:
-        raise ValueError(f"{path}: checkpoint version {ck.get('version')!r}, expected {CHECKPOINT_VERSION}")
+        raise CheckpointError(f"{path}: cannot read checkpoint ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(ck, dict) or ck.get("version") != CHECKPOINT_VERSION:
+        version = ck.get("version") if isinstance(ck, dict) else type(ck).__name__
+        raise CheckpointError(f"{path}: checkpoint version {version!r}, expected {CHECKPOINT_VERSION}")
     if fingerprint is not None and ck.get("fingerprint") != fingerprint:
         old = ck.get("fingerprint") or {}
         keys = sorted(k for k in set(old) | set(fingerprint) if old.get(k) != fingerprint.get(k))
-        raise ValueError(f"{path}: checkpoint was written with different settings (differ: {', '.join(keys)})")
-    saved = ck["tunable"]
-    if sorted(saved) != sorted(system.tunable):
-        raise ValueError(f"{path}: checkpoint has parameters {sorted(saved)}, the system {sorted(system.tunable)}")
-    with torch.no_grad():
-        for name, theta in tunable_thetas(system).items():
-            theta.copy_(saved[name])
-    opt.load_state_dict(ck["optimizer"])
-    fields = {k: ck[k] for k in ("round", "phase_step", "step", "history", "done", "stop_reason", "elapsed", "stale")}
-    return _State(signals=Sines.from_dict(ck["signals"]), **fields)
+        raise CheckpointError(f"{path}: checkpoint was written with different settings (differ: {', '.join(keys)})")
+    try:
+        saved = ck["tunable"]
+        if sorted(saved) != sorted(system.tunable):
+            raise CheckpointError(f"{path}: checkpoint has parameters {sorted(saved)}, the system {sorted(system.tunable)}")
+        with torch.no_grad():
+            for name, theta in tunable_thetas(system).items():
+                theta.copy_(saved[name])
+        opt.load_state_dict(ck["optimizer"])
+        fields = {k: ck[k] for k in ("round", "phase_step", "step", "history", "done", "stop_reason", "elapsed", "stale")}
+        return _State(signals=Sines.from_dict(ck["signals"]), **fields)
+    except (KeyError, TypeError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: incomplete checkpoint ({type(exc).__name__}: {exc})") from exc
 
 
 @dataclass

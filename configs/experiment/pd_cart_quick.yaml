@@ -8,7 +8,7 @@ defaults:
   - override /tuner: sampled
 
 name: pd_cart_quick
-note: "a 10-step demo on a 1 s horizon: it stops far from the true H-inf optimum (k = 232.8 N/m, b = 50.2 N s/m, marked in parameters.png); experiment=pd_cart_l2_sampled tunes it properly"
+note: "a 10-step demo on a 1 s horizon: it stops far from the optimum; experiment=pd_cart_l2_sampled tunes the PD cart properly"
 scenarios:
   count: 12
 integrator:

@@ -25,6 +25,7 @@ import hashlib
 import math
 import types
 import weakref
+from collections import OrderedDict
 from collections.abc import Mapping
 
 import numpy as np
@@ -68,86 +69,105 @@ def _say_once(system: nn.Module, message: str) -> None:
 
 
 # ------------------------------------------------------------------------------ the digest
+_ATOMS = frozenset({type(None), bool, int, float, complex, str, bytes, slice, torch.dtype, torch.device})
+_CONTAINERS = frozenset({dict, OrderedDict, list, tuple, set, frozenset})
+
+
 class _Digest:
-    """A digest of an object graph for :func:`_fingerprint` (see the module docstring)."""
+    """A digest of an object graph for :func:`_fingerprint` (see the module docstring): its atoms
+    and structure in one list, hashed once, with tensor and array contents hashed as bytes."""
 
     def __init__(self, parameters: set[int], rows: set[int]):
         self.h = hashlib.sha256()
         self.parameters, self.rows = parameters, rows
+        self.parts: list = []
         self.seen: dict[int, int] = {}
-        self.keep: list = []  # objects seen, alive until the digest is done (ids stay unique)
+        self.keep: list = []  # the objects seen stay alive until the digest is done (ids stay unique)
 
-    def put(self, *parts) -> None:
-        self.h.update(repr(parts).encode())
+    def hexdigest(self) -> str:
+        self.h.update(repr(self.parts).encode())
+        return self.h.hexdigest()
 
     def add(self, obj) -> None:
-        if obj is None or isinstance(obj, (bool, int, float, complex, str, bytes)):
-            self.put(type(obj).__name__, obj)
+        kind = type(obj)
+        if kind in _ATOMS:
+            self.parts.append(obj if kind not in (torch.dtype, torch.device) else str(obj))
+            return
+        if kind in _CONTAINERS and not obj:
+            self.parts.append(kind.__name__)
             return
         if id(obj) in self.seen:
-            self.put("seen", self.seen[id(obj)])
+            self.parts.append(("seen", self.seen[id(obj)]))
             return
         self.seen[id(obj)] = len(self.seen)
         self.keep.append(obj)
+        parts = self.parts
         if isinstance(obj, Tensor):
             self.tensor(obj)
-        elif isinstance(obj, np.ndarray):
-            self.put("ndarray", obj.dtype.str, obj.shape)
-            self.h.update(np.ascontiguousarray(obj).tobytes() if obj.dtype != object else repr(obj.tolist()).encode())
-        elif isinstance(obj, (list, tuple)):
-            self.put(type(obj).__qualname__, len(obj))
+        elif kind in (dict, OrderedDict) or isinstance(obj, Mapping):
+            parts.append((kind.__qualname__, len(obj)))
+            keys = list(obj)
+            keys.sort(key=None if all(type(k) is str for k in keys) else repr)
+            for k in keys:
+                v = obj[k]
+                if type(k) in _ATOMS and (type(v) in _ATOMS or (type(v) in _CONTAINERS and not v)):
+                    parts.append((k, v if type(v) in _ATOMS else type(v).__name__))  # the common case, inline
+                else:
+                    self.add(k)
+                    self.add(v)
+        elif kind in (list, tuple) or isinstance(obj, (list, tuple)):
+            parts.append((kind.__qualname__, len(obj)))
             for x in obj:
-                self.add(x)
-        elif isinstance(obj, Mapping):
-            self.put(type(obj).__qualname__, len(obj))
-            for k in sorted(obj, key=repr):
-                self.add(k)
-                self.add(obj[k])
+                if type(x) in _ATOMS:
+                    parts.append(x)
+                else:
+                    self.add(x)
+        elif isinstance(obj, np.ndarray):
+            parts.append(("ndarray", obj.dtype.str, obj.shape))
+            self.h.update(np.ascontiguousarray(obj).tobytes() if obj.dtype != object else repr(obj.tolist()).encode())
         elif isinstance(obj, (set, frozenset)):
-            self.put(type(obj).__qualname__, sorted(repr(x) for x in obj))
+            parts.append((kind.__qualname__, sorted(repr(x) for x in obj)))
         elif isinstance(obj, types.FunctionType):
             self.function(obj)
         elif isinstance(obj, types.MethodType):
-            self.put("method")
+            parts.append("method")
             self.add(obj.__func__)
             self.add(obj.__self__)
         elif isinstance(obj, types.CodeType):
             self.code(obj)
         elif isinstance(obj, (type, types.ModuleType, types.BuiltinFunctionType)):
-            self.put(type(obj).__name__, getattr(obj, "__qualname__", getattr(obj, "__name__", "")))
-        elif isinstance(obj, torch.dtype | torch.device):
-            self.put(str(obj))
+            parts.append((kind.__name__, getattr(obj, "__qualname__", getattr(obj, "__name__", ""))))
         else:
-            self.put("object", type(obj).__module__, type(obj).__qualname__)
+            parts.append(("object", kind.__module__, kind.__qualname__))
             state = getattr(obj, "__dict__", None)
             if isinstance(obj, nn.Module):
-                state = {k: v for k, v in vars(obj).items() if k not in ("_parameters",)}
-                self.put("parameters", sorted(obj._parameters))
+                parts.append(tuple(obj._parameters))
+                state = {k: v for k, v in state.items() if k != "_parameters"}
             if state is not None:
-                self.add(dict(state))
-            for slot in getattr(type(obj), "__slots__", ()):
-                if hasattr(obj, slot):
-                    self.add(getattr(obj, slot))
-            if state is None and not getattr(type(obj), "__slots__", ()):
-                self.put(repr(obj))
+                self.add(state)
+            slots = getattr(kind, "__slots__", ())
+            for slot in (slots,) if isinstance(slots, str) else slots:
+                self.add(getattr(obj, slot, None))
+            if state is None and not slots:
+                parts.append(repr(obj))
 
     def tensor(self, t: Tensor) -> None:
         if id(t) in self.parameters:
-            self.put("parameter", tuple(t.shape), str(t.dtype), str(t.device))
+            self.parts.append(("parameter", tuple(t.shape), str(t.dtype), str(t.device)))
         elif id(t) in self.rows:
-            self.put("rows", tuple(t.shape[1:]), str(t.dtype), str(t.device))
+            self.parts.append(("rows", tuple(t.shape[1:]), str(t.dtype), str(t.device)))
         else:
-            self.put("tensor", tuple(t.shape), str(t.dtype), str(t.device))
-            self.h.update(t.detach().cpu().contiguous().numpy().tobytes() if t.dtype != torch.bfloat16 else repr(t.tolist()).encode())
+            self.parts.append(("tensor", tuple(t.shape), str(t.dtype), str(t.device)))
+            data = t.detach().cpu().contiguous()
+            self.h.update(data.numpy().tobytes() if data.dtype != torch.bfloat16 else repr(data.tolist()).encode())
 
     def code(self, c: types.CodeType) -> None:
-        self.put("code", c.co_qualname if hasattr(c, "co_qualname") else c.co_name, c.co_names)
-        self.h.update(c.co_code)
+        self.parts.append(("code", c.co_qualname, c.co_names, c.co_code))
         for const in c.co_consts:
             self.add(const)
 
     def function(self, f: types.FunctionType) -> None:
-        self.put("function", f.__module__, f.__qualname__)
+        self.parts.append(("function", f.__module__, f.__qualname__))
         self.code(f.__code__)
         self.add(f.__defaults__)
         self.add(f.__kwdefaults__)
@@ -155,7 +175,7 @@ class _Digest:
             try:
                 self.add(cell.cell_contents)
             except ValueError:  # an empty cell
-                self.put("empty cell")
+                self.parts.append("empty cell")
 
 
 def _fingerprint(system: nn.Module, metric: Metric, n_terms: int, method: str) -> str:
@@ -165,7 +185,7 @@ def _fingerprint(system: nn.Module, metric: Metric, n_terms: int, method: str) -
     d = _Digest(parameters, rows)
     d.add((repr(metric), n_terms, method))
     d.add(system)
-    return d.h.hexdigest()
+    return d.hexdigest()
 
 
 def kernel_for(system: nn.Module, metric: Metric, n_terms: int, method: str, n_x: int) -> Kernel:
