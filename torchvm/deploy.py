@@ -21,7 +21,9 @@ produce a non-finite torque raises :class:`FloatingPointError`, leaves the runti
 was and keeps :meth:`hold` (the last safe torque) for the caller to send instead.
 
 The hot path is a kernel compiled from the same controller code (:mod:`torchvm.codegen`), fed
-with preallocated NumPy buffers; ``compiled=False`` runs the eager PyTorch step instead.
+with preallocated NumPy buffers; ``compiled=False`` runs the eager PyTorch step instead, and so
+does a runtime where no kernel can be built (said in one line: no C++ compiler, an unusable kernel
+cache) or whose states are not on the CPU.
 """
 
 from __future__ import annotations
@@ -37,6 +39,8 @@ import torch
 from torch import Tensor
 
 from .closed_loop import ClosedLoop
+from .codegen.build import BuildError, notice
+from .codegen.expr import Unsupported
 from .codegen.rows import compile_rows
 from .controller import Controller
 from .coordinates import mechanism_state
@@ -151,15 +155,23 @@ class ControllerRuntime:
         return u_r, qc + self.dt * qcd_next, qcd_next
 
     def _compile(self):
+        """The compiled step with its preallocated buffers, or ``None`` (said in one line) where no
+        kernel can be built here: the eager step then runs, with the same torques."""
         n_r, n_c = self.n_r, self.n_c
-        with torch.no_grad():
-            kernel = compile_rows(self._step_fn, [n_r, n_r, n_c, n_c, 3, 3], "the control step")
+        try:
+            with torch.no_grad():
+                kernel = compile_rows(self._step_fn, [n_r, n_r, n_c, n_c, 3, 3], "the control step")
+        except (BuildError, Unsupported) as exc:
+            notice(f"the control step runs eagerly ({exc})")
+            self.compiled = False
+            return None
         self._rows = kernel
         ins = [np.zeros(k) for k in kernel.sizes_in]
         outs = [np.zeros(max(int(np.prod(s)), 1)) for s in kernel.shapes_out]
+        valid = np.zeros(1, dtype=np.int8)
         in_ptrs = (ctypes.c_void_p * len(ins))(*[a.ctypes.data for a in ins])
         out_ptrs = (ctypes.c_void_p * len(outs))(*[a.ctypes.data for a in outs])
-        return kernel.lib.tvm_rows, ins, outs, in_ptrs, out_ptrs
+        return kernel.entry, ins, outs, in_ptrs, out_ptrs, valid
 
     def step_batch(self, q: Tensor, qd: Tensor, qc: Tensor, qcd: Tensor, reference: Tensor | None = None,
                    reference_rate: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -169,7 +181,7 @@ class ControllerRuntime:
         B = q.shape[0]
         r = q.new_zeros(B, 3) if reference is None else reference
         rd = q.new_zeros(B, 3) if reference_rate is None else reference_rate
-        if self.compiled:
+        if self.compiled and all(x.device.type == "cpu" for x in (q, qd, qc, qcd, r, rd)):
             tau, qc_next, qcd_next = self._rows(q, qd, qc, qcd, r, rd)
         else:
             with torch.no_grad():
@@ -226,14 +238,16 @@ class ControllerRuntime:
         qd = np.asarray(qd, dtype=np.float64).reshape(self.n_r)
         r = np.zeros(3) if reference is None else np.asarray(reference, dtype=np.float64).reshape(3)
         rd = np.zeros(3) if reference_rate is None else np.asarray(reference_rate, dtype=np.float64).reshape(3)
-        if self._kernel is not None:
-            fn, ins, outs, in_ptrs, out_ptrs = self._kernel
+        compiled = self._kernel is not None
+        if compiled:
+            fn, ins, outs, in_ptrs, out_ptrs, valid = self._kernel
             ins[0][:], ins[1][:], ins[4][:], ins[5][:] = q, qd, r, rd
             if self.n_c:
                 ins[2][:], ins[3][:] = self._qc, self._qcd
-            fn(ctypes.c_int64(1), in_ptrs, out_ptrs, ctypes.c_int(1))
+            fn(ctypes.c_int64(1), in_ptrs, out_ptrs, ctypes.c_void_p(valid.ctypes.data), ctypes.c_int(1))
             tau, qc, qcd = outs[0], outs[1][: self.n_c], outs[2][: self.n_c]
-        else:
+            compiled = bool(valid[0])  # else a value the kernel assumed finite was not: the eager step decides
+        if not compiled:
             t = lambda x: torch.from_numpy(np.asarray(x, dtype=np.float64))[None]  # noqa: E731
             with torch.no_grad():
                 tau, qc, qcd = (x[0].numpy() for x in self._step_fn(t(q), t(qd), t(self._qc), t(self._qcd), t(r), t(rd)))

@@ -15,8 +15,11 @@ Example::
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor
 
+from ..codegen.build import BuildError, notice
+from ..codegen.expr import Unsupported
 from ..codegen.rows import RowKernel, compile_rows
 from .dynamics import crba, forward_dynamics, gravity_torque, rnea
 from .model import RigidBodyModel
@@ -25,38 +28,64 @@ __all__ = ["CompiledDynamics"]
 
 
 class CompiledDynamics:
-    """Compiled dynamics of ``model`` under ``gravity`` (3,) (default (0, 0, −9.81))."""
+    """Compiled dynamics of ``model`` under ``gravity`` (3,) (default (0, 0, −9.81)).
+
+    Where no kernel can be built here (no C++ compiler, an unusable kernel cache) or the states are
+    not on the CPU, the eager functions run instead (said once, in one line); the results are the
+    same."""
 
     def __init__(self, model: RigidBodyModel, gravity: Tensor | None = None):
         self.model, self.gravity = model, gravity
-        self._kernels: dict[str, RowKernel] = {}
+        self._kernels: dict[str, RowKernel | None] = {}
+        self._said: set[str] = set()
+        m, g = model, gravity
+        self._functions = {
+            "forward_dynamics": lambda q, qd, tau: forward_dynamics(m, q, qd, tau, gravity=g),
+            "rnea": lambda q, qd, qdd: rnea(m, q, qd, qdd, gravity=g),
+            "crba": lambda q: crba(m, q),
+            "gravity_torque": lambda q: gravity_torque(m, q, gravity=g),
+        }
 
-    def _kernel(self, name: str) -> RowKernel:
-        kernel = self._kernels.get(name)
+    def _say(self, message: str) -> None:
+        if message not in self._said:
+            self._said.add(message)
+            notice(message)
+
+    def _kernel(self, name: str) -> RowKernel | None:
+        if name not in self._kernels:
+            n = self.model.nq
+            sizes = {"forward_dynamics": (n, n, n), "rnea": (n, n, n), "crba": (n,), "gravity_torque": (n,)}[name]
+            try:
+                self._kernels[name] = compile_rows(self._functions[name], sizes, f"{name} of {self.model.name or 'a model'}")
+            except (BuildError, Unsupported) as exc:
+                self._say(f"CompiledDynamics.{name} runs eagerly ({exc})")
+                self._kernels[name] = None
+        return self._kernels[name]
+
+    def _run(self, name: str, *xs: Tensor) -> Tensor:
+        off_cpu = next((x.device for x in xs if x.device.type != "cpu"), None)
+        kernel = None
+        if off_cpu is not None:
+            self._say(f"CompiledDynamics.{name} runs eagerly for states on {off_cpu} (its kernels run on the CPU)")
+        else:
+            kernel = self._kernel(name)
         if kernel is None:
-            m, g, n = self.model, self.gravity, self.model.nq
-            functions = {
-                "forward_dynamics": (lambda q, qd, tau: forward_dynamics(m, q, qd, tau, gravity=g), (n, n, n)),
-                "rnea": (lambda q, qd, qdd: rnea(m, q, qd, qdd, gravity=g), (n, n, n)),
-                "crba": (lambda q: crba(m, q), (n,)),
-                "gravity_torque": (lambda q: gravity_torque(m, q, gravity=g), (n,)),
-            }
-            fn, sizes = functions[name]
-            kernel = self._kernels[name] = compile_rows(fn, sizes, f"{name} of {m.name or 'a model'}")
-        return kernel
+            with torch.no_grad():
+                return self._functions[name](*xs)
+        return kernel(*xs)
 
     def forward_dynamics(self, q: Tensor, qd: Tensor, tau: Tensor) -> Tensor:
         """q̈ (..., n) of ``forward_dynamics(model, q, qd, tau)``."""
-        return self._kernel("forward_dynamics")(q, qd, tau)
+        return self._run("forward_dynamics", q, qd, tau)
 
     def rnea(self, q: Tensor, qd: Tensor, qdd: Tensor) -> Tensor:
         """τ (..., n) of ``rnea(model, q, qd, qdd)``."""
-        return self._kernel("rnea")(q, qd, qdd)
+        return self._run("rnea", q, qd, qdd)
 
     def crba(self, q: Tensor) -> Tensor:
         """M(q) (..., n, n) of ``crba(model, q)``."""
-        return self._kernel("crba")(q)
+        return self._run("crba", q)
 
     def gravity_torque(self, q: Tensor) -> Tensor:
         """g(q) (..., n) of ``gravity_torque(model, q)``."""
-        return self._kernel("gravity_torque")(q)
+        return self._run("gravity_torque", q)
