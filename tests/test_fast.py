@@ -121,13 +121,20 @@ def test_auto_gradient_takes_forward_sensitivities_only_for_few_parameters(lapar
         Integrator(gradient="reverse")
 
 
-def test_kernel_cache_key_names_the_cpu(monkeypatch):
-    """A library built with -march=native for one CPU is never loaded on another."""
-    from torchvm.codegen import cpp
+def test_kernel_cache_key_names_the_machine():
+    """A library is never loaded on a machine it was not built for: the key names the compiler, the
+    flags, the architecture, the libc and the instruction set (probed by test compiles)."""
+    from dataclasses import replace as changed
 
-    here = cpp.library_path("int f() { return 1; }")
-    monkeypatch.setattr(cpp, "_cpu_flags", lambda: frozenset({"sse2"}))
-    assert cpp.library_path("int f() { return 1; }") != here
+    from torchvm.codegen.build import library_path, target
+
+    here = target()
+    source = 'extern "C" int f() { return 1; }'
+    path = library_path(source, here)
+    for field, value in (("machine", "aarch64"), ("libc", "glibc 2.17"), ("isa", "another-cpu"), ("lanes", 2),
+                         ("arch_flags", ()), ("version", "g++ 99"), ("mvec_prefix", None if here.mvec_prefix else "_ZGVbN2v_")):
+        assert library_path(source, changed(here, **{field: value})) != path, field
+    assert library_path(source, here) == path
 
 
 def test_divergence_is_reported_like_the_eager_path():

@@ -9,10 +9,11 @@ the op table (:data:`~torchvm.codegen.ops.OPS`); a dense ``gemm`` becomes a loop
 operands (read in place when they are an input array or a constant table); runs of outputs that
 copy a ``gemm`` result become loops too.
 
-The values that the program's folding assumed finite (``x * 0 = 0``) are checked: the function
-writes, for each lane, whether all of them were finite, into the mask its caller passes. Checks are
-thinned by implication: a value whose finiteness follows from that of a checked value (through
-operations that turn any non-finite operand into a non-finite result) is not checked again.
+The values that the program's folding assumed finite (the operands of products with zero that
+additions absorbed) are checked: the function writes, for each lane, whether all of them were
+finite, into the mask its caller passes. Checks are thinned (:func:`_checked`): a value the
+function does not otherwise compute is covered by its operands where the operations in between
+keep finite values finite, and a value whose finiteness follows from a checked one is not checked.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from .expr import Node, Program, topological
+from .expr import Node, Program, affine, topological
 from .ops import OPS, VMATH
 
 __all__ = ["Source", "Output", "literal", "write_function", "head"]
@@ -148,7 +149,7 @@ class _Writer:
             values = ", ".join(repr(float(e)) for e in entries)
             self.src.line(f"static const double {table}[{len(entries)}] = {{ {values} }};")
             return lambda i, l: f"C({table}[{i} * {cols} + {l}])"
-        strides = _affine(entries, rows, cols)
+        strides = affine(entries, rows, cols)
         if strides is not None and strides[0] in self.arrays:
             kind, base, s0, s1 = strides
             array = self.arrays[kind]
@@ -207,28 +208,29 @@ class _Writer:
             i += run
 
 
-def _affine(entries: Sequence, rows: int, cols: int):
-    """``(array kind, base, row stride, col stride)`` if ``entries`` (row-major (rows, cols)) are
-    the inputs ``(kind, base + i s0 + l s1)`` of one input array, else ``None``."""
-    first = entries[0]
-    if not (isinstance(first, Node) and first.op == "in" and isinstance(first.params[0], tuple)):
-        return None
-    kind, base = first.params[0]
-    s0 = (entries[cols].params[0][1] - base) if rows > 1 and isinstance(entries[cols], Node) and entries[cols].op == "in" else 0
-    s1 = (entries[1].params[0][1] - base) if cols > 1 and isinstance(entries[1], Node) and entries[1].op == "in" else 0
-    for i in range(rows):
-        for l in range(cols):
-            e = entries[i * cols + l]
-            if not (isinstance(e, Node) and e.op == "in" and e.params[0] == (kind, base + i * s0 + l * s1)):
-                return None
-    return kind, base, s0, s1
+def _checked(needed: Sequence[Node], computed: set[int]) -> list[Node]:
+    """The values to test for finiteness so that every one of ``needed`` is known finite (barring
+    overflow), given the values ``computed`` anyway.
 
-
-def _checked(program: Program, needed: Sequence[Node]) -> list[Node]:
-    """The values to test for finiteness so that every one of ``needed`` is known finite."""
+    A needed value that is not computed anyway is covered by its computed ancestors where the
+    operations in between map finite operands to finite results (``closed`` in the op table);
+    only the others are computed for the test. Among the tests, a value whose finiteness follows
+    from another's (the operations in between ``propagate`` non-finite operands) is dropped."""
+    wanted: dict[int, Node] = {}
+    for node in needed:
+        stack = [node]
+        while stack:
+            x = stack.pop()
+            if x.idx in wanted:
+                continue
+            if x.idx in computed or x.op == "in" or not OPS[x.op].closed:
+                wanted[x.idx] = x  # test it (computing it if need be)
+                continue
+            wanted[x.idx] = None  # covered by its operands
+            stack.extend(a for a in x.args if isinstance(a, Node) and a.kind != "m")
     implied: set[int] = set()
     checks = []
-    for node in sorted(needed, key=lambda n: -n.idx):  # descendants first
+    for node in sorted((n for n in wanted.values() if n is not None and n.kind == "v"), key=lambda n: -n.idx):
         if node.idx in implied:
             continue
         checks.append(node)
@@ -254,8 +256,8 @@ def write_function(src: Source, signature: str, outputs: Sequence[Output], array
     scalars = dict(scalars or {})
     values = [o.value for o in outputs]
     program = next((v.program for v in values if isinstance(v, Node)), None)
-    assumed = list(program.assumed.values()) if (finite and program is not None) else []
-    checks = _checked(program, assumed) if assumed else []
+    assumed = [s for z in program.assumed.values() for s in program.finite_sources(z)] if (finite and program is not None) else []
+    checks = _checked(assumed, {n.idx for n in topological(values)}) if assumed else []
     writer = _Writer(src, arrays, scalars, prefix)
     with src.block(f"static void {signature}"):
         for n in topological(values + checks):

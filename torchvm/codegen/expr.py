@@ -9,10 +9,13 @@ operands it applies the operation's identities, otherwise it returns the existin
 operation on the same operands (hash-consing; constants are keyed by their bits, so ``True`` and
 ``1.0``, ``0.0`` and ``-0.0`` are different operands) or makes a new one.
 
-The one identity that is not exact for every IEEE operand, ``x * 0 = 0``, records ``x`` in
-:attr:`Program.assumed`; the compiled kernel checks at run time that these values are finite
-(:mod:`torchvm.codegen.emit`). Inside :meth:`Program.exactly` it is not applied (derivatives are
-built that way). A program larger than its ``limit`` raises :class:`TooLarge`.
+A product with a constant zero stays a node, marked zero (:meth:`Program.is_zero`), so that
+where it is used — divided by, compared, returned — it has its IEEE value (``-0.0``, NaN). The one
+identity that is not exact for every IEEE operand is that an addition absorbs such a node
+(``a + x·0 = a``, which needs a finite ``x``): it records the node in :attr:`Program.assumed`, and
+the compiled kernel checks at run time that these values were finite (:mod:`torchvm.codegen.emit`).
+Inside :meth:`Program.exactly` nothing is absorbed (derivatives are built that way). A program
+larger than its ``limit`` raises :class:`TooLarge`.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ import numpy as np
 
 from .ops import OPS
 
-__all__ = ["Program", "Node", "Unsupported", "TooLarge", "topological", "value_of", "DENSE_MIN"]
+__all__ = ["Program", "Node", "Unsupported", "TooLarge", "affine", "topological", "value_of", "DENSE_MIN"]
 
 #: Products ``(m, k) @ (k, n)`` with at least this many multiplications become one dense ``gemm``
 #: node (a loop over the operands in C++) instead of unrolled scalar sums.
@@ -96,7 +99,8 @@ class Program:
 
     Attributes:
         nodes: every node, in creation order (each after its operands).
-        assumed: ``{index: node}`` of the values that ``x * 0 = 0`` assumed finite.
+        assumed: ``{index: node}`` of the zero nodes that an addition absorbed (assumed finite).
+        zeros: the indices of the zero nodes.
         limit: the largest number of nodes (``None``: no limit).
     """
 
@@ -104,6 +108,7 @@ class Program:
         self._table: dict[tuple, Node] = {}
         self.nodes: list[Node] = []
         self.assumed: dict[int, Node] = {}
+        self.zeros: set[int] = set()
         self.limit = limit
         self._exact = False
 
@@ -129,11 +134,37 @@ class Program:
             self._exact = saved
 
     def assume_finite(self, x: Node) -> bool:
-        """Record that a fold assumed ``x`` finite; ``False`` (do not fold) inside :meth:`exactly`."""
+        """Record that a fold assumed the zero node ``x`` finite; ``False`` (do not fold) inside
+        :meth:`exactly`."""
         if self._exact:
             return False
         self.assumed[x.idx] = x
         return True
+
+    def is_zero(self, x) -> bool:
+        """Whether ``x`` is a zero node: a product with a constant zero, or made of such (zero
+        wherever its operands are finite)."""
+        return isinstance(x, Node) and x.idx in self.zeros
+
+    def zero_node(self, op: str, args: tuple) -> Node:
+        """The node ``op(args)``, marked zero (see :meth:`is_zero`)."""
+        node = self._make(op, args, ())
+        self.zeros.add(node.idx)
+        return node
+
+    def finite_sources(self, x: Node) -> list[Node]:
+        """The values whose finiteness makes the zero node ``x`` finite (its non-zero operands)."""
+        out, stack, seen = [], [x], set()
+        while stack:
+            n = stack.pop()
+            if n.idx in seen:
+                continue
+            seen.add(n.idx)
+            if self.is_zero(n):
+                stack.extend(a for a in n.args if isinstance(a, Node))
+            else:
+                out.append(n)
+        return out
 
     def input(self, name) -> Node:
         """The input value called ``name`` (any hashable)."""
@@ -178,11 +209,14 @@ class Program:
     def matmul(self, A: Sequence, B: Sequence, m: int, k: int, n: int) -> list:
         """``A (m, k) @ B (k, n)``, both row-major flat sequences of values; the ``m n`` results.
 
-        One dense ``gemm`` node for large products with few constant zeros, otherwise unrolled
+        One dense ``gemm`` node for large products of operands with few zeros, otherwise unrolled
         sums of products (left to right), which fold constant operands."""
         A, B = [value_of(a) for a in A], [value_of(b) for b in B]
-        zeros = sum(1 for x in A + B if not isinstance(x, Node) and x == 0.0)
-        dense = (m * k * n >= DENSE_MIN and k > 1 and zeros * 4 < len(A) + len(B)
+
+        def sparse(xs):  # more than 1 in 10 entries a constant or zero node: unrolling folds them
+            return 10 * sum(1 for x in xs if (not isinstance(x, Node) and x == 0.0) or self.is_zero(x)) > len(xs)
+
+        dense = (m * k * n >= DENSE_MIN and not sparse(A) and not sparse(B)
                  and any(isinstance(x, Node) for x in A + B))
         if dense:
             gemm = self._make("gemm", tuple(self._operand(x, "v", "gemm") for x in A + B), (m, k, n))
@@ -196,6 +230,28 @@ class Program:
                     acc = term if acc is None else self.apply("add", acc, term)
                 out.append(0.0 if acc is None else acc)
         return out
+
+
+def affine(entries: Sequence, rows: int, cols: int):
+    """``(kind, base, row stride, col stride)`` if ``entries`` (row-major (rows, cols)) are the
+    inputs ``(kind, base + i s0 + l s1)`` of one input array (e.g. a weight matrix among the
+    parameters), else ``None``."""
+    first = entries[0]
+    if not (isinstance(first, Node) and first.op == "in" and isinstance(first.params[0], tuple) and len(first.params[0]) == 2):
+        return None
+    kind, base = first.params[0]
+
+    def index(e):
+        return e.params[0][1] if isinstance(e, Node) and e.op == "in" and isinstance(e.params[0], tuple) else None
+
+    s0 = (index(entries[cols]) - base) if rows > 1 and index(entries[cols]) is not None else 0
+    s1 = (index(entries[1]) - base) if cols > 1 and index(entries[1]) is not None else 0
+    for i in range(rows):
+        for l in range(cols):
+            e = entries[i * cols + l]
+            if not (isinstance(e, Node) and e.op == "in" and e.params[0] == (kind, base + i * s0 + l * s1)):
+                return None
+    return kind, base, s0, s1
 
 
 def topological(outputs) -> list[Node]:

@@ -6,15 +6,18 @@ Each :class:`Op` keeps together everything the fast path knows about an operatio
   propagating through ``maximum``), as PyTorch computes it in float64;
 * ``simplify``: the algebraic identities used when some operands are constants. They are exact
   for every IEEE operand (``x * 1 = x``, ``x - 0 = x``, ``where(c, a, a) = a``), up to the sign
-  of a zero, with one exception, ``x * 0 = 0``: it needs a finite ``x``, so the program records ``x``
+  of a zero, with one exception: a product with a constant zero stays a node (so its sign and a
+  NaN are those of IEEE where it is used), marked *zero*, and an addition absorbs it
+  (``a + x·0 = a``), which needs a finite ``x``: the program records it
   (:meth:`~torchvm.codegen.expr.Program.assume_finite`) and the kernel checks it at run time;
 * ``vjp`` and ``jvp``: its reverse- and forward-mode derivative, written as PyTorch's autograd
   formula for the same aten operation (``tools/autograd/derivatives.yaml``), so that the
   gradients agree with backpropagation through the eager code, non-finite values included
   (e.g. ``maximum`` hands ``grad / 2`` to each operand on a tie; ``relu`` masks with its result);
 * ``c``: its C++ expression on the vector type ``V`` of :mod:`torchvm.codegen.emit` (with any
-  helper it needs in ``helper``), and ``propagates``: for each operand, whether a non-finite
-  operand always gives a non-finite result (used to check the ``x * 0`` assumptions cheaply);
+  helper it needs in ``helper``); ``propagates``: for each operand, whether a non-finite operand
+  always gives a non-finite result, and ``closed``: whether finite operands always give a finite
+  result, barring overflow (both used to check the absorbed zeros' assumptions cheaply);
 * ``aten``: the aten overloads that lower to it one to one (others are adapted in
   :mod:`torchvm.codegen.lower`), and ``torch``: the eager operation, which the property tests draw
   random systems from.
@@ -33,7 +36,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -65,6 +68,7 @@ class Op:
     aten: tuple = ()
     torch: Callable | None = None
     statement: Callable | None = None
+    closed: bool = False
 
     def arg_kinds(self, n: int) -> str:
         """The kinds of ``n`` operands (a trailing ``*`` repeats the last kind)."""
@@ -155,6 +159,13 @@ def _add_simplify(p, args, prm):
         return a
     if not _is_node(a) and a == 0.0:
         return b
+    za, zb = p.is_zero(a), p.is_zero(b)
+    if za and zb:
+        return p.zero_node("add", (a, b))
+    if zb and p.assume_finite(b):  # a + (a product with 0): exact where that product is finite
+        return a
+    if za and p.assume_finite(a):
+        return b
     if _is_node(b) and b.op == "neg":
         return p.apply("sub", a, b.args[0])
     if _is_node(a) and a.op == "neg":
@@ -168,6 +179,13 @@ def _sub_simplify(p, args, prm):
         return a
     if not _is_node(a) and a == 0.0:
         return p.apply("neg", b)
+    za, zb = p.is_zero(a), p.is_zero(b)
+    if za and zb:
+        return p.zero_node("sub", (a, b))
+    if zb and p.assume_finite(b):
+        return a
+    if za and p.assume_finite(a):
+        return p.apply("neg", b)
     if _is_node(b) and b.op == "neg":
         return p.apply("add", a, b.args[0])
     return None
@@ -177,14 +195,16 @@ def _mul_simplify(p, args, prm):
     a, b = args
     if not _is_node(a):
         a, b = b, a
-    if _is_node(b):
+    if not _is_node(b):
+        if b == 1.0:
+            return a
+        if b == -1.0:
+            return p.apply("neg", a)
+        if b == 0.0 or p.is_zero(a):  # x * 0 stays a product (its sign, its NaN), marked zero
+            return p.zero_node("mul", (a, b))
         return None
-    if b == 1.0:
-        return a
-    if b == -1.0:
-        return p.apply("neg", a)
-    if b == 0.0 and p.assume_finite(a):  # exact only for a finite a: checked at run time
-        return 0.0
+    if p.is_zero(a) or p.is_zero(b):
+        return p.zero_node("mul", tuple(sorted((a, b), key=lambda x: x.idx)))
     return None
 
 
@@ -196,7 +216,9 @@ def _div_simplify(p, args, prm):
 
 
 def _neg_simplify(p, args, prm):
-    return args[0].args[0] if args[0].op == "neg" else None
+    if args[0].op == "neg":
+        return args[0].args[0]
+    return p.zero_node("neg", args) if p.is_zero(args[0]) else None
 
 
 def _select_simplify(name):
@@ -413,18 +435,38 @@ def _gemm_statement(emitter, node):
 
 
 def _gemm_vjp(p, n, g):
-    """``Ā = Ḡ Bᵀ``, ``B̄ = Aᵀ Ḡ`` (g: the cotangents of the m × n outputs, 0.0 where none)."""
+    """``Ā = Ḡ Bᵀ``, ``B̄ = Aᵀ Ḡ`` (g: the cotangents of the m × n outputs, 0.0 where none).
+
+    An operand stored transposed among the inputs (``nn.Linear``'s weight in ``x Wᵀ``) gets its
+    gradient computed transposed (``B̄ᵀ = Ḡᵀ A``), so that it comes out in storage order and
+    accumulates into the parameter gradient as one loop."""
+    from .expr import affine
+
     m, k, nn = n.params
     A, B = n.args[: m * k], n.args[m * k :]
     out: list = [None] * len(n.args)
+
+    def transposed(entries, rows, cols):
+        found = affine(entries, rows, cols)
+        return found is not None and found[2] == 1 and found[3] != 1 and rows > 1
+
+    gt = [g[i * nn + j] for j in range(nn) for i in range(m)]  # Ḡᵀ (nn, m)
     if any(_is_node(a) for a in A):
-        Bt = [B[j * nn + i] for i in range(nn) for j in range(k)]
-        for i, v in enumerate(p.matmul(g, Bt, m, nn, k)):
-            out[i] = v
+        if transposed(A, m, k):  # Āᵀ = B Ḡᵀ (k, m)
+            for (l, i), v in zip(((l, i) for l in range(k) for i in range(m)), p.matmul(B, gt, k, nn, m)):
+                out[i * k + l] = v
+        else:
+            Bt = [B[j * nn + i] for i in range(nn) for j in range(k)]
+            for i, v in enumerate(p.matmul(g, Bt, m, nn, k)):
+                out[i] = v
     if any(_is_node(b) for b in B):
-        At = [A[i * k + j] for j in range(k) for i in range(m)]
-        for i, v in enumerate(p.matmul(At, g, k, m, nn)):
-            out[m * k + i] = v
+        if transposed(B, k, nn):  # B̄ᵀ = Ḡᵀ A (nn, k)
+            for (j, l), v in zip(((j, l) for j in range(nn) for l in range(k)), p.matmul(gt, A, nn, m, k)):
+                out[m * k + l * nn + j] = v
+        else:
+            At = [A[i * k + j] for j in range(k) for i in range(m)]
+            for i, v in enumerate(p.matmul(At, g, k, m, nn)):
+                out[m * k + i] = v
     return tuple(out)
 
 
@@ -558,5 +600,10 @@ def _atan2_jvp(p, n, t):
     return _sum(p, terms)
 
 
+#: Operations that map finite operands to a finite result (barring overflow of sums and products).
+_CLOSED = {"add", "sub", "mul", "neg", "sin", "cos", "tanh", "atan", "abs", "sign", "sigmoid", "relu", "softplus", "atan2",
+           "max", "min", "clamp", "nan_to_num", "amax", "amin", "norm2", "where", "mwhere", "to_value", "isfinite", "lt", "le",
+           "eq", "and", "or", "not", "gemm", "elem"}
+
 #: The table: name -> :class:`Op`.
-OPS: dict[str, Op] = {op.name: op for op in _OPS}
+OPS: dict[str, Op] = {op.name: replace(op, closed=op.name in _CLOSED) for op in _OPS}
