@@ -107,10 +107,12 @@ class Output:
 class _Writer:
     """The statements of one function (see :func:`write_function`)."""
 
-    def __init__(self, src: Source, arrays: Mapping[str, str], scalars: Mapping[object, str], prefix: str):
-        self.src, self.arrays, self.scalars, self.prefix = src, arrays, scalars, prefix
+    def __init__(self, src: Source, arrays: Mapping[str, str], scalars: Mapping[object, str], prefix: str,
+                 uniform: Mapping[str, str]):
+        self.src, self.arrays, self.scalars, self.prefix, self.uniform = src, arrays, scalars, prefix, uniform
         self.names: dict[int, str] = {}
         self.workspace = 0
+        self.fused: dict[int, tuple[str, int]] = {}  # outer products adding into an output array
 
     def ref(self, a) -> str:
         return self.names[a.idx] if isinstance(a, Node) else literal(a)
@@ -143,21 +145,24 @@ class _Writer:
         self.src.line(f"const {kind} {name} = {op.c([self.ref(a) for a in n.args], n.params)};")
 
     def _operand(self, entries: Sequence, rows: int, cols: int, label: str):
-        """How a loop reads a (rows, cols) operand: ``f(i, l) -> C++`` for loop variables named i, l."""
+        """How a loop reads a (rows, cols) operand: ``(f, u, name)`` with ``f(i, l) -> C++`` for loop
+        variables named i, l, and ``u`` the same from the uniform copy ``name`` of an input array
+        (``None, None`` where there is none)."""
         if not any(isinstance(e, Node) for e in entries):
             table = f"{label}_c"
             values = ", ".join(repr(float(e)) for e in entries)
             self.src.line(f"static const double {table}[{len(entries)}] = {{ {values} }};")
-            return lambda i, l: f"C({table}[{i} * {cols} + {l}])"
+            return (lambda i, l: f"C({table}[{i} * {cols} + {l}])"), None, None
         strides = affine(entries, rows, cols)
         if strides is not None and strides[0] in self.arrays:
             kind, base, s0, s1 = strides
-            array = self.arrays[kind]
-            return lambda i, l: f"{array}[{base} + {i} * {s0} + {l} * {s1}]"
+            array, uniform = self.arrays[kind], self.uniform.get(kind)
+            at = lambda i, l: f"{base} + {i} * {s0} + {l} * {s1}"  # noqa: E731
+            return (lambda i, l: f"{array}[{at(i, l)}]"), (None if uniform is None else lambda i, l: f"C({uniform}[{at(i, l)}])"), uniform
         array = self._scratch(f"{label}_m", len(entries))
         for r, e in enumerate(entries):
             self.src.line(f"{array}[{r}] = {self.ref(e)};")
-        return lambda i, l: f"{array}[{i} * {cols} + {l}]"
+        return (lambda i, l: f"{array}[{i} * {cols} + {l}]"), None, None
 
     def _array_of(self, n: Node) -> tuple[str, int] | None:
         """``(C array, index)`` a value reads from, if it reads one in place."""
@@ -169,18 +174,41 @@ class _Writer:
         return None
 
     def gemm(self, n: Node) -> str:
+        """A dense product: row by row, ``out[i, :] = a[i, 0] b[0, :]`` then ``+= a[i, l] b[l, :]``
+        for l = 1 … k - 1 (each output summed in the order of l, independent adds in the inner
+        loop). An outer product (k = 1) that only feeds an accumulating output adds into it. An
+        operand read from an input array with a uniform copy (the parameters, when every scenario
+        of the block has the same) is read from that copy when there is one: one double per entry
+        instead of one per lane, so a weight matrix stays in the L1 cache."""
         m, k, nn = n.params
         label = f"{self.prefix}{n.idx}"
         self.src.line(f"// dense product ({m} x {k}) @ ({k} x {nn})")
-        a = self._operand(n.args[: m * k], m, k, label + "a")
-        b = self._operand(n.args[m * k :], k, nn, label + "b")
-        out = self._scratch(label, m * nn)
-        with self.src.block(f"for (int i = 0; i < {m}; i++)"):
-            with self.src.block(f"for (int j = 0; j < {nn}; j++)"):
-                self.src.line(f"V acc = {a('i', '0')} * {b('0', 'j')};")
-                self.src.line(f"for (int l = 1; l < {k}; l++) acc += {a('i', 'l')} * {b('l', 'j')};")
-                self.src.line(f"{out}[i * {nn} + j] = acc;")
+        a, ua, na = self._operand(n.args[: m * k], m, k, label + "a")
+        b, ub, nb = self._operand(n.args[m * k :], k, nn, label + "b")
+        if n.idx in self.fused:
+            array, offset = self.fused[n.idx]
+            out = f"{array} + {offset}"
+        else:
+            out = self._scratch(label, m * nn)
+        variants = [(a, b)]
+        if ua is not None or ub is not None:
+            variants.insert(0, (ua or a, ub or b))
+            uniform = " && ".join(sorted({x for x in (na, nb) if x is not None}))
+        for v, (fa, fb) in enumerate(variants):
+            head = "" if len(variants) == 1 else (f"if ({uniform})" if v == 0 else "else")
+            with (self.src.block(head) if head else contextlib.nullcontext()):
+                self._gemm_loops(fa, fb, m, k, nn, out, n.idx in self.fused)
         return out
+
+    def _gemm_loops(self, a, b, m: int, k: int, nn: int, out: str, accumulate: bool) -> None:
+        with self.src.block(f"for (int i = 0; i < {m}; i++)"):
+            self.src.line(f"V* const row = {out} + i * {nn};")
+            self.src.line(f"const V a0 = {a('i', '0')};")
+            self.src.line(f"for (int j = 0; j < {nn}; j++) row[j] {'+=' if accumulate else '='} a0 * {b('0', 'j')};")
+            if k > 1:
+                with self.src.block(f"for (int l = 1; l < {k}; l++)"):
+                    self.src.line(f"const V al = {a('i', 'l')};")
+                    self.src.line(f"for (int j = 0; j < {nn}; j++) row[j] += al * {b('l', 'j')};")
 
     def outputs(self, outputs: Sequence[Output]) -> None:
         i = 0
@@ -246,25 +274,55 @@ def _checked(needed: Sequence[Node], computed: set[int]) -> list[Node]:
 
 
 def write_function(src: Source, signature: str, outputs: Sequence[Output], arrays: Mapping[str, str],
-                   scalars: Mapping[object, str] | None = None, finite: str | None = None, prefix: str = "t") -> int:
+                   scalars: Mapping[object, str] | None = None, finite: str | None = None, prefix: str = "t",
+                   uniform: Mapping[str, str] | None = None) -> int:
     """Write ``static void <signature> { ... }`` computing ``outputs``; returns the workspace
     (``V ws[]``, a parameter of the signature when used) it needs, in vectors.
 
     Inputs ``(kind, i)`` of the program are read as ``arrays[kind][i]``; ``scalars`` maps whole
     input names to C++ expressions. With ``finite`` (a C++ mask lvalue), the values the program
-    assumed finite are checked into it (see the module docstring)."""
+    assumed finite are checked into it (see the module docstring). ``uniform`` maps input kinds to
+    a ``const double*`` that, where not null, holds the one value all lanes share (dense products
+    read it then)."""
     scalars = dict(scalars or {})
     values = [o.value for o in outputs]
     program = next((v.program for v in values if isinstance(v, Node)), None)
     assumed = [s for z in program.assumed.values() for s in program.finite_sources(z)] if (finite and program is not None) else []
     checks = _checked(assumed, {n.idx for n in topological(values)}) if assumed else []
-    writer = _Writer(src, arrays, scalars, prefix)
+    writer = _Writer(src, arrays, scalars, prefix, dict(uniform or {}))
+    order = topological(values + checks)
+    outputs = _fuse_outer_products(writer, outputs, order)
     with src.block(f"static void {signature}"):
-        for n in topological(values + checks):
+        for n in order:
             writer.node(n)
         if finite:
             tests = [f"(({writer.ref(c)} - {writer.ref(c)}) == C(0.0))" for c in checks]
             src.line(f"{finite} = {' & '.join(tests) if tests else 'MTRUE'};")
         writer.outputs(outputs)
     return writer.workspace
+
+
+def _fuse_outer_products(writer: _Writer, outputs: Sequence[Output], order: Sequence[Node]) -> list[Output]:
+    """Outputs ``array[o + r] += elem(g, r)`` covering the whole of an outer product ``g`` (k = 1)
+    that nothing else reads: the product adds into the array itself (no scratch copy); the rest."""
+    used = {a.idx for n in order if n.op != "elem" for a in n.args if isinstance(a, Node)}
+    used |= {n.args[0].idx for n in order if n.op == "elem" and n.idx in used}
+    out, i = [], 0
+    while i < len(outputs):
+        o = outputs[i]
+        v = o.value
+        if (o.accumulate and isinstance(v, Node) and v.op == "elem" and v.params[0] == 0 and v.args[0].params[1] == 1
+                and v.args[0].idx not in used):
+            g = v.args[0]
+            size = g.params[0] * g.params[2]
+            run = outputs[i : i + size]
+            if len(run) == size and all(r.accumulate and r.array == o.array and r.index == o.index + j and isinstance(r.value, Node)
+                                        and r.value.op == "elem" and r.value.args[0] is g and r.value.params[0] == j
+                                        for j, r in enumerate(run)):
+                writer.fused[g.idx] = (o.array, o.index)
+                i += size
+                continue
+        out.append(o)
+        i += 1
+    return out
 

@@ -47,9 +47,10 @@ SCHEMES = {
 }
 
 DRIVER = Path(__file__).with_name("rollout.cpp")
-_SIGNATURE = "double t_, const V* z, const V* th, const V* sg, const V* rc"
+_SIGNATURE = "double t_, const V* z, const V* th, const double* thu, const V* sg, const V* rc"
 _ARRAYS = {"z": "z", "theta": "th", "sig": "sg", "rc": "rc", "lam": "lam", "S": "S"}
 _SCALARS = {("t", 0): "C(t_)"}
+_UNIFORM = {"theta": "thu"}  # the parameters, when all scenarios of a block share them
 
 
 def _check_outputs(rhs: RhsProgram) -> list[Output]:
@@ -65,7 +66,7 @@ def _write_rhs(src: Source, rhs: RhsProgram) -> int:
     outputs = [Output("out", i, v) for i, v in enumerate(rhs.zdot)] + _check_outputs(rhs)
     check = assumption_check(rhs)
     return write_function(src, f"rhs({_SIGNATURE}, V* out, M* ok, V* ws)", outputs, _ARRAYS, _SCALARS,
-                          finite=None if check is None else f"ok[{check}]")
+                          finite=None if check is None else f"ok[{check}]", uniform=_UNIFORM)
 
 
 def _write_vjp(src: Source, rhs: RhsProgram) -> int:
@@ -78,7 +79,7 @@ def _write_vjp(src: Source, rhs: RhsProgram) -> int:
     outputs += [Output("gth", i, g, accumulate=True) for i, g in enumerate(grads[nz : nz + nt])]
     outputs += [Output("gsg", i, g, accumulate=True) for i, g in enumerate(grads[nz + nt :])]
     return write_function(src, f"rhs_vjp({_SIGNATURE}, const V* lam, V* gz, V* gth, V* gsg, V* ws)", outputs,
-                          _ARRAYS, _SCALARS, prefix="u")
+                          _ARRAYS, _SCALARS, prefix="u", uniform=_UNIFORM)
 
 
 def _write_jvp(src: Source, rhs: RhsProgram) -> int:
@@ -91,7 +92,7 @@ def _write_jvp(src: Source, rhs: RhsProgram) -> int:
         outputs += [Output("Sdot", i * nt + j, d) for i, d in enumerate(ad.jvp(rhs.zdot, seeds, p))]
     check = assumption_check(rhs)
     return write_function(src, f"rhs_jvp({_SIGNATURE}, const V* S, V* out, V* Sdot, M* ok, V* ws)", outputs,
-                          _ARRAYS, _SCALARS, finite=None if check is None else f"ok[{check}]")
+                          _ARRAYS, _SCALARS, finite=None if check is None else f"ok[{check}]", uniform=_UNIFORM)
 
 
 def kernel_source(rhs: RhsProgram, method: str, sensitivity: bool, tgt: Target) -> str:

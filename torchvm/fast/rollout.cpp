@@ -9,8 +9,9 @@
 //   NC: conditions checked on every right-hand-side call (run-time checks, then the assumption
 //       check of the folding, see torchvm.codegen.emit); NSTAGE, CT, A, BW: the scheme's tableau;
 //   WS: the vectors of workspace the generated functions need;
-//   rhs(t, z, th, sg, rc, out, ok, ws) and rhs_vjp(t, z, th, sg, rc, lam, gz, gth, gsg, ws), or
-//   with TVM_SENSITIVITY rhs_jvp(t, z, th, sg, rc, S, out, Sdot, ok, ws).
+//   rhs(t, z, th, thu, sg, rc, out, ok, ws) and rhs_vjp(t, z, th, thu, sg, rc, lam, gz, gth, gsg, ws),
+//   or with TVM_SENSITIVITY rhs_jvp(t, z, th, thu, sg, rc, S, out, Sdot, ok, ws); thu is the
+//   parameter row all lanes of the block share, or null where they differ.
 
 constexpr int NP1 = NP > 0 ? NP : 1, NR1 = NR > 0 ? NR : 1, NC1 = NC > 0 ? NC : 1;
 
@@ -83,6 +84,14 @@ inline void finish(int64_t B, int64_t b0, const int64_t* failv, const M* okacc, 
   }
 }
 
+// The parameter row shared by every scenario of the block, or null where they differ.
+inline const double* uniform_row(const double* th, int64_t B, int64_t b0) {
+  const int64_t last = (b0 + LANES < B ? b0 + LANES : B) - 1;
+  for (int64_t b = b0 + 1; b <= last; b++)
+    if (std::memcmp(th + b * NP, th + b0 * NP, sizeof(double) * NP) != 0) return nullptr;
+  return th + b0 * NP;
+}
+
 // Consecutive arrays carved out of one heap allocation.
 struct Arena {
   std::vector<V> mem;
@@ -117,13 +126,14 @@ extern "C" void tvm_forward(int64_t B, int64_t N, const double* grid, const doub
       load(th, B, b0, NP, thv);
       load(sg, B, b0, NS, sgv);
       load(rc, B, b0, NR, rcv);
+      const double* thu = uniform_row(th, B, b0);
       for (int64_t s = 0; s <= N; s++) {
         if (states) std::memcpy(states + (s * nblk + blk) * NZ * LANES, z, sizeof(V) * NZ);
         if (check(z, bound, s, B, b0, failv) || s == N) break;
         const double t0 = grid[s], t1 = grid[s + 1], dt = t1 - t0;
         for (int i = 0; i < NSTAGE; i++) {
           stage_input(i, dt, z, k, NZ, y);
-          rhs(stage_time(i, t0, t1, dt), y, thv, sgv, rcv, k + i * NZ, ok.data(), ws);
+          rhs(stage_time(i, t0, t1, dt), y, thv, thu, sgv, rcv, k + i * NZ, ok.data(), ws);
           for (int c = 0; c < NC; c++) okacc[c] &= ok[c];
         }
         step(dt, k, NZ, z);
@@ -154,6 +164,7 @@ extern "C" void tvm_backward(int64_t B, int64_t N, const double* grid, const dou
       load(th, B, b0, NP, thv);
       load(sg, B, b0, NS, sgv);
       load(rc, B, b0, NR, rcv);
+      const double* thu = uniform_row(th, B, b0);
       for (int j = 0; j < NP; j++) gthv[j] = C(0.0);
       for (int j = 0; j < NS; j++) gsgv[j] = C(0.0);
       for (int64_t s = N - 1; s >= 0; s--) {
@@ -161,12 +172,12 @@ extern "C" void tvm_backward(int64_t B, int64_t N, const double* grid, const dou
         const double t0 = grid[s], t1 = grid[s + 1], dt = t1 - t0;
         for (int i = 0; i < NSTAGE; i++) {  // the stages again (the last one's output is not needed)
           stage_input(i, dt, z, k, NZ, Y + i * NZ);
-          if (i < NSTAGE - 1) rhs(stage_time(i, t0, t1, dt), Y + i * NZ, thv, sgv, rcv, k + i * NZ, ok.data(), ws);
+          if (i < NSTAGE - 1) rhs(stage_time(i, t0, t1, dt), Y + i * NZ, thv, thu, sgv, rcv, k + i * NZ, ok.data(), ws);
         }
         for (int i = 0; i < NSTAGE; i++)
           for (int j = 0; j < NZ; j++) kbar[i * NZ + j] = (dt * BW[i]) * lam[j];
         for (int i = NSTAGE - 1; i >= 0; i--) {
-          rhs_vjp(stage_time(i, t0, t1, dt), Y + i * NZ, thv, sgv, rcv, kbar + i * NZ, ybar, gthv, gsgv, ws);
+          rhs_vjp(stage_time(i, t0, t1, dt), Y + i * NZ, thv, thu, sgv, rcv, kbar + i * NZ, ybar, gthv, gsgv, ws);
           for (int j = 0; j < NZ; j++) {
             lam[j] += ybar[j];
             for (int m = 0; m < i; m++)
@@ -205,6 +216,7 @@ extern "C" void tvm_forward_sensitivity(int64_t B, int64_t N, const double* grid
       load(th, B, b0, NP, thv);
       load(sg, B, b0, NS, sgv);
       load(rc, B, b0, NR, rcv);
+      const double* thu = uniform_row(th, B, b0);
       for (int j = 0; j < NZP; j++) S[j] = C(0.0);
       for (int64_t s = 0; s <= N; s++) {
         if (check(z, bound, s, B, b0, failv) || s == N) break;
@@ -212,7 +224,7 @@ extern "C" void tvm_forward_sensitivity(int64_t B, int64_t N, const double* grid
         for (int i = 0; i < NSTAGE; i++) {
           stage_input(i, dt, z, k, NZ, y);
           stage_input(i, dt, S, kS, NZP, yS);
-          rhs_jvp(stage_time(i, t0, t1, dt), y, thv, sgv, rcv, yS, k + i * NZ, kS + i * NZP, ok.data(), ws);
+          rhs_jvp(stage_time(i, t0, t1, dt), y, thv, thu, sgv, rcv, yS, k + i * NZ, kS + i * NZP, ok.data(), ws);
           for (int c = 0; c < NC; c++) okacc[c] &= ok[c];
         }
         step(dt, k, NZ, z);
