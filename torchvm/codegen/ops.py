@@ -289,8 +289,17 @@ _POW = """static inline V v_pow(V a, double e) { V r; for (int i = 0; i < LANES;
 _ATAN2 = """static inline V v_atan2(V y, V x) { V r; for (int i = 0; i < LANES; i++) r[i] = std::atan2(y[i], x[i]); return r; }"""
 _ABS = """static inline V v_abs(V x) { return (V)((M)x & ((M){} + 0x7fffffffffffffffLL)); }"""
 _SIGN = """static inline V v_sign(V x) { return (C(0.0) < x ? C(1.0) : C(0.0)) - (x < C(0.0) ? C(1.0) : C(0.0)); }"""
-_NAN_TO_NUM = """static inline V v_nan_to_num(V x, double nan, double posinf, double neginf) {
-  return x != x ? C(nan) : (x == C(INFINITY) ? C(posinf) : (x == C(-INFINITY) ? C(neginf) : x)); }"""
+_NAN_TO_NUM = """static inline V v_nan_to_num(V x, V nan, V posinf, V neginf) {
+  return x != x ? nan : (x == C(INFINITY) ? posinf : (x == C(-INFINITY) ? neginf : x)); }"""
+
+
+def _pow_fold(x: float, e: float) -> float:
+    """``x ** e`` as ATen computes it: its special exponents by other operations (see _pow_simplify)."""
+    special = {0.5: np.sqrt, -0.5: lambda v: 1.0 / np.sqrt(v), -1.0: lambda v: 1.0 / v, -2.0: lambda v: 1.0 / (v * v),
+               2.0: lambda v: v * v, 3.0: lambda v: v * v * v, 1.0: lambda v: v, 0.0: lambda v: np.float64(1.0)}
+    with np.errstate(all="ignore"):
+        f = special.get(e)
+        return float(f(np.float64(x))) if f is not None else float(np.power(np.float64(x), np.float64(e)))
 
 
 def _softplus_fold(x, beta, threshold):
@@ -545,7 +554,7 @@ _OPS: list[Op] = [
        propagates="0", aten=(aten.relu.default,), torch=torch.relu),
     Op("softplus", "v", "v", _softplus_fold, _softplus_c, _softplus_vjp, _softplus_jvp, propagates="0",
        torch=lambda x, beta=1.0, threshold=20.0: torch.nn.functional.softplus(x, beta, threshold)),
-    Op("pow", "v", "v", lambda a, e: _ieee(np.power)(a, e), lambda a, prm: f"v_pow({a[0]}, {float(prm[0])!r})",
+    Op("pow", "v", "v", lambda a, e: _pow_fold(a, e), lambda a, prm: f"v_pow({a[0]}, {float(prm[0])!r})",
        lambda p, n, g: (p.apply("mul", g, p.apply("mul", n.params[0], p.apply("pow", n.args[0], params=(n.params[0] - 1.0,)))),),
        _unary_jvp(lambda p, n, x: p.apply("mul", n.params[0], p.apply("pow", x, params=(n.params[0] - 1.0,)))),
        _pow_simplify, helper=_POW, torch=torch.pow),

@@ -3,7 +3,8 @@
 ``f`` takes tensors of one row each, shaped ``(1, n_i)``, and returns tensors ``(1, m_j)``; the
 tensors it closes over (a model's buffers) are folded into the program as constants.
 :func:`compile_rows` traces it once, and the :class:`RowKernel` it returns evaluates it on any
-batch ``(..., n_i)`` of CPU rows, in float64, in SIMD lanes and OpenMP threads. Forward
+batch ``(..., n_i)`` of CPU rows, in float64 (a ``bool`` output as 1.0 / 0.0), in SIMD lanes and
+OpenMP threads. Forward
 evaluation only (no autograd). Rows where a value that the compiled program assumed finite was not
 (:mod:`torchvm.codegen.expr`) are evaluated again with ``f`` itself, so the results are those of
 ``f`` in every case.
@@ -89,7 +90,10 @@ def compile_rows(fn: Callable[..., Tensor | tuple[Tensor, ...]], sizes: Sequence
     out = list(out) if isinstance(out, (tuple, list)) else [out]
     arrays = [np.asarray(o) for o in out]
     shapes = [tuple(a.shape[1:]) for a in arrays]
-    outputs = [Output(f"out[{k}]", j, v) for k, a in enumerate(arrays) for j, v in enumerate(a.ravel())]
+    def as_value(v):  # a bool output comes back as 1.0 / 0.0
+        return program.apply("to_value", v) if isinstance(v, bool) or getattr(v, "kind", "v") == "m" else v
+
+    outputs = [Output(f"out[{k}]", j, as_value(v)) for k, a in enumerate(arrays) for j, v in enumerate(a.ravel())]
     src = head(tgt.lanes, tgt.mvec_prefix)
     sizes_out = [math.prod(s) for s in shapes]
     src.line(f"constexpr int NIN = {len(sizes)}, NOUT = {len(arrays)};")
