@@ -101,7 +101,8 @@ class Program:
         nodes: every node, in creation order (each after its operands).
         assumed: ``{index: node}`` of the zero nodes that an addition absorbed (assumed finite).
         zeros: the indices of the zero nodes.
-        limit: the largest number of nodes (``None``: no limit).
+        operations: the number of nodes that compute (not inputs, not reads of a dense product).
+        limit: the largest number of operations (``None``: no limit).
     """
 
     def __init__(self, limit: int | None = None):
@@ -110,6 +111,7 @@ class Program:
         self.assumed: dict[int, Node] = {}
         self.zeros: set[int] = set()
         self.limit = limit
+        self.operations = 0
         self._exact = False
 
     def __len__(self) -> int:
@@ -199,8 +201,10 @@ class Program:
         key = (name, params) + tuple(self.key(a) for a in args)
         node = self._table.get(key)
         if node is None:
-            if self.limit is not None and len(self.nodes) >= self.limit:
-                raise TooLarge(f"the scalar program exceeds the node budget of {self.limit} operations")
+            if name not in ("in", "elem"):
+                self.operations += 1
+                if self.limit is not None and self.operations > self.limit:
+                    raise TooLarge(f"the scalar program exceeds the node budget of {self.limit} operations")
             node = Node(name, args, params, len(self.nodes), OPS[name].result, self)
             self._table[key] = node
             self.nodes.append(node)

@@ -224,6 +224,8 @@ def _neg_simplify(p, args, prm):
 def _select_simplify(name):
     def simplify(p, args, prm):
         c, a, b = args
+        if not _is_node(c):
+            return a if c else b
         if p.key(a) == p.key(b):
             return a
         if c.op == "not":

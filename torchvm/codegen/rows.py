@@ -106,5 +106,5 @@ def compile_rows(fn: Callable[..., Tensor | tuple[Tensor, ...]], sizes: Sequence
     src.line(f"constexpr int WS = {workspace};")
     src.verbatim(function.text())
     src.verbatim(DRIVER.read_text())
-    lib = build(src.text(), f"compiling {what} ({len(program)} scalar operations) — once; cached")
+    lib = build(src.text(), f"compiling {what} ({program.operations} scalar operations) — once; cached")
     return RowKernel(lib, list(sizes), shapes, fn)

@@ -207,7 +207,7 @@ def _build(rhs: RhsProgram, method: str, sensitivity: bool, what: str) -> ctypes
     try:
         tgt = target()
         source = kernel_source(rhs, method, sensitivity, tgt)
-        announce = (f"compiling the fast path ({what}) of a {rhs.n_z}-state closed loop, {len(rhs.program)} scalar "
+        announce = (f"compiling the fast path ({what}) of a {rhs.n_z}-state closed loop, {rhs.program.operations} scalar "
                     f"operations — once; cached in {cache_dir()}")
         return build(source, announce)
     except (BuildError, Unsupported) as exc:
