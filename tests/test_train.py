@@ -129,3 +129,45 @@ def test_multirun_sweep(tmp_path, launcher):
     assert rc == 0, err
     counts = sorted(json.loads((sweep / d / "tuned_params.json").read_text())["scenarios"] for d in ("0", "1"))
     assert counts == [2, 3]
+
+
+def test_a_users_own_system_through_the_custom_group(tmp_path):
+    """``system=custom``: the factory's own arguments only (no PD-cart keys inherited), built in
+    float64 so the fast path applies (a factory using the default dtype was float32 before and ran
+    eagerly without a word), and no PD-cart note."""
+    env = dict(os.environ, HYDRA_FULL_ERROR="0", PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests")]))
+    args = [*FAST, "system=custom", "system.factory=user_systems:oscillator", "+system.params.k=30.0",
+            f"hydra.run.dir={tmp_path / 'run'}", "tuner.steps=2"]
+    p = subprocess.run([sys.executable, TRAIN, *args], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "does not apply" not in p.stderr and "H-inf optimum" not in p.stdout + p.stderr
+    doc = json.loads((tmp_path / "run" / "tuned_params.json").read_text())
+    assert doc["config"]["system"] == {"name": "custom", "factory": "user_systems:oscillator", "params": {"k": 30.0}}
+    assert set(doc["parameters"]) == {"spring.stiffness", "damper.damping"}
+
+
+def test_a_float32_factory_says_why_the_fast_path_does_not_apply(tmp_path):
+    env = dict(os.environ, HYDRA_FULL_ERROR="0", PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests")]))
+    args = [*FAST, "system=custom", "system.factory=user_systems:float32_oscillator", "tuner.steps=1",
+            f"hydra.run.dir={tmp_path / 'run'}", "integrator.horizon=0.05"]
+    p = subprocess.run([sys.executable, TRAIN, *args], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    lines = [line for line in p.stderr.splitlines() if "fast path does not apply" in line]
+    assert len(lines) == 1 and "'stiffness.theta' is float32" in lines[0], p.stderr[-3000:]
+
+
+def test_custom_system_without_a_factory_is_a_config_error(tmp_path):
+    rc, _, err = train([*FAST, "system=custom"], tmp_path)
+    assert rc == 2 and "system.factory" in err, err
+
+
+def test_a_truncated_checkpoint_stops_the_resume_with_a_named_error(tmp_path):
+    run = tmp_path / "run"
+    args = [*FAST, "system=pd_cart_closed_form", "tuner.steps=3", "tuner.checkpoint_every=1", f"hydra.run.dir={run}"]
+    rc, _, err = train(args, tmp_path)
+    assert rc == 0, err
+    ck = run / "checkpoint.pt"
+    ck.write_bytes(ck.read_bytes()[: ck.stat().st_size // 2])
+    rc, _, err = train([*args, "resume=true"], tmp_path)
+    assert rc == 4, err
+    assert f"checkpoint error: {ck}: cannot read checkpoint" in err and "Traceback" not in err, err
