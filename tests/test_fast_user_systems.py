@@ -52,13 +52,13 @@ def test_a_setting_changed_after_a_first_rollout_is_traced_again(mutation):
 
 
 class Guarded(nn.Module):
-    """A 1-DOF loop whose force reads ``sqrt(q - 10)`` behind a NaN guard, and whose output holds
-    ``atan(1 / (q * 0))`` (±π/2 with the sign of q, as IEEE gives it)."""
+    """A 1-DOF loop as users write one: ``extra(q)`` enters the force and the second output."""
 
     n_w, n_y, channels, uses_input_rate = 1, 2, {"d": slice(0, 1)}, False
 
-    def __init__(self):
+    def __init__(self, extra):
         super().__init__()
+        self.extra = extra
         self.stiffness = PositiveParameter(30.0, scale=STIFFNESS_SCALE)
 
     @property
@@ -66,26 +66,35 @@ class Guarded(nn.Module):
         return {"k": self.stiffness}
 
     def initial_state(self, batch: int) -> Tensor:
-        return torch.zeros(batch, 2)
+        return torch.tensor([0.05, -1.0]).expand(batch, 2).clone()
 
     def dynamics(self, t, x, w):
         q, qd = x.unbind(-1)
-        v = torch.sqrt(q - 10.0)
-        guard = torch.where(torch.isnan(v), torch.zeros_like(v), v)
-        u = -self.stiffness.value * q - 2.0 * qd + guard + torch.maximum(q, torch.full_like(q, float("nan"))).nan_to_num()
-        return torch.stack([qd, u + w[:, 0]], -1), torch.stack([q, torch.atan(1.0 / (q * 0.0))], -1)
+        e = self.extra(q)
+        u = -self.stiffness.value * q - 2.0 * qd + torch.atan(e)
+        return torch.stack([qd, u + w[:, 0]], -1), torch.stack([q, torch.atan(e)], -1)
 
 
-def test_nan_guards_and_divisions_by_zero_are_those_of_eager():
-    """Before: the guard folded to `x == x` = True, the rollout diverged with 'non-finite state'
-    where eager is finite; `1 / (q * 0)` raised ZeroDivisionError while tracing."""
-    system, sig = Guarded(), signals(4, 1)
-    fast, eager = costs(system, sig, INTEG), costs(system, sig, INTEG, fast=False)
-    assert torch.isfinite(eager).all()
-    torch.testing.assert_close(fast, eager, rtol=1e-12, atol=0)
-    g = [torch.autograd.grad(rollout_costs(system, sig, L2, replace(INTEG, fast=f)).sum(), system.stiffness.theta)[0]
-         for f in (True, False)]
-    torch.testing.assert_close(g[0], g[1], rtol=1e-10, atol=0, equal_nan=True)  # NaN in both: the guard's sqrt
+def nan_guard(q):
+    v = torch.sqrt(q - 10.0)  # NaN everywhere here
+    return torch.where(torch.isnan(v), torch.zeros_like(v), v)
+
+
+def over_zero(q):
+    return 1.0 / (q * 0.0)  # +inf or -inf with the sign of q (q changes sign in these rollouts)
+
+
+@pytest.mark.parametrize("extra", [nan_guard, over_zero], ids=["nan guard", "1 over q times 0"])
+def test_nan_guards_and_divisions_by_zero_run_on_the_fast_path_as_eagerly(extra, capsys):
+    """Before: the guard folded to `x == x` = True and the rollout diverged with 'non-finite
+    state' where eager is finite; `1 / (q * 0)` raised ZeroDivisionError while tracing."""
+    system, sig = Guarded(extra), signals(4, 1)
+    final = [final_state(system, sig, L2, replace(INTEG, fast=f)) for f in (True, False)]
+    assert "does not apply" not in capsys.readouterr().err
+    assert torch.isfinite(final[1]).all()
+    torch.testing.assert_close(final[0], final[1], rtol=1e-12, atol=1e-15)
+    g = [torch.autograd.grad(z.sum(), system.stiffness.theta)[0] for z in final]
+    torch.testing.assert_close(g[0], g[1], rtol=1e-10, atol=0, equal_nan=True)
 
 
 def test_a_float32_system_says_once_why_it_runs_eagerly(capsys):
