@@ -209,3 +209,21 @@ def test_every_operation_has_its_parts(name):
     assert callable(op.fold) and callable(op.c)
     if op.result == "v":
         assert callable(op.vjp) and callable(op.jvp), name
+
+
+@pytest.mark.skipif(__import__("shutil").which("aarch64-linux-gnu-g++") is None or __import__("shutil").which("qemu-aarch64") is None,
+                    reason="needs Debian's g++-aarch64-linux-gnu and qemu-user")
+def test_a_kernel_built_for_aarch64_runs_under_qemu_with_the_same_results(tmp_path):
+    """The portable path on another architecture (experiments/aarch64_kernel.py; its full run, the
+    laparoscopy loop, is in experiments/results/aarch64_kernel.md)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    p = subprocess.run([sys.executable, "-m", "experiments.aarch64_kernel", "--quick", "--out", str(tmp_path / "t.md")],
+                       cwd=root, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    row = next(line for line in (tmp_path / "t.md").read_text().splitlines() if line.startswith("| PD cart"))
+    cost_native, cost_eager, grad_native = (float(x) for x in row.split("|")[4:7])
+    assert cost_native < 1e-12 and cost_eager < 1e-12 and grad_native < 1e-12, row

@@ -144,6 +144,11 @@ def test_a_users_own_system_through_the_custom_group(tmp_path):
     doc = json.loads((tmp_path / "run" / "tuned_params.json").read_text())
     assert doc["config"]["system"] == {"name": "custom", "factory": "user_systems:oscillator", "params": {"k": 30.0}}
     assert set(doc["parameters"]) == {"spring.stiffness", "damper.damping"}
+    from torchvm.deploy import load_system
+    from user_systems import Oscillator
+
+    system, _ = load_system(tmp_path / "run")  # the recorded custom group rebuilds the system
+    assert isinstance(system, Oscillator) and system.tunable["spring.stiffness"].value.dtype == torch.float64
 
 
 def test_a_float32_factory_says_why_the_fast_path_does_not_apply(tmp_path):

@@ -40,7 +40,7 @@ from ..system import scenario_buffers
 from .kernel import SCHEMES, Kernel, compile_kernel
 from .program import Unavailable, trace_rhs
 
-__all__ = ["final_state", "kernel_for", "time_grid", "Unavailable", "GRADIENTS", "why_not"]
+__all__ = ["final_state", "kernel_for", "kernel_inputs", "time_grid", "Unavailable", "GRADIENTS", "why_not"]
 
 #: ``Integrator.gradient`` values: ``"adjoint"`` (reverse mode, stores the step states),
 #: ``"forward"`` (forward sensitivities of every parameter, no storage; parameters only) and
@@ -352,6 +352,15 @@ def _row_constants(system: nn.Module, batch: int, repeats: int) -> Tensor:
     return table
 
 
+def kernel_inputs(system: nn.Module, signals: Sines, integrator, batch: int, thetas: Tensor | None = None,
+                  repeats: int = 1) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """What a kernel integrates besides ``z0``: the time grid ``(N + 1,)``, the parameter rows
+    ``(B, P)`` (``thetas``, or the system's own), the signal rows ``(B, n_sig)`` and the
+    per-scenario rows ``(B, n_rc)``."""
+    return (time_grid(integrator.horizon, integrator.dt), _parameter_rows(system, batch, thetas), _signal_rows(signals),
+            _row_constants(system, batch, repeats))
+
+
 def final_state(system: nn.Module, signals: Sines, metric: Metric, integrator, z0: Tensor,
                 thetas: Tensor | None = None, repeats: int = 1) -> Tensor | None:
     """``z(T)`` (B, n_z) on the fast path, differentiable in the system's parameters (or in
@@ -364,12 +373,10 @@ def final_state(system: nn.Module, signals: Sines, metric: Metric, integrator, z
     kernel = _kernel_or_none(system, signals, metric, integrator, z0)
     if kernel is None:
         return None
-    B = z0.shape[0]
-    grid = time_grid(integrator.horizon, integrator.dt)
-    theta = _parameter_rows(system, B, thetas)
+    grid, theta, sig, rc = kernel_inputs(system, signals, integrator, z0.shape[0], thetas, repeats)
     try:
         return _Rollout.apply(kernel, grid, integrator.bound, gradient_route(integrator.gradient, theta.shape[1]), system,
-                              z0, theta, _signal_rows(signals), _row_constants(system, B, repeats))
+                              z0, theta, sig, rc)
     except _Assumed as exc:
         _assumption_failed(system, str(exc))
         return None
@@ -383,8 +390,7 @@ def states(system: nn.Module, signals: Sines, metric: Metric, integrator, z0: Te
     if kernel is None:
         return None
     B = z0.shape[0]
-    grid = time_grid(integrator.horizon, integrator.dt)
-    theta, sig, rc = _parameter_rows(system, B, None), _signal_rows(signals), _row_constants(system, B, 1)
+    grid, theta, sig, rc = kernel_inputs(system, signals, integrator, B)
     storage = kernel.state_storage(B, grid.shape[0] - 1)
     _, fail, bad = kernel.forward(grid, z0, theta, sig, rc, integrator.bound, storage, torch.get_num_threads())
     try:
