@@ -1,6 +1,6 @@
 """Benchmark (not a test): seconds per optimisation step, eager vs fast path.
 
-    python experiments/benchmarks/tuning_step.py [--quick] [--threads 1] [--device cpu] [--out FILE]
+    python -m experiments.benchmarks.tuning_step [--quick] [--threads 1] [--device cpu] [--out FILE]
 
 One step = rollout of all scenarios + gradient + Adam update, exactly as the tuner does it
 (RK4). Cases:
@@ -8,15 +8,17 @@ One step = rollout of all scenarios + gradient + Adam update, exactly as the tun
 * the laparoscopy loop (paper Sec. VI.B–C) at T = 5 s, dt = 2 ms: the 7 scenarios of Table III,
   and 50 and 500 random scenarios with one RCM each (Sec. VI.C);
 * the PD cart (Sec. VI.A), framework-built and hand-written, at T = 10 s, dt = 4 ms, with 7, 50
-  and 500 sampled sinusoids.
+  and 500 sampled sinusoids;
+* the PD cart with a learned force (``tests/user_systems.py``: an MLP 2-64-64-1, tanh; every
+  weight tuned, 4 419 parameters), same horizon and signals.
 
 Every case runs in its own process (so its peak memory is its own): the fast path once with an
 empty kernel cache (the first step includes tracing and compiling) and once with the cache
 filled; the first and the steady-state step (median of the following ones) are reported with the
 peak resident memory. The eager path is timed at a short horizon and scaled to the full one
 (its cost is linear in the number of steps); that is marked "(scaled)". Ratios are to the
-paper's 0.55 s (7 scenarios) and 3.93 s (50) per step. ``--device cuda`` times the eager path on
-the GPU (the fast path is CPU-only).
+paper's 0.55 s (7 scenarios) and 3.93 s (50) per step, and eager ÷ fast for the steady step.
+``--device cuda`` times the eager path on the GPU (the fast path is CPU-only).
 """
 
 from __future__ import annotations
@@ -33,14 +35,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from experiments.benchmarks.report import emit
+from experiments.common import machine
+
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from report import emit  # noqa: E402
-
-sys.path.insert(0, str(ROOT / "experiments"))
-from common import machine  # noqa: E402
 
 PAPER = {7: 0.55, 50: 3.93}
 
@@ -60,10 +58,11 @@ def build(case: str, count: int, device: str):
             system = laparoscopy_system(scenario_count=count, seed=0, rcm_std=0.05)
             signals = sum_of_sines(count, system.n_w, system.channels, RANGES, generator=torch.Generator().manual_seed(0))
     else:
+        from tests.user_systems import MLPCart
         from torchvm.systems import PDCart
         from torchvm.systems.cart import pd_cart_closed_loop
 
-        system = (PDCart if case == "pd_cart_closed_form" else pd_cart_closed_loop)(50.0, 5.0)
+        system = {"pd_cart_closed_form": PDCart, "pd_cart": pd_cart_closed_loop, "mlp_cart": MLPCart}[case](50.0, 5.0)
         signals = sine_bank(count, 3, generator=torch.Generator().manual_seed(0))
     return system.to(device), signals.to(device=device)
 
@@ -79,7 +78,7 @@ def worker(spec: dict) -> dict:
     torch.set_num_threads(spec["threads"])
     system, signals = build(spec["case"], spec["count"], spec["device"])
     integrator = Integrator(method="rk4", dt=spec["dt"], horizon=spec["horizon"], fast=spec["fast"], gradient=spec["gradient"])
-    thetas = [p.theta for p in system.tunable.values()]
+    thetas = list(system.parameters()) if spec["case"] == "mlp_cart" else [p.theta for p in system.tunable.values()]
     opt = torch.optim.Adam(thetas, lr=1e-3)
     times = []
     for _ in range(spec["steps"]):
@@ -98,7 +97,8 @@ def worker(spec: dict) -> dict:
 
 def run(spec: dict, cache: str) -> dict:
     env = dict(os.environ, TORCHVM_CACHE=cache)
-    p = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)], capture_output=True, text=True, env=env)
+    p = subprocess.run([sys.executable, "-m", "experiments.benchmarks.tuning_step", "--worker", json.dumps(spec)],
+                       capture_output=True, text=True, env=env, cwd=ROOT)
     if p.returncode != 0:
         raise RuntimeError(f"worker {spec} failed:\n{p.stderr[-3000:]}")
     return json.loads(p.stdout.strip().splitlines()[-1])
@@ -112,7 +112,7 @@ def main(argv=None) -> str:
     ap.add_argument("--steps", type=int, default=4, help="steps per case (the first is reported apart)")
     ap.add_argument("--eager-horizon", type=float, default=0.2, help="horizon [s] of the timed eager steps")
     ap.add_argument("--gradient", default="adjoint", choices=["auto", "adjoint", "forward"])
-    ap.add_argument("--cases", nargs="+", default=["laparoscopy", "pd_cart", "pd_cart_closed_form"])
+    ap.add_argument("--cases", nargs="+", default=["laparoscopy", "pd_cart", "pd_cart_closed_form", "mlp_cart"])
     ap.add_argument("--counts", type=int, nargs="+", default=None)
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -125,8 +125,8 @@ def main(argv=None) -> str:
         f"Seconds per optimisation step (rollout + gradient ({args.gradient}) + Adam), RK4; "
         f"{machine()}, {args.threads} thread(s), device {args.device}",
         "",
-        "| system | scenarios | T [s] | path | first step, cold cache | first step, warm cache | steady step | peak memory [MB] | vs paper |",
-        "|---|---:|---:|---|---:|---:|---:|---:|---:|",
+        "| system | scenarios | T [s] | path | first step, cold cache | first step, warm cache | steady step | peak memory [MB] | vs paper | eager ÷ fast |",
+        "|---|---:|---:|---|---:|---:|---:|---:|---:|---:|",
     ]
     warm_cache = tempfile.mkdtemp(prefix="torchvm-bench-")
     for case in args.cases:
@@ -148,11 +148,13 @@ def main(argv=None) -> str:
             note = " (scaled)" if scale != 1 else ""
             rows.append(("eager", eager["times"][0] * scale, None, statistics.median(eager["times"][1:]) * scale,
                          eager["peak_mb"], note))
+            eager_steady = rows[-1][3]
             for path, cold_t, warm_t, steady, peak, note in rows:
                 paper = f"{steady / PAPER[count]:.3f}× of {PAPER[count]} s" if case == "laparoscopy" and count in PAPER else "-"
                 warm_s = "-" if warm_t is None else f"{warm_t:.3f}"
+                ratio = f"{eager_steady / steady:.0f}×" if path == "fast" else "-"
                 lines.append(f"| {case} | {count} | {horizon:g} | {path} | {cold_t:.3f}{note} | {warm_s} | {steady:.3f}{note} | "
-                             f"{peak:.0f} | {paper} |")
+                             f"{peak:.0f} | {paper} | {ratio} |")
             print(lines[-len(rows):][0], flush=True)
     return emit("\n".join(lines) + "\n", args.out)
 

@@ -70,122 +70,114 @@ def _say_once(system: nn.Module, message: str) -> None:
 
 # ------------------------------------------------------------------------------ the digest
 _ATOMS = frozenset({type(None), bool, int, float, complex, str, bytes, slice, torch.dtype, torch.device})
-_CONTAINERS = frozenset({dict, OrderedDict, list, tuple, set, frozenset})
+_EMPTY = frozenset({dict, OrderedDict, list, tuple, set, frozenset})
 
 
-class _Digest:
-    """A digest of an object graph for :func:`_fingerprint` (see the module docstring): its atoms
-    and structure in one list, hashed once, with tensor and array contents hashed as bytes."""
+def _fingerprint(system: nn.Module, metric: Metric, n_terms: int, method: str) -> str:
+    """A digest of everything the traced program depends on besides the parameter values: the
+    atoms and structure of the object graph reachable from ``system`` in one list, hashed once,
+    with the contents of tensors (other than parameters and per-scenario rows) and arrays hashed
+    as bytes (see the module docstring)."""
+    parameters = {id(p) for p in system.parameters()}
+    rows = {id(b) for b in scenario_buffers(system).values()}
+    h = hashlib.sha256()
+    parts: list = [repr(metric), n_terms, method]
+    seen: dict[int, int] = {}
+    keep: list = []  # the objects seen stay alive until the digest is done (ids stay unique)
+    atoms, empty, append = _ATOMS, _EMPTY, parts.append
 
-    def __init__(self, parameters: set[int], rows: set[int]):
-        self.h = hashlib.sha256()
-        self.parameters, self.rows = parameters, rows
-        self.parts: list = []
-        self.seen: dict[int, int] = {}
-        self.keep: list = []  # the objects seen stay alive until the digest is done (ids stay unique)
-
-    def hexdigest(self) -> str:
-        self.h.update(repr(self.parts).encode())
-        return self.h.hexdigest()
-
-    def add(self, obj) -> None:
+    def add(obj) -> None:
         kind = type(obj)
-        if kind in _ATOMS:
-            self.parts.append(obj if kind not in (torch.dtype, torch.device) else str(obj))
+        if kind in atoms:
+            append(obj)
             return
-        if kind in _CONTAINERS and not obj:
-            self.parts.append(kind.__name__)
+        if kind in empty and not obj:
+            append(kind.__name__)
             return
-        if id(obj) in self.seen:
-            self.parts.append(("seen", self.seen[id(obj)]))
+        key = id(obj)
+        if key in seen:
+            append(("seen", seen[key]))
             return
-        self.seen[id(obj)] = len(self.seen)
-        self.keep.append(obj)
-        parts = self.parts
+        seen[key] = len(seen)
+        keep.append(obj)
         if isinstance(obj, Tensor):
-            self.tensor(obj)
-        elif kind in (dict, OrderedDict) or isinstance(obj, Mapping):
-            parts.append((kind.__qualname__, len(obj)))
+            if key in parameters:
+                append(("parameter", obj.shape, obj.dtype, obj.device))
+            elif key in rows:
+                append(("rows", obj.shape[1:], obj.dtype, obj.device))
+            else:
+                append(("tensor", obj.shape, obj.dtype, obj.device))
+                data = obj.detach()
+                if data.device.type != "cpu" or not data.is_contiguous() or data.dtype == torch.bfloat16:
+                    data = data.cpu().contiguous().to(torch.float64 if data.dtype == torch.bfloat16 else data.dtype)
+                h.update(data.numpy())
+        elif isinstance(obj, Mapping):
+            append((kind.__qualname__, len(obj)))
             keys = list(obj)
             keys.sort(key=None if all(type(k) is str for k in keys) else repr)
             for k in keys:
                 v = obj[k]
-                if type(k) in _ATOMS and (type(v) in _ATOMS or (type(v) in _CONTAINERS and not v)):
-                    parts.append((k, v if type(v) in _ATOMS else type(v).__name__))  # the common case, inline
+                if type(k) in atoms and type(v) in atoms:
+                    append((k, v))  # the common case, inline
                 else:
-                    self.add(k)
-                    self.add(v)
-        elif kind in (list, tuple) or isinstance(obj, (list, tuple)):
-            parts.append((kind.__qualname__, len(obj)))
+                    add(k)
+                    add(v)
+        elif isinstance(obj, (list, tuple)):
+            append((kind.__qualname__, len(obj)))
             for x in obj:
-                if type(x) in _ATOMS:
-                    parts.append(x)
+                if type(x) in atoms:
+                    append(x)
                 else:
-                    self.add(x)
+                    add(x)
+        elif isinstance(obj, nn.Module):
+            append(("module", kind.__module__, kind.__qualname__, tuple(obj._parameters)))
+            for k, v in obj.__dict__.items():
+                if k == "_parameters" or (type(v) in empty and not v):
+                    continue
+                append(k)
+                if type(v) in atoms:
+                    append(v)
+                else:
+                    add(v)
         elif isinstance(obj, np.ndarray):
-            parts.append(("ndarray", obj.dtype.str, obj.shape))
-            self.h.update(np.ascontiguousarray(obj).tobytes() if obj.dtype != object else repr(obj.tolist()).encode())
+            append(("ndarray", obj.dtype.str, obj.shape))
+            h.update(np.ascontiguousarray(obj).tobytes() if obj.dtype != object else repr(obj.tolist()).encode())
         elif isinstance(obj, (set, frozenset)):
-            parts.append((kind.__qualname__, sorted(repr(x) for x in obj)))
+            append((kind.__qualname__, sorted(repr(x) for x in obj)))
         elif isinstance(obj, types.FunctionType):
-            self.function(obj)
+            append(("function", obj.__module__, obj.__qualname__))
+            add(obj.__code__)
+            add(obj.__defaults__)
+            add(obj.__kwdefaults__)
+            for cell in obj.__closure__ or ():
+                try:
+                    add(cell.cell_contents)
+                except ValueError:  # an empty cell
+                    append("empty cell")
         elif isinstance(obj, types.MethodType):
-            parts.append("method")
-            self.add(obj.__func__)
-            self.add(obj.__self__)
+            append("method")
+            add(obj.__func__)
+            add(obj.__self__)
         elif isinstance(obj, types.CodeType):
-            self.code(obj)
+            append(("code", obj.co_qualname, obj.co_names, obj.co_code))
+            for const in obj.co_consts:
+                add(const)
         elif isinstance(obj, (type, types.ModuleType, types.BuiltinFunctionType)):
-            parts.append((kind.__name__, getattr(obj, "__qualname__", getattr(obj, "__name__", ""))))
+            append((kind.__name__, getattr(obj, "__qualname__", getattr(obj, "__name__", ""))))
         else:
-            parts.append(("object", kind.__module__, kind.__qualname__))
+            append(("object", kind.__module__, kind.__qualname__))
             state = getattr(obj, "__dict__", None)
-            if isinstance(obj, nn.Module):
-                parts.append(tuple(obj._parameters))
-                state = {k: v for k, v in state.items() if k != "_parameters"}
             if state is not None:
-                self.add(state)
+                add(state)
             slots = getattr(kind, "__slots__", ())
             for slot in (slots,) if isinstance(slots, str) else slots:
-                self.add(getattr(obj, slot, None))
+                add(getattr(obj, slot, None))
             if state is None and not slots:
-                parts.append(repr(obj))
+                append(repr(obj))
 
-    def tensor(self, t: Tensor) -> None:
-        if id(t) in self.parameters:
-            self.parts.append(("parameter", tuple(t.shape), str(t.dtype), str(t.device)))
-        elif id(t) in self.rows:
-            self.parts.append(("rows", tuple(t.shape[1:]), str(t.dtype), str(t.device)))
-        else:
-            self.parts.append(("tensor", tuple(t.shape), str(t.dtype), str(t.device)))
-            data = t.detach().cpu().contiguous()
-            self.h.update(data.numpy().tobytes() if data.dtype != torch.bfloat16 else repr(data.tolist()).encode())
-
-    def code(self, c: types.CodeType) -> None:
-        self.parts.append(("code", c.co_qualname, c.co_names, c.co_code))
-        for const in c.co_consts:
-            self.add(const)
-
-    def function(self, f: types.FunctionType) -> None:
-        self.parts.append(("function", f.__module__, f.__qualname__))
-        self.code(f.__code__)
-        self.add(f.__defaults__)
-        self.add(f.__kwdefaults__)
-        for cell in f.__closure__ or ():
-            try:
-                self.add(cell.cell_contents)
-            except ValueError:  # an empty cell
-                self.parts.append("empty cell")
-
-
-def _fingerprint(system: nn.Module, metric: Metric, n_terms: int, method: str) -> str:
-    """A digest of everything the traced program depends on besides the parameter values."""
-    parameters = {id(p) for p in system.parameters()}
-    rows = {id(b) for b in scenario_buffers(system).values()}
-    d = _Digest(parameters, rows)
-    d.add((repr(metric), n_terms, method))
-    d.add(system)
-    return d.hexdigest()
+    add(system)
+    h.update(repr(parts).encode())
+    return h.hexdigest()
 
 
 def kernel_for(system: nn.Module, metric: Metric, n_terms: int, method: str, n_x: int) -> Kernel:
