@@ -32,6 +32,8 @@ __all__ = ["Source", "Output", "literal", "write_function", "head"]
 PRELUDE = Path(__file__).with_name("prelude.h")
 #: Runs of this many consecutive outputs of one dense product are written as a loop.
 _LOOP_MIN = 8
+#: Columns of a dense product computed together, one register accumulator each.
+_BLOCK = 8
 
 
 class Source:
@@ -174,9 +176,8 @@ class _Writer:
         return None
 
     def gemm(self, n: Node) -> str:
-        """A dense product: row by row, ``out[i, :] = a[i, 0] b[0, :]`` then ``+= a[i, l] b[l, :]``
-        for l = 1 … k - 1 (each output summed in the order of l, independent adds in the inner
-        loop). An outer product (k = 1) that only feeds an accumulating output adds into it. An
+        """A dense product (:meth:`_gemm_loops`). An outer product (k = 1) that only feeds an
+        accumulating output adds into it. An
         operand read from an input array with a uniform copy (the parameters, when every scenario
         of the block has the same) is read from that copy when there is one: one double per entry
         instead of one per lane, so a weight matrix stays in the L1 cache."""
@@ -187,7 +188,7 @@ class _Writer:
         b, ub, nb = self._operand(n.args[m * k :], k, nn, label + "b")
         if n.idx in self.fused:
             array, offset = self.fused[n.idx]
-            out = f"{array} + {offset}"
+            out = f"({array} + {offset})"
         else:
             out = self._scratch(label, m * nn)
         variants = [(a, b)]
@@ -201,14 +202,28 @@ class _Writer:
         return out
 
     def _gemm_loops(self, a, b, m: int, k: int, nn: int, out: str, accumulate: bool) -> None:
-        with self.src.block(f"for (int i = 0; i < {m}; i++)"):
-            self.src.line(f"V* const row = {out} + i * {nn};")
-            self.src.line(f"const V a0 = {a('i', '0')};")
-            self.src.line(f"for (int j = 0; j < {nn}; j++) row[j] {'+=' if accumulate else '='} a0 * {b('0', 'j')};")
-            if k > 1:
-                with self.src.block(f"for (int l = 1; l < {k}; l++)"):
-                    self.src.line(f"const V al = {a('i', 'l')};")
-                    self.src.line(f"for (int j = 0; j < {nn}; j++) row[j] += al * {b('l', 'j')};")
+        """``out[i, j] (+)= Σ_l a[i, l] b[l, j]``, each sum in the order of l; the columns in
+        blocks of ``_BLOCK`` accumulators held in registers (independent chains of adds)."""
+        src, w = self.src, _BLOCK
+        assign = "+=" if accumulate else "="
+        with src.block(f"for (int i = 0; i < {m}; i++)"):
+            if nn >= w:
+                with src.block(f"for (int j = 0; j + {w} <= {nn}; j += {w})"):
+                    src.line(f"const V a0 = {a('i', '0')};")
+                    src.line("V " + ", ".join(f"c{r} = a0 * {b('0', f'(j + {r})')}" for r in range(w)) + ";")
+                    if k > 1:
+                        with src.block(f"for (int l = 1; l < {k}; l++)"):
+                            src.line(f"const V al = {a('i', 'l')};")
+                            for r in range(w):
+                                src.line(f"c{r} += al * {b('l', f'(j + {r})')};")
+                    for r in range(w):
+                        src.line(f"{out}[i * {nn} + j + {r}] {assign} c{r};")
+            if nn % w:
+                with src.block(f"for (int j = {nn - nn % w}; j < {nn}; j++)"):
+                    src.line(f"V c = {a('i', '0')} * {b('0', 'j')};")
+                    if k > 1:
+                        src.line(f"for (int l = 1; l < {k}; l++) c += {a('i', 'l')} * {b('l', 'j')};")
+                    src.line(f"{out}[i * {nn} + j] {assign} c;")
 
     def outputs(self, outputs: Sequence[Output]) -> None:
         i = 0
