@@ -16,6 +16,7 @@ import torch
 from torch import Tensor, nn
 
 from torchvm.components import DAMPING_SCALE, STIFFNESS_SCALE, PositiveParameter
+from torchvm.systems import PDCart
 
 
 class Saturation(nn.Module):
@@ -71,43 +72,25 @@ def float32_oscillator(k: float = 20.0, b: float = 2.0) -> Oscillator:
     return Oscillator(k, b, dtype=torch.float32)
 
 
-class MLPCart(nn.Module):
+class MLPCart(PDCart):
     """The PD cart of paper Sec. VI.A with a learned force ``u_nn = 10 MLP(q + n_q, q̇ + n_q')``
-    (2 → 64 → 64 → 1, tanh): ``m q̈ = -k (q + n_q) - b (q̇ + n_q') + u_nn + d``; ``w = (w1, w2, w3)``
-    scaled by ``(0.01, 0.1, 5)``, ``y = (100 q, u)``."""
-
-    n_w = 3
-    n_y = 2
-    channels = {"n_q": slice(0, 1), "n_qd": slice(1, 2), "d": slice(2, 3)}
-    uses_input_rate = False
+    (2 → 64 → 64 → 1, tanh): ``m q̈ = -k (q + n_q) - b (q̇ + n_q') + u_nn + d``, ``y = (100 q, u)``."""
 
     def __init__(self, k: float = 50.0, b: float = 5.0, hidden: int = 64, seed: int = 0):
-        super().__init__()
-        self.stiffness = PositiveParameter(k, scale=STIFFNESS_SCALE, unit="N/m", name="k")
-        self.damping = PositiveParameter(b, scale=DAMPING_SCALE, unit="N*s/m", name="b")
-        dtype = self.stiffness.theta.dtype
+        super().__init__(k, b)
         g = torch.Generator().manual_seed(seed)
         self.policy = nn.Sequential(nn.Linear(2, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(), nn.Linear(hidden, 1))
         with torch.no_grad():
             for p in self.policy.parameters():
                 p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype) / p.shape[-1] ** 0.5)
-        self.policy.to(dtype)
-        self.register_buffer("input_weights", torch.tensor([0.01, 0.1, 5.0], dtype=dtype))
-        self.register_buffer("output_weights", torch.tensor([100.0, 1.0], dtype=dtype))
-
-    @property
-    def tunable(self) -> dict[str, PositiveParameter]:
-        return {"spring.stiffness": self.stiffness, "damper.damping": self.damping}
-
-    def initial_state(self, batch: int) -> Tensor:
-        return self.input_weights.new_zeros(batch, 2)
+        self.policy.to(self.input_weights.dtype)
 
     def dynamics(self, t: Tensor, x: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
         n_q, n_qd, d = (w * self.input_weights).unbind(-1)
         q, qd = x.unbind(-1)
         learned = 10.0 * self.policy(torch.stack([q + n_q, qd + n_qd], -1))[:, 0]
         u = -self.stiffness.value * (q + n_q) - self.damping.value * (qd + n_qd) + learned
-        return torch.stack([qd, u + d], -1), torch.stack([q, u], -1) * self.output_weights
+        return torch.stack([qd, (u + d) / self.mass], -1), torch.stack([q, u], -1) * self.output_weights
 
 
 def mlp_cart(k: float = 50.0, b: float = 5.0, hidden: int = 64, seed: int = 0) -> MLPCart:

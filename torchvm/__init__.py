@@ -53,6 +53,7 @@ from .rigid import (
     read_urdf,
     rnea,
 )
+from .errors import CheckpointError
 from .rollout import DivergenceError, Integrator, rollout_costs
 from .signals import Sines
 from .structures import Body, rigid_tree
@@ -62,7 +63,7 @@ __version__ = "0.2.0"
 
 __all__ = [
     "AxisPointNearest", "Body", "BodyInertias", "BodyKinematics", "Channel", "ClosedLoop", "ClosedLoopSystem",
-    "ContactSpring", "Controller", "DEFAULT_GRAVITY", "Difference", "DivergenceError", "Inertial", "Integrator",
+    "CheckpointError", "ContactSpring", "Controller", "DEFAULT_GRAVITY", "Difference", "DivergenceError", "Inertial", "Integrator",
     "Joint", "LinearDamper", "LinearInerter", "LinearSpring", "LocalisedDamper", "Metric", "Output",
     "PositiveParameter", "PowerSpring", "Projection", "RCMError", "Reference", "RigidBodyModel", "RobotJoints",
     "RobotPoint", "Sines", "StructureJoints", "StructurePoint", "TanhDamper", "TanhSpring", "UrdfError",

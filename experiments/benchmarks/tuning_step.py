@@ -37,6 +37,7 @@ from pathlib import Path
 
 from experiments.benchmarks.report import emit
 from experiments.common import machine
+from torchvm.fast.rollout import GRADIENTS
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -111,7 +112,7 @@ def main(argv=None) -> str:
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--steps", type=int, default=4, help="steps per case (the first is reported apart)")
     ap.add_argument("--eager-horizon", type=float, default=0.2, help="horizon [s] of the timed eager steps")
-    ap.add_argument("--gradient", default="adjoint", choices=["auto", "adjoint", "forward"])
+    ap.add_argument("--gradient", default="adjoint", choices=GRADIENTS)
     ap.add_argument("--cases", nargs="+", default=["laparoscopy", "pd_cart", "pd_cart_closed_form", "mlp_cart"])
     ap.add_argument("--counts", type=int, nargs="+", default=None)
     ap.add_argument("--out", type=Path, default=None)

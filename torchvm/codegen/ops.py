@@ -239,22 +239,18 @@ def _lt_simplify(p, args, prm):
     return False if p.key(args[0]) == p.key(args[1]) else None
 
 
-def _and_simplify(p, args, prm):
-    a, b = args
-    if not _is_node(a):
-        a, b = b, a
-    if not _is_node(b):
-        return a if b else False
-    return a if a is b else None
+def _logic_simplify(identity: bool):
+    """``and`` (identity True, absorbing False) and ``or`` (identity False, absorbing True)."""
 
+    def simplify(p, args, prm):
+        a, b = args
+        if not _is_node(a):
+            a, b = b, a
+        if not _is_node(b):
+            return a if b == identity else b
+        return a if a is b else None
 
-def _or_simplify(p, args, prm):
-    a, b = args
-    if not _is_node(a):
-        a, b = b, a
-    if not _is_node(b):
-        return True if b else a
-    return a if a is b else None
+    return simplify
 
 
 def _not_simplify(p, args, prm):
@@ -587,8 +583,8 @@ _OPS: list[Op] = [
     Op("lt", "vv", "m", lambda a, b: a < b, _binary("<"), simplify=_lt_simplify, torch=torch.lt),
     Op("le", "vv", "m", lambda a, b: a <= b, _binary("<="), torch=torch.le),
     Op("eq", "vv", "m", lambda a, b: a == b, _binary("=="), commutative=True, torch=torch.eq),
-    Op("and", "mm", "m", lambda a, b: a and b, _binary("&"), simplify=_and_simplify, commutative=True),
-    Op("or", "mm", "m", lambda a, b: a or b, _binary("|"), simplify=_or_simplify, commutative=True),
+    Op("and", "mm", "m", lambda a, b: a and b, _binary("&"), simplify=_logic_simplify(True), commutative=True),
+    Op("or", "mm", "m", lambda a, b: a or b, _binary("|"), simplify=_logic_simplify(False), commutative=True),
     Op("not", "m", "m", lambda a: not a, lambda a, prm: f"(~{a[0]})", simplify=_not_simplify),
     Op("gemm", "v*", "a", _no_fold, None, _gemm_vjp, _gemm_jvp, statement=_gemm_statement),
     Op("elem", "a", "v", _no_fold, None),

@@ -92,6 +92,19 @@ inline const double* uniform_row(const double* th, int64_t B, int64_t b0) {
   return th + b0 * NP;
 }
 
+// Loads a block's scenarios (initial states, parameters, signals, per-scenario rows) and clears its
+// divergence steps and condition flags; returns the parameter row its scenarios share, or null.
+inline const double* start_block(int64_t B, int64_t b0, const double* z0, const double* th, const double* sg,
+                                 const double* rc, V* z, V* thv, V* sgv, V* rcv, int64_t* failv, M* okacc) {
+  for (int l = 0; l < LANES; l++) failv[l] = -1;
+  for (int c = 0; c < NC; c++) okacc[c] = MTRUE;
+  load(z0, B, b0, NZ, z);
+  load(th, B, b0, NP, thv);
+  load(sg, B, b0, NS, sgv);
+  load(rc, B, b0, NR, rcv);
+  return uniform_row(th, B, b0);
+}
+
 // Consecutive arrays carved out of one heap allocation.
 struct Arena {
   std::vector<V> mem;
@@ -120,13 +133,7 @@ extern "C" void tvm_forward(int64_t B, int64_t N, const double* grid, const doub
     for (int64_t blk = 0; blk < nblk; blk++) {
       const int64_t b0 = blk * LANES;
       int64_t failv[LANES];
-      for (int l = 0; l < LANES; l++) failv[l] = -1;
-      for (int c = 0; c < NC; c++) okacc[c] = MTRUE;
-      load(z0, B, b0, NZ, z);
-      load(th, B, b0, NP, thv);
-      load(sg, B, b0, NS, sgv);
-      load(rc, B, b0, NR, rcv);
-      const double* thu = uniform_row(th, B, b0);
+      const double* thu = start_block(B, b0, z0, th, sg, rc, z, thv, sgv, rcv, failv, okacc.data());
       for (int64_t s = 0; s <= N; s++) {
         if (states) std::memcpy(states + (s * nblk + blk) * NZ * LANES, z, sizeof(V) * NZ);
         if (check(z, bound, s, B, b0, failv) || s == N) break;
@@ -210,13 +217,7 @@ extern "C" void tvm_forward_sensitivity(int64_t B, int64_t N, const double* grid
     for (int64_t blk = 0; blk < nblk; blk++) {
       const int64_t b0 = blk * LANES;
       int64_t failv[LANES];
-      for (int l = 0; l < LANES; l++) failv[l] = -1;
-      for (int c = 0; c < NC; c++) okacc[c] = MTRUE;
-      load(z0, B, b0, NZ, z);
-      load(th, B, b0, NP, thv);
-      load(sg, B, b0, NS, sgv);
-      load(rc, B, b0, NR, rcv);
-      const double* thu = uniform_row(th, B, b0);
+      const double* thu = start_block(B, b0, z0, th, sg, rc, z, thv, sgv, rcv, failv, okacc.data());
       for (int j = 0; j < NZP; j++) S[j] = C(0.0);
       for (int64_t s = 0; s <= N; s++) {
         if (check(z, bound, s, B, b0, failv) || s == N) break;
