@@ -4,14 +4,13 @@ import math
 
 import pytest
 import torch
-from torch import nn
 
-from torchvm.components import PositiveParameter
 from torchvm.metrics import Metric
 from torchvm.minimax import SolverSettings, certificate, minimize_max
 from torchvm.rollout import Integrator
 from torchvm.signals import Sines
 from torchvm.tuning import TunerSettings, tune
+from user_systems import ScalarLoop
 
 TIGHT = SolverSettings(iterations=200, tolerance=1e-9)
 
@@ -95,26 +94,13 @@ def test_certificate_is_the_smallest_convex_combination():
     assert cert.measure == pytest.approx(math.sqrt(0.5), abs=1e-8)
 
 
-class NoiseOrDisturbance(nn.Module):
+def NoiseOrDisturbance(k: float):
     """A 1-DOF loop with the paper's trade-off in closed form: ``ẋ = −k (x + n) + d``, ``y = x``.
 
     For the same sinusoid as disturbance (scenario 0) or as measurement noise (scenario 1), linearity
     gives ``x_n = −k x_d`` at every RK4 stage, so ``J_n = k J_d`` exactly: the min–max point is
     ``k = 1`` (θ = 0), where the two costs cross, for any horizon and step."""
-
-    n_w, n_y = 2, 1
-    channels = {"d": slice(0, 1), "n": slice(1, 2)}
-    uses_input_rate = False
-
-    def __init__(self, k: float):
-        super().__init__()
-        self.tunable = nn.ModuleDict({"k": PositiveParameter(k, name="gain")})
-
-    def initial_state(self, batch):
-        return torch.zeros(batch, 1, dtype=torch.float64)
-
-    def dynamics(self, t, x, w):
-        return -self.tunable["k"].value * (x + w[:, 1:2]) + w[:, 0:1], x
+    return ScalarLoop(k, lambda k, x, w, c: -k * (x + w[:, 1:2]) + w[:, 0:1], n_w=2, name="k")
 
 
 def crossing_scenarios(omega: float = 2.0) -> Sines:

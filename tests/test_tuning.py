@@ -2,13 +2,13 @@ import math
 
 import pytest
 import torch
-from torch import nn
 
 import torchvm.tuning as tuning
 from torchvm.metrics import Metric
 from torchvm.rollout import DivergenceError, Integrator, rollout_costs
 from torchvm.signals import Sines, random_sine_parameters, sine_bank, sines_from_parameters
 from torchvm.systems import PDCart
+from user_systems import ScalarLoop
 from torchvm.tuning import (
     AdversarySettings,
     TunerSettings,
@@ -108,28 +108,9 @@ def test_adaptive_solver_agrees_with_rk4():
 # ---------------------------------------------------------------------------- divergence
 
 
-class Unstable(nn.Module):
-    """x' = 5 x + w: only excited scenarios leave the origin (and grow like exp(5 t))."""
-
-    n_w, n_y = 1, 1
-    channels = {"w": slice(0, 1)}
-    uses_input_rate = False
-
-    def __init__(self):
-        super().__init__()
-        self.tunable = nn.ModuleDict({"a": tuning_positive(1.0)})
-
-    def initial_state(self, batch):
-        return torch.zeros(batch, 1, dtype=torch.float64)
-
-    def dynamics(self, t, x, w):
-        return self.tunable["a"].value * 5 * x + w, x
-
-
-def tuning_positive(v):
-    from torchvm.components import PositiveParameter
-
-    return PositiveParameter(v, name="a")
+def Unstable():
+    """x' = 5 a x + w: only excited scenarios leave the origin (and grow like exp(5 t))."""
+    return ScalarLoop(1.0, lambda a, x, w, c: a * 5 * x + w)
 
 
 def test_divergence_names_scenario_and_time():
@@ -143,14 +124,11 @@ def test_divergence_names_scenario_and_time():
 
 
 def test_non_finite_state_is_divergence():
-    class NaNSystem(Unstable):
-        def dynamics(self, t, x, w):
-            return x * float("nan") + w, x
-
+    nan_system = ScalarLoop(1.0, lambda a, x, w, c: x * float("nan") + w)
     sig = bank(2)
     sig = Sines(sig.amplitude[:, :, :1], sig.frequency, sig.phase)
     with pytest.raises(DivergenceError, match="non-finite"):
-        rollout_costs(NaNSystem(), sig, Metric(), SHORT)
+        rollout_costs(nan_system, sig, Metric(), SHORT)
 
 
 # -------------------------------------------------------------------------- tuner pieces
@@ -346,7 +324,7 @@ def test_sqp_certifies_its_point_and_reports_every_start():
     settings = TunerSettings(steps=60, starts=3, tolerance=1e-7)
     res = tune(system, bank(), Metric(), TINY, settings, seed=2, progress=False)
     assert res.certificate["converged"] and res.certificate["measure"] <= 1e-7
-    assert res.stop_reason.startswith("converged") and f"of 3" in res.stop_reason
+    assert res.stop_reason.startswith("converged") and "of 3" in res.stop_reason
     assert [s["start"] for s in res.starts] == [0, 1, 2]
     best = min(res.starts, key=lambda s: s["objective"])
     assert res.certificate["start"] == best["start"] and res.cost == pytest.approx(best["worst_cost"], rel=1e-12)
@@ -376,22 +354,9 @@ def test_sqp_starts_are_drawn_within_the_limits():
     assert bool(((b[1:] >= 0.5 - 1e-9) & (b[1:] <= 50.0 + 1e-9)).all())  # two decades around 5 (no limit)
 
 
-class Stiff(nn.Module):
+def Stiff(a):
     """``ẋ = −a x + w``: the gain falls as ``a`` grows, and RK4 at dt = 0.1 s is unstable for a > 27.85."""
-
-    n_w, n_y = 1, 1
-    channels = {"w": slice(0, 1)}
-    uses_input_rate = False
-
-    def __init__(self, a):
-        super().__init__()
-        self.tunable = nn.ModuleDict({"a": tuning_positive(a)})
-
-    def initial_state(self, batch):
-        return torch.zeros(batch, 1, dtype=torch.float64)
-
-    def dynamics(self, t, x, w):
-        return -self.tunable["a"].value * x + w, x
+    return ScalarLoop(a, lambda a, x, w, c: -a * x + w)
 
 
 def one_sine(n=1):
@@ -488,33 +453,13 @@ def test_interrupted_sqp_run_resumes_to_identical_result(tmp_path, monkeypatch, 
 # ------------------------------------------------------------------------ the robust loop
 
 
-class Offsets(nn.Module):
-    """A 1-DOF loop with per-scenario data ``c_b`` (B, 1), as the laparoscopy loop has its RCMs:
-    ``ẋ = −k x + w + c_b``, ``y = x``."""
-
-    n_w, n_y = 1, 1
-    channels = {"w": slice(0, 1)}
-    uses_input_rate = False
-
-    def __init__(self, offsets):
-        super().__init__()
-        from torchvm.system import register_scenario_buffer
-
-        self.tunable = nn.ModuleDict({"k": tuning_positive(2.0)})
-        register_scenario_buffer(self, "c", torch.as_tensor(offsets, dtype=torch.float64).reshape(-1, 1))
-
-    def initial_state(self, batch):
-        return torch.zeros(batch, 1, dtype=torch.float64)
-
-    def dynamics(self, t, x, w):
-        return -self.tunable["k"].value * x + w + self.c, x
-
-
 def offset_problem(n, seed):
     g = torch.Generator().manual_seed(seed)
     c = torch.rand(n, generator=g, dtype=torch.float64) * 0.5
     f = torch.rand(n, 1, generator=g, dtype=torch.float64) * 3 + 0.5
-    return Offsets(c), Sines(torch.ones(n, 1, 1, dtype=torch.float64), f, torch.zeros_like(f))
+    # ẋ = −k x + w + c_b, y = x: per-scenario data c_b, as the laparoscopy loop has its RCMs
+    system = ScalarLoop(2.0, lambda k, x, w, c: -k * x + w + c, name="k", rows=c)
+    return system, Sines(torch.ones(n, 1, 1, dtype=torch.float64), f, torch.zeros_like(f))
 
 
 ROBUST = TunerSettings(steps=30, checkpoint_every=2, limits={"k": 20.0},
@@ -561,23 +506,10 @@ def test_interrupted_robust_run_resumes_to_identical_result(tmp_path, monkeypatc
     assert strip(res.history) == strip(ref.history)
 
 
-class LagPlusFeedthrough(nn.Module):
+def LagPlusFeedthrough():
     """``ẋ = −x + w_1``, ``y = x + w_2``: at 1 rad/s ``G = [(1 − j)/2, 1]``, whose gain over complex
     directions is √1.5 = 1.2247, over real ones (one phase for both channels) only 1.1441."""
-
-    n_w, n_y = 2, 1
-    channels = {"w": slice(0, 2)}
-    uses_input_rate = False
-
-    def __init__(self):
-        super().__init__()
-        self.tunable = nn.ModuleDict({"a": tuning_positive(1.0)})
-
-    def initial_state(self, batch):
-        return torch.zeros(batch, 1, dtype=torch.float64)
-
-    def dynamics(self, t, x, w):
-        return -self.tunable["a"].value * x + w[:, :1], x + w[:, 1:]
+    return ScalarLoop(1.0, lambda a, x, w, c: -a * x + w[:, :1], lambda x, w: x + w[:, 1:], n_w=2)
 
 
 def test_adversary_with_phases_finds_the_complex_worst_direction():

@@ -95,3 +95,28 @@ class MLPCart(PDCart):
 
 def mlp_cart(k: float = 50.0, b: float = 5.0, hidden: int = 64, seed: int = 0) -> MLPCart:
     return MLPCart(k, b, hidden, seed)
+
+
+class ScalarLoop(nn.Module):
+    """A one-state loop written against the protocol: ``ẋ = rhs(a, x, w, c)``, ``y = out(x, w)``,
+    with one tuned positive parameter ``a`` (``tunable`` name ``name``) and optional per-scenario
+    data ``c`` (B, 1) (as the laparoscopy loop has its RCMs; ``None``: none)."""
+
+    uses_input_rate = False
+
+    def __init__(self, a: float, rhs, out=lambda x, w: x, n_w: int = 1, n_y: int = 1, name: str = "a", rows=None):
+        super().__init__()
+        from torchvm.system import register_scenario_buffer
+
+        self.n_w, self.n_y = n_w, n_y
+        self.channels = {"w": slice(0, n_w)}
+        self.tunable = nn.ModuleDict({name: PositiveParameter(a, name=name)})
+        self.name, self.rhs, self.out = name, rhs, out
+        if rows is not None:
+            register_scenario_buffer(self, "c", torch.as_tensor(rows, dtype=torch.float64).reshape(-1, 1))
+
+    def initial_state(self, batch: int) -> Tensor:
+        return torch.zeros(batch, 1, dtype=torch.float64)
+
+    def dynamics(self, t: Tensor, x: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+        return self.rhs(self.tunable[self.name].value, x, w, getattr(self, "c", None)), self.out(x, w)

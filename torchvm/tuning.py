@@ -33,7 +33,7 @@ import io
 import math
 import os
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -620,7 +620,7 @@ class _Run:
         simulates its shard of the scenarios; the results are gathered, so every rank solves the
         same QPs); the log-sum-exp max makes them one smooth piece ``(M, 1)``."""
         st = self.state
-        B, (rank, size) = st.signals.batch, distributed.world()
+        B, size = st.signals.batch, distributed.world()[1]
         if size == 1:
             J, G = scenario_gradients(self.system, st.signals, self.metric, self.integrator, X)
         else:
