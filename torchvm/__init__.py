@@ -7,6 +7,8 @@ contracts between the layers.
 from .closed_loop import Channel, ClosedLoop, Output
 from .components import (
     ContactSpring,
+    LearnedDamper,
+    LearnedSpring,
     LinearDamper,
     LinearInerter,
     LinearSpring,
@@ -15,6 +17,7 @@ from .components import (
     PowerSpring,
     TanhDamper,
     TanhSpring,
+    WeightParameter,
 )
 from .controller import Controller
 from .coordinates import (
@@ -54,7 +57,7 @@ from .rigid import (
     read_urdf,
     rnea,
 )
-from .errors import CheckpointError
+from .errors import CheckpointError, WeightFileError
 from .rollout import DivergenceError, Integrator, rollout_costs
 from .signals import Sines
 from .structures import Body, rigid_tree
@@ -65,10 +68,10 @@ __version__ = "0.2.0"
 __all__ = [
     "AxisPointNearest", "Body", "BodyInertias", "BodyKinematics", "Channel", "ClosedLoop", "ClosedLoopSystem",
     "CheckpointError", "ContactSpring", "Controller", "DEFAULT_GRAVITY", "Difference", "DivergenceError", "Inertial", "Integrator",
-    "Joint", "LinearDamper", "LinearInerter", "LinearSpring", "LocalisedDamper", "Metric", "Output",
+    "Joint", "LearnedDamper", "LearnedSpring", "LinearDamper", "LinearInerter", "LinearSpring", "LocalisedDamper", "Metric", "Output",
     "PositiveParameter", "PowerSpring", "Projection", "RCMError", "Reference", "RigidBodyModel", "RobotJoints",
     "RobotPoint", "Sines", "StructureJoints", "StructurePoint", "TanhDamper", "TanhSpring", "UrdfError",
-    "UrdfWarning", "WorldPoint", "body_kinematics", "build_model", "check_system", "crba", "forward_dynamics",
+    "UrdfWarning", "WeightFileError", "WeightParameter", "WorldPoint", "body_kinematics", "build_model", "check_system", "crba", "forward_dynamics",
     "forward_kinematics", "gravity_torque", "kinetic_energy", "link_pose", "load_robot", "point_jacobian",
     "point_position", "potential_energy", "read_urdf", "rigid_tree", "rnea", "rollout_costs",
 ]

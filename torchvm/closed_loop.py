@@ -23,7 +23,7 @@ from typing import Mapping, Sequence
 import torch
 from torch import Tensor, nn
 
-from .components import PositiveParameter
+from .components import PositiveParameter, WeightParameter
 from .controller import Controller
 from .coordinates import Coordinate, MechanismState, mechanism_state
 from .rigid.dynamics import forward_dynamics, kinetic_energy
@@ -89,7 +89,7 @@ class ClosedLoop(nn.Module):
             they enter the storage and the dissipation.
 
     Attributes: ``n_w``, ``n_y``, ``channels`` (name → slice of w), ``outputs_slices``,
-    ``tunable`` (``{name: PositiveParameter}``, a view of the controller's parameters),
+    ``tunable`` (``{name: PositiveParameter or WeightParameter}``, a view of the controller's parameters),
     ``uses_input_rate``, ``n_r``, ``n_c``.
     """
 
@@ -174,7 +174,7 @@ class ClosedLoop(nn.Module):
         self._tunable_names = tuple(names)
 
     @property
-    def tunable(self) -> dict[str, PositiveParameter]:
+    def tunable(self) -> dict[str, PositiveParameter | WeightParameter]:
         """The tuned parameters by name (a view: the modules live in the controller)."""
         available = self.controller.parameters_by_name()
         return {n: available[n] for n in self._tunable_names}
@@ -346,7 +346,7 @@ class EnergyAudit(nn.Module):
         self.n_w, self.n_y, self.channels, self.uses_input_rate = loop.n_w, loop.n_y, loop.channels, loop.uses_input_rate
 
     @property
-    def tunable(self) -> dict[str, PositiveParameter]:
+    def tunable(self) -> dict[str, PositiveParameter | WeightParameter]:
         return self.loop.tunable
 
     def initial_state(self, batch: int) -> Tensor:

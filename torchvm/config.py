@@ -22,7 +22,7 @@ from torchvm.metrics import Metric
 from torchvm.rollout import Integrator
 from torchvm.signals import Sines
 from torchvm.system import check_system, join_scenarios, scenario_buffers
-from torchvm.tuning import AdversarySettings, RobustSettings, TunerSettings
+from torchvm.tuning import AdversarySettings, RobustSettings, TunerSettings, check_parameter_names
 
 __all__ = [
     "ConfigError",
@@ -349,7 +349,7 @@ def parse_config(d: Mapping[str, Any]) -> Config:
         {"kind": str, "method": str, "lr": float, "steps": int, "max": str, "temperature": float, "limits": _limits,
          "limit_weight": float, "bounds": _bounds, "checkpoint_every": int, "adversary": _adversary,
          "tolerance": float, "starts": int, "halve_every": int, "start_decades": float, "radius": float, "active_radius": _optional_float,
-         "heldout": int, "robust": _robust},
+         "heldout": int, "robust": _robust, "weight_decay": float, "hessian": str, "memory": int, "dense_max": int},
     )
     kwargs = {k: _convert(k, d[k], kind) for k, kind in top.items() if k in d}
     if "name" not in kwargs:
@@ -429,13 +429,14 @@ def build_metric(cfg: MetricConfig, system: nn.Module) -> Metric:
 
 
 def check_against_system(cfg: Config, system: nn.Module) -> None:
-    """Cross-checks needing the system: names in ``tuner.limits`` must be tunable parameters; a
+    """Cross-checks needing the system: names in ``tuner.limits`` and ``tuner.bounds`` must be tunable
+    physical parameters (not weight tensors); a
     system with per-scenario data needs exactly ``scenarios.count`` scenarios (so not the
     adversarial tuner, which adds scenarios)."""
-    for key in ("limits", "bounds"):
-        for name in getattr(cfg.tuner, key):
-            if name not in system.tunable:
-                raise ConfigError(f"tuner.{key}.{name}: unknown parameter (tunable: {', '.join(system.tunable)})")
+    try:
+        check_parameter_names(system.tunable, cfg.tuner)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     rows = scenario_buffers(system)
     if rows:
         if cfg.tuner.kind == "adversarial":

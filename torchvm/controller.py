@@ -22,7 +22,7 @@ from typing import Mapping
 import torch
 from torch import Tensor, nn
 
-from .components import Damper, Inerter, PositiveParameter, Spring
+from .components import Damper, Inerter, PositiveParameter, Spring, WeightParameter
 from .coordinates import Coordinate, CoordinateValue, Difference, MechanismState, StructurePoint, WorldPoint
 from .rigid.dynamics import BodyInertias, crba, gravity_torque
 from .rigid.model import RigidBodyModel
@@ -111,7 +111,7 @@ class Controller(nn.Module):
             except ValueError as e:
                 raise ValueError(f"component {name!r}: {e}") from None
             for pname, param in comp.parameters_physical().items():
-                if param.per_axis and param.theta.shape[0] != coord.dim:
+                if isinstance(param, PositiveParameter) and param.per_axis and param.theta.shape[0] != coord.dim:
                     raise ValueError(
                         f"component {name!r}: per-axis {pname} has {param.theta.shape[0]} values "
                         f"but its coordinate {type(coord).__name__} has size {coord.dim}"
@@ -150,8 +150,9 @@ class Controller(nn.Module):
             masses.append((body, local, self.components[name].parameters_physical()["inertance"].value))
         return point_mass_inertias(self.structure, masses)
 
-    def parameters_by_name(self) -> dict[str, PositiveParameter]:
-        """Every positive parameter, named ``component.parameter`` (in component order)."""
+    def parameters_by_name(self) -> dict[str, PositiveParameter | WeightParameter]:
+        """Every parameter, named ``component.parameter`` (in component order): the positive physical
+        ones and the weights of learned elements (``component.network``)."""
         return {
             f"{name}.{pname}": p
             for name, comp in self.components.items()

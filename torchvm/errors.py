@@ -1,9 +1,10 @@
 """Errors shared across layers: the rollouts' divergence (below both the eager and the fast rollout, so
-neither imports the other for it) and an unusable checkpoint."""
+neither imports the other for it), an unusable checkpoint and a weights file that does not match its
+digest."""
 
 from __future__ import annotations
 
-__all__ = ["DivergenceError", "CheckpointError"]
+__all__ = ["DivergenceError", "CheckpointError", "WeightFileError"]
 
 
 class DivergenceError(RuntimeError):
@@ -31,3 +32,9 @@ class DivergenceError(RuntimeError):
 class CheckpointError(ValueError):
     """A checkpoint that cannot be resumed from: unreadable (truncated, not a checkpoint), of another
     version, written with other settings or for other parameters. The message names the file."""
+
+
+class WeightFileError(ValueError):
+    """The weights file of a tuned run (network weights of learned elements, beside its
+    ``tuned_params.json``) is missing, unreadable, or does not match the SHA-256 digest the JSON
+    records: it is refused. The message names the file and the digests."""

@@ -57,6 +57,9 @@ __all__ = [
     "Start",
     "certificate",
     "MinimaxSQP",
+    "LimitedMemorySQP",
+    "minimax_solver",
+    "HESSIANS",
     "minimize_max",
 ]
 
@@ -65,6 +68,9 @@ ROUNDING = 1e-13
 
 #: ``evaluate(X (M, P)) -> (J (M, B), G (M, B, P))``: costs and their gradients at M points.
 Evaluate = Callable[[Tensor], tuple[Tensor, Tensor]]
+
+#: ``SolverSettings.hessian`` values.
+HESSIANS = ("auto", "dense", "limited")
 
 
 @dataclass(frozen=True)
@@ -81,6 +87,12 @@ class SolverSettings:
         radius_max: largest trust radius.
         radius_min: the run stops ("trust region collapsed") when the radius falls below this.
         accept: a step is taken when the actual decrease is at least this fraction of the predicted one.
+        hessian: ``"dense"`` (:class:`MinimaxSQP`: dense damped BFGS, the QP in ``(d, t)`` with an
+            ∞-norm trust region), ``"limited"`` (:class:`LimitedMemorySQP`: limited-memory BFGS, the
+            QP solved in its dual over the scenario multipliers, a 2-norm trust region) or ``"auto"``:
+            dense up to ``dense_max`` parameters, limited above (:func:`minimax_solver`).
+        memory: curvature pairs kept by the limited-memory matrix.
+        dense_max: the most parameters ``"auto"`` solves with the dense matrix.
     """
 
     iterations: int = 100
@@ -90,6 +102,9 @@ class SolverSettings:
     radius_max: float = 4.0
     radius_min: float = 1e-10
     accept: float = 1e-4
+    hessian: str = "auto"
+    memory: int = 20
+    dense_max: int = 200
 
     def __post_init__(self) -> None:
         if self.iterations < 0:
@@ -103,22 +118,40 @@ class SolverSettings:
             raise ValueError(f"tuner.accept: must be in (0, 0.25), got {self.accept}")
         if self.radius > self.radius_max:
             raise ValueError(f"tuner.radius: must be <= radius_max ({self.radius_max}), got {self.radius}")
+        if self.hessian not in HESSIANS:
+            raise ValueError(f"tuner.hessian: must be one of {', '.join(map(repr, HESSIANS))}, got {self.hessian!r}")
+        for name in ("memory", "dense_max"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"tuner.{name}: must be >= 1, got {getattr(self, name)}")
+
+    def limited(self, parameters: int) -> bool:
+        """Whether a problem of ``parameters`` unknowns is solved with the limited-memory matrix."""
+        return self.hessian == "limited" or (self.hessian == "auto" and parameters > self.dense_max)
 
 
 @dataclass(frozen=True)
 class SoftLimits:
-    """The smooth penalty ``p(x) = weight · Σ_j max(0, x_j − upper_j)²`` (``upper_j = +inf``: none).
+    """The smooth penalty ``p(x) = weight · Σ_j max(0, x_j − upper_j)² + ½ Σ_j decay_j (x_j − centre_j)²``
+    (``upper_j = +inf``: no limit; ``decay = None``: no second term).
 
-    ``upper`` (P,) in θ units: ``ln(limit / scale)`` of the paper's soft limits."""
+    ``upper`` (P,) in θ units: ``ln(limit / scale)`` of the paper's soft limits; ``decay`` (P,) ``≥ 0``
+    and ``centre`` (P,): a weight decay towards ``centre`` (the tuner's ``weight_decay`` on the
+    entries of network weights, towards their start)."""
 
     upper: Tensor
     weight: float = 1.0
+    decay: Tensor | None = None
+    centre: Tensor | None = None
 
     def __call__(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``(p (...), ∇p (..., P), diag ∇²p (..., P))`` at ``x`` (..., P)."""
         excess = torch.clamp(x - self.upper.to(x), min=0.0)
-        return (self.weight * (excess**2).sum(-1), 2 * self.weight * excess,
-                2 * self.weight * (x > self.upper.to(x)).to(x))
+        p, g, h = (self.weight * (excess**2).sum(-1), 2 * self.weight * excess,
+                   2 * self.weight * (x > self.upper.to(x)).to(x))
+        if self.decay is None:
+            return p, g, h
+        gamma, offset = self.decay.to(x), x - self.centre.to(x)
+        return p + 0.5 * (gamma * offset**2).sum(-1), g + gamma * offset, h + gamma
 
 
 @dataclass
@@ -206,7 +239,8 @@ class Start:
 
     Attributes:
         x: the current point (P,); J, G: its costs (B,) and gradients (B, P); phi: φ(x).
-        H: the BFGS approximation (P, P) of the Hessian of Σ λ_i J_i.
+        H: the BFGS approximation (P, P) of the Hessian of Σ λ_i J_i (dense mode; empty in the
+            limited-memory mode, whose matrix is ``memory``).
         radius: the trust radius.
         certificate: at ``x``.
         status: ``"running"``, ``"converged"``, ``"budget"`` (iterations used up),
@@ -216,6 +250,8 @@ class Start:
             or :meth:`MinimaxSQP.settle`).
         iterations: iterations taken; accepted: steps accepted.
         scaled: whether ``H`` has had its first (Shanno–Phua) scaling.
+        memory: the limited-memory matrix ``{"S" (k, P), "Y" (k, P), "sigma"}``: its last ``k`` step
+            and gradient-difference pairs and the base ``σ I`` (:class:`LimitedMemorySQP`; else ``None``).
     """
 
     x: Tensor
@@ -230,9 +266,13 @@ class Start:
     accepted: int = 0
     scaled: bool = False
     last: dict = field(default_factory=dict)
+    memory: dict | None = None
 
     def to_dict(self) -> dict:
-        return {k: (v.clone() if isinstance(v, Tensor) else v) for k, v in vars(self).items() if k != "certificate"} | {
+        def copy(v):
+            return v.clone() if isinstance(v, Tensor) else {k: copy(e) for k, e in v.items()} if isinstance(v, dict) else v
+
+        return {k: copy(v) for k, v in vars(self).items() if k != "certificate"} | {
             "certificate": vars(self.certificate).copy()}
 
     @classmethod
@@ -277,13 +317,32 @@ class MinimaxSQP:
             finite = bool(torch.isfinite(J[n]).all())
             cert = self._certify(X0[n], J[n], G[n]) if finite else Certificate(math.inf, [], [])
             s = Start(X0[n].clone(), J[n].clone(), G[n].clone(), self._objective(X0[n], J[n]),
-                      torch.eye(P, dtype=torch.float64), self.settings.radius, cert)
+                      self._fresh_curvature(P), self.settings.radius, cert)
             if not finite:
                 s.status = "diverged"
             elif cert.measure <= self.settings.tolerance:
                 s.status = "converged"
             self.starts.append(s)
         self._initial_hessians()
+
+    #: A step at least this fraction of the trust radius long is on its boundary (the radius may grow).
+    boundary = 0.99
+
+    def _fresh_curvature(self, P: int) -> Tensor:
+        return torch.eye(P, dtype=torch.float64)
+
+    def _flat_curvature(self, s: Start, value: float) -> None:
+        s.H = torch.eye(len(s.x), dtype=torch.float64) * value
+
+    def _size(self, d: Tensor) -> float:
+        """The length of a step in the trust region's norm (∞-norm)."""
+        return float(d.abs().max())
+
+    def _restart_curvature(self, s: Start) -> None:
+        """After a QP failure: the curvature restarts from a multiple of the identity (the geometric
+        mean of its eigenvalues)."""
+        eig = torch.linalg.eigvalsh(s.H).clamp(min=1e-300)
+        s.H = torch.eye(len(s.x), dtype=torch.float64) * float(eig.log().mean().exp())
 
     def _initial_hessians(self) -> None:
         """A nearly flat ``H`` before the first curvature pair (``1e-6 |φ| / radius²``): the first step
@@ -292,7 +351,7 @@ class MinimaxSQP:
         gradient's size into tiny first steps."""
         for s in self.starts:
             if not s.scaled and s.status != "diverged":
-                s.H = torch.eye(len(s.x), dtype=torch.float64) * max(1e-6 * abs(s.phi) / s.radius**2, 1e-300)
+                self._flat_curvature(s, max(1e-6 * abs(s.phi) / s.radius**2, 1e-300))
 
     def rescenario(self, evaluate: Evaluate) -> None:
         """Re-evaluate every start at its point for a new scenario set (warm start: ``H`` and the
@@ -329,6 +388,10 @@ class MinimaxSQP:
         Q[P + 1 :, P + 1 :] = 2 * w * np.eye(L) / scale
         q = np.zeros(n)
         q[P] = 1.0
+        if self.penalty.decay is not None:  # ½ Σ γ (x + d − centre)²: exact in the QP as well
+            gamma = self.penalty.decay.numpy()
+            Q[np.arange(P), np.arange(P)] += gamma / scale
+            q[:P] += gamma * (x - self.penalty.centre.numpy()) / scale
         rows = [np.hstack([G / scale, -np.ones((B, 1)), np.zeros((B, L))]),
                 np.hstack([np.eye(P), np.zeros((P, 1 + L))]),
                 np.hstack([-np.eye(P), np.zeros((P, 1 + L))])]
@@ -381,10 +444,8 @@ class MinimaxSQP:
             try:
                 steps[n] = self._step(s)
             except ArithmeticError:
-                # an ill-conditioned BFGS matrix can stall the interior-point solver: restart the
-                # curvature from a multiple of the identity (the geometric mean of its eigenvalues)
-                eig = torch.linalg.eigvalsh(s.H).clamp(min=1e-300)
-                s.H = torch.eye(len(s.x), dtype=torch.float64) * float(eig.log().mean().exp())
+                # an ill-conditioned BFGS matrix can stall the interior-point solver: restart it
+                self._restart_curvature(s)
                 try:
                     steps[n] = self._step(s)
                 except ArithmeticError as exc:
@@ -406,7 +467,7 @@ class MinimaxSQP:
             if ratio >= -1.0:  # past a cliff (the model off by more than its own prediction) the
                 # secant says nothing about the local curvature, and a diverged trial carries none
                 self._bfgs(s, d, (Gt[k] - s.G).T @ torch.from_numpy(lam))
-            norm = float(d.abs().max())
+            norm = self._size(d)
             cert_t = None
             noise = ROUNDING * max(abs(s.phi), 1e-300)
             if math.isfinite(phi_t) and abs(predicted) <= noise and abs(actual) <= noise:
@@ -418,7 +479,7 @@ class MinimaxSQP:
                 accepted = predicted > 0 and ratio >= cfg.accept
                 if not accepted:
                     s.radius = 0.25 * norm
-                elif ratio > 0.75 and norm >= 0.99 * s.radius:
+                elif ratio > 0.75 and norm >= self.boundary * s.radius:
                     s.radius = min(2.0 * s.radius, cfg.radius_max)
             if accepted:
                 s.x, s.J, s.G, s.phi = trial[k].clone(), Jt[k].clone(), Gt[k].clone(), phi_t
@@ -463,6 +524,184 @@ class MinimaxSQP:
         return pruned
 
 
+class LimitedMemorySQP(MinimaxSQP):
+    """The solver for many parameters (network weights): the same epigraph SQP, certificate,
+    acceptance test and radius updates as :class:`MinimaxSQP`, with two changes that keep an
+    iteration's cost linear in ``P``:
+
+    - the curvature is a limited-memory BFGS matrix ``B = σI − W M Wᵀ`` (the compact form of Byrd,
+      Nocedal & Schnabel, 1994) of the last ``memory`` damped pairs (Powell damping keeps ``B``
+      positive definite), instead of a dense ``P × P`` matrix (110 MB at P = 3 700);
+    - the QP is solved in its dual. With the trust region as a proximal term ``μ/2 ‖d‖²`` (a 2-norm
+      trust region: ``μ ≥ 0`` is found by bisection so that ``‖d‖`` lies in ``[0.9 Δ, Δ]``, or is 0 when
+      the step is inside), the quadratic ``Q = B + Γ + μI`` (``Γ`` the weight decay) is inverted by the
+      Woodbury identity, and the dual variables are the ``B`` scenario multipliers ``λ`` (a convex
+      combination) plus one per soft-limited or hard-bounded entry (the scalars): the soft limit
+      ``w max(0, s)²`` is ``max_{ν ≥ 0} ν s − ν²/(4w)``, a bound ``x_j ≥ lo_j`` a multiplier ``α ≥ 0``. The
+      dual QP ``min ½ yᵀ(A Q⁻¹ Aᵀ + diag(0, 1/(2w), 0)) y + (A Q⁻¹ c₀ − b)ᵀ y`` over these few variables
+      (``A`` stacks the scenario gradients and the unit rows of the limited and bounded entries) is solved
+      with Clarabel, and ``d = −Q⁻¹ (Aᵀ y + c₀)``. The model is exact but for the linearised costs and
+      ``B``, as in the dense mode (soft limits and weight decay exact).
+
+    Why a quasi-Newton method on the epigraph and not a first-order one: the per-scenario Jacobian
+    (B × P) comes from one adjoint pass anyway, the dual keeps the min–max structure exact (every
+    scenario near the max takes part in every step, which is what stops a first-order method on the
+    hard max from oscillating between worst scenarios), and the limited-memory matrix carries the
+    curvature that makes the steps scale-aware, for ``O(P (B + memory))`` work per QP.
+    """
+
+    boundary = 0.9
+
+    def _fresh_curvature(self, P: int) -> Tensor:
+        return torch.zeros(0, dtype=torch.float64)
+
+    def _flat_curvature(self, s: Start, value: float) -> None:
+        P = len(s.x)
+        s.H = torch.zeros(0, dtype=torch.float64)
+        s.memory = {"S": torch.zeros(0, P, dtype=torch.float64), "Y": torch.zeros(0, P, dtype=torch.float64),
+                    "sigma": float(value)}
+
+    def _size(self, d: Tensor) -> float:
+        """The length of a step in the trust region's norm (2-norm)."""
+        return float(d.norm())
+
+    def _restart_curvature(self, s: Start) -> None:
+        """After a QP failure: the pairs are dropped, ``σ`` is kept."""
+        self._flat_curvature(s, s.memory["sigma"])
+
+    # ------------------------------------------------------------ the compact matrix
+    @staticmethod
+    def _compact(memory: dict) -> tuple[np.ndarray, np.ndarray, float]:
+        """``(W (P, 2k), M⁻¹ (2k, 2k), σ)`` of ``B = σI − W M Wᵀ``."""
+        S, Y, sigma = memory["S"].numpy(), memory["Y"].numpy(), memory["sigma"]
+        SY = S @ Y.T
+        lower = np.tril(SY, -1)
+        inner = np.block([[sigma * (S @ S.T), lower], [lower.T, -np.diag(np.diag(SY))]])
+        return np.hstack([sigma * S.T, Y.T]), inner, sigma
+
+    @classmethod
+    def _apply(cls, memory: dict, d: np.ndarray) -> np.ndarray:
+        """``B d``."""
+        W, inner, sigma = cls._compact(memory)
+        if not W.shape[1]:
+            return sigma * d
+        return sigma * d - W @ np.linalg.solve(inner, W.T @ d)
+
+    @classmethod
+    def _solver_of(cls, memory: dict, diagonal: np.ndarray):
+        """``v ↦ (B + diag(diagonal))⁻¹ v`` for ``v`` (P,) or (P, n) (Woodbury)."""
+        W, inner, sigma = cls._compact(memory)
+        lam = sigma + diagonal
+        if not W.shape[1]:
+            return lambda v: v / (lam if v.ndim == 1 else lam[:, None])
+        LW = W / lam[:, None]
+        core = inner - W.T @ LW
+        if not np.all(np.isfinite(core)):
+            raise ArithmeticError("limited-memory matrix not finite")
+
+        def solve(v):
+            lv = v / (lam if v.ndim == 1 else lam[:, None])
+            return lv + LW @ np.linalg.solve(core, W.T @ lv)
+
+        return solve
+
+    # ----------------------------------------------------------------- one QP
+    def _step(self, s: Start) -> tuple[Tensor, np.ndarray, float]:
+        """The step ``d`` (P,), its multipliers λ (B,) and the predicted decrease (class docstring)."""
+        x, J, G = s.x.numpy(), s.J.numpy(), s.G.numpy()
+        B, P = G.shape
+        lo, hi = self.lo.numpy(), self.hi.numpy()
+        upper, w = self.penalty.upper.numpy(), self.penalty.weight
+        limited = np.flatnonzero(np.isfinite(upper)) if w > 0 else np.zeros(0, dtype=int)
+        below, above = np.flatnonzero(np.isfinite(lo)), np.flatnonzero(np.isfinite(hi))
+        gamma = np.zeros(P) if self.penalty.decay is None else self.penalty.decay.numpy()
+        c0 = np.zeros(P) if self.penalty.decay is None else gamma * (x - self.penalty.centre.numpy())
+        L, nb, na = len(limited), len(below), len(above)
+        top = J.max()
+        # dual rows: A (n, P) sparse in its last rows, b (n,)
+        n = B + L + nb + na
+        b = np.concatenate([J - top, x[limited] - upper[limited], lo[below] - x[below], x[above] - hi[above]])
+        index = np.concatenate([limited, below, above]).astype(int)
+        sign = np.concatenate([np.ones(L), -np.ones(nb), np.ones(na)])
+
+        def A_T(y):  # Aᵀ y (P,)
+            v = G.T @ y[:B]
+            np.add.at(v, index, sign * y[B:])
+            return v
+
+        def solve(mu: float):
+            inv = self._solver_of(s.memory, gamma + mu)
+            At = np.zeros((P, n))
+            At[:, :B] = G.T
+            At[index, B + np.arange(n - B)] = sign
+            QA = inv(At)  # Q⁻¹ Aᵀ (P, n)
+            K = At.T @ QA
+            K = 0.5 * (K + K.T)
+            lin = QA.T @ c0 - b
+            Pm = K.copy()
+            Pm[B : B + L, B : B + L] += np.eye(L) / (2 * w) if L else 0.0
+            scale = max(np.abs(Pm).max(), np.abs(lin).max(), 1e-300)
+            Aeq = np.vstack([np.concatenate([np.ones(B), np.zeros(n - B)])[None], -np.eye(n)])
+            beq = np.concatenate([[1.0], np.zeros(n)])
+            y, _ = _solve_qp(Pm / scale, lin / scale, Aeq, beq, n_eq=1)
+            y = np.maximum(y, 0.0)
+            return -inv(A_T(y) + c0), y
+
+        d, y = solve(0.0)
+        radius = s.radius
+        if not np.linalg.norm(d) <= radius:  # on the boundary: the smallest μ with ‖d(μ)‖ <= Δ, to 10 %
+            low, mu = 0.0, max(np.linalg.norm(A_T(y) + c0) / radius, 1e-300)
+            for _ in range(60):
+                d, y = solve(mu)
+                if np.linalg.norm(d) <= radius:
+                    break
+                low, mu = mu, 4.0 * mu
+            high = mu
+            for _ in range(60):
+                if np.linalg.norm(d) >= self.boundary * radius:
+                    break
+                mu = math.sqrt(low * high) if low > 0 else high / 4.0
+                d_mu, y_mu = solve(mu)
+                if np.linalg.norm(d_mu) <= radius:
+                    high, d, y = mu, d_mu, y_mu
+                else:
+                    low = mu
+        d = np.clip(d, lo - x, hi - x)
+        at_lo, at_hi = _bound_mask(x + d, lo, hi)
+        d = np.where(at_lo, lo - x, np.where(at_hi, hi - x, d))
+        lam = y[:B]
+        lam = lam / lam.sum() if lam.sum() > 0 else np.eye(B)[int(J.argmax())]
+        step = torch.from_numpy(d)
+        model = (J + G @ d).max() + float(self.penalty(s.x + step)[0]) + 0.5 * d @ self._apply(s.memory, d)
+        return step, lam, float(s.phi - model)
+
+    def _bfgs(self, s: Start, d: Tensor, y: Tensor) -> None:
+        """Damped (Powell) limited-memory update with the pair ``(d, y)``: ``σ = sᵀy / sᵀs`` of the newest
+        pair (the first is the Shanno–Phua scaling of the dense mode), the oldest pair dropped past
+        ``memory``."""
+        dn, yn = d.numpy(), y.numpy()
+        Bd = self._apply(s.memory, dn)
+        dBd, sy = float(dn @ Bd), float(dn @ yn)
+        if dBd <= 1e-300 * max(1.0, float(dn @ dn)):
+            return
+        if sy < 0.2 * dBd:
+            theta = 0.8 * dBd / (dBd - sy)
+            yn = theta * yn + (1 - theta) * Bd
+            sy = float(dn @ yn)
+        memory = s.memory
+        S = torch.cat([memory["S"], d[None]])[-self.settings.memory :]
+        Y = torch.cat([memory["Y"], torch.from_numpy(yn)[None]])[-self.settings.memory :]
+        s.memory = {"S": S, "Y": Y, "sigma": sy / float(dn @ dn)}
+        s.scaled = True
+
+
+def minimax_solver(penalty: SoftLimits, lo: Tensor, hi: Tensor, settings: SolverSettings) -> MinimaxSQP:
+    """The solver for ``len(lo)`` parameters: :class:`MinimaxSQP` (dense) or :class:`LimitedMemorySQP`,
+    per ``settings.hessian`` (``"auto"``: limited above ``settings.dense_max`` parameters)."""
+    cls = LimitedMemorySQP if settings.limited(len(lo)) else MinimaxSQP
+    return cls(penalty, lo, hi, settings)
+
+
 def minimize_max(fun: Callable[[Tensor], Tensor], x0: Tensor, *, upper: Tensor | None = None, weight: float = 1.0,
                  lo: Tensor | None = None, hi: Tensor | None = None,
                  settings: SolverSettings = SolverSettings()) -> tuple[Start, list[dict]]:
@@ -481,8 +720,8 @@ def minimize_max(fun: Callable[[Tensor], Tensor], x0: Tensor, *, upper: Tensor |
             G.append(jac)
         return torch.stack(J).double(), torch.stack(G).double()
 
-    solver = MinimaxSQP(SoftLimits(inf if upper is None else upper.double(), weight),
-                        -inf if lo is None else lo.double(), inf if hi is None else hi.double(), settings)
+    solver = minimax_solver(SoftLimits(inf if upper is None else upper.double(), weight),
+                            -inf if lo is None else lo.double(), inf if hi is None else hi.double(), settings)
     solver.initialise(X0, evaluate)
     records = []
     for _ in range(settings.iterations):

@@ -15,7 +15,7 @@ from typing import Protocol, runtime_checkable
 import torch
 from torch import Tensor, nn
 
-from .components import PositiveParameter
+from .components import PositiveParameter, WeightParameter
 
 __all__ = ["ClosedLoopSystem", "check_system", "register_scenario_buffer", "scenario_buffers", "select_scenarios",
            "join_scenarios"]
@@ -31,8 +31,9 @@ class ClosedLoopSystem(Protocol):
         channels: ``{name: slice of w}``.
         uses_input_rate: ``True`` if :meth:`dynamics` needs ``w_dot = dw/dt`` (e.g. dampers on a
             moving reference); the rollout then passes the exact rate of the signals.
-        tunable: ``{name: PositiveParameter}`` (a mapping or an ``nn.ModuleDict``), the
-            parameters the tuner adjusts (these names go into ``tuned_params.json``).
+        tunable: ``{name: PositiveParameter or WeightParameter}`` (a mapping or an ``nn.ModuleDict``),
+            the parameters the tuner adjusts (these names go into ``tuned_params.json``): positive
+            physical scalars or per-axis vectors, and the weight tensors of learned elements.
     """
 
     n_w: int
@@ -41,7 +42,7 @@ class ClosedLoopSystem(Protocol):
     uses_input_rate: bool
 
     @property
-    def tunable(self) -> Mapping[str, PositiveParameter]: ...
+    def tunable(self) -> Mapping[str, PositiveParameter | WeightParameter]: ...
 
     def initial_state(self, batch: int) -> Tensor:
         """Initial states ``(batch, n_x)`` in the dtype/device of the system's parameters."""
@@ -123,9 +124,9 @@ def check_system(system: object) -> None:
         elif not isinstance(getattr(system, name), (Mapping, nn.ModuleDict)):
             problems.append(f"{name!r} must be a mapping, got {type(getattr(system, name)).__name__}")
     if hasattr(system, "tunable") and isinstance(system.tunable, (Mapping, nn.ModuleDict)):
-        bad = [n for n, p in system.tunable.items() if not isinstance(p, PositiveParameter)]
+        bad = [n for n, p in system.tunable.items() if not isinstance(p, (PositiveParameter, WeightParameter))]
         if bad:
-            problems.append(f"'tunable' entries {bad} are not PositiveParameter")
+            problems.append(f"'tunable' entries {bad} are not PositiveParameter or WeightParameter")
     for name in ("initial_state", "dynamics"):
         if not callable(getattr(system, name, None)):
             problems.append(f"missing method {name!r}")

@@ -43,10 +43,10 @@ from tqdm.auto import tqdm
 
 from torchvm import distributed
 from torchvm.errors import CheckpointError
-from torchvm.components import PositiveParameter
+from torchvm.components import PositiveParameter, WeightParameter, is_weight
 from torchvm.io import write_atomic
 from torchvm.metrics import Metric
-from torchvm.minimax import MinimaxSQP, SoftLimits, SolverSettings, Start
+from torchvm.minimax import MinimaxSQP, SoftLimits, SolverSettings, Start, minimax_solver
 from torchvm.rollout import (
     DivergenceError,
     Integrator,
@@ -66,6 +66,8 @@ __all__ = [
     "TunerSettings",
     "TuningResult",
     "soft_limit_penalty",
+    "regulariser",
+    "check_parameter_names",
     "worst_case",
     "all_costs",
     "find_worst_signal",
@@ -191,6 +193,15 @@ class TunerSettings:
             θ distance, to first order (``None``: the tolerance's value).
         heldout: fresh scenarios drawn (other seeds) to judge the tuned point on (``train.py``; 0: none).
         robust: the robust-tuning loop (:class:`RobustSettings`; sampled SQP runs only; ``None``: off).
+        weight_decay: ``γ ≥ 0`` of the regulariser ``½ γ ‖θ_w − θ_w,0‖²`` on the network weights of
+            learned elements (:class:`~torchvm.components.WeightParameter` entries), towards their
+            configured start θ_w,0 (where the learned elements are their linear parts); added to the
+            soft limits (both methods).
+        hessian: the SQP's curvature: ``"dense"``, ``"limited"`` (limited-memory BFGS, the QP in its
+            dual: for many parameters) or ``"auto"`` (limited above ``dense_max`` parameters); see
+            :mod:`torchvm.minimax`.
+        memory: the limited-memory matrix's pairs.
+        dense_max: the most parameters ``"auto"`` solves with the dense matrix.
     """
 
     kind: str = "sampled"
@@ -212,6 +223,10 @@ class TunerSettings:
     active_radius: float | None = None
     heldout: int = 0
     robust: RobustSettings | None = None
+    weight_decay: float = 0.0
+    hessian: str = "auto"
+    memory: int = 20
+    dense_max: int = 200
 
     def __post_init__(self) -> None:
         if self.kind not in ("sampled", "adversarial"):
@@ -248,6 +263,8 @@ class TunerSettings:
             raise ValueError(f"tuner.start_decades: must be > 0, got {self.start_decades}")
         if self.heldout < 0:
             raise ValueError(f"tuner.heldout: must be >= 0, got {self.heldout}")
+        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+            raise ValueError(f"tuner.weight_decay: must be a finite number >= 0, got {self.weight_decay}")
         if self.kind == "adversarial" and self.adversary is None:
             raise ValueError("tuner.adversary: required by the adversarial tuner")
         if self.kind == "sampled" and self.adversary is not None:
@@ -265,7 +282,8 @@ class TunerSettings:
     def solver(self) -> SolverSettings:
         """The :class:`~torchvm.minimax.SolverSettings` of these settings."""
         return SolverSettings(iterations=self.steps, tolerance=self.tolerance, active_radius=self.active_radius,
-                              radius=self.radius, radius_max=max(4.0, self.radius))
+                              radius=self.radius, radius_max=max(4.0, self.radius), hessian=self.hessian,
+                              memory=self.memory, dense_max=self.dense_max)
 
 
 @dataclass
@@ -294,13 +312,29 @@ class TuningResult:
     pool_added: list[int] = field(default_factory=list)
 
 
-def _entry_vector(tunable: Mapping[str, PositiveParameter], values: Mapping[str, float], fill: float) -> Tensor:
+def check_parameter_names(tunable: Mapping[str, PositiveParameter | WeightParameter], settings: TunerSettings) -> None:
+    """``ValueError`` naming ``tuner.limits.<name>`` / ``tuner.bounds.<name>`` for a name that is not a
+    tunable parameter, or that is a weight tensor (limits and bounds are on physical values)."""
+    for key in ("limits", "bounds"):
+        names = getattr(settings, key)
+        unknown = sorted(set(names) - set(tunable))
+        if unknown:
+            raise ValueError(f"tuner.{key}.{unknown[0]}: unknown parameter (tunable: {', '.join(tunable)})")
+        weights = [n for n in names if is_weight(tunable[n])]
+        if weights:
+            raise ValueError(f"tuner.{key}.{weights[0]}: a learned element's weight tensor; {key} apply to physical "
+                             "parameters (regularise weights with tuner.weight_decay)")
+
+
+def _entry_vector(tunable: Mapping[str, PositiveParameter | WeightParameter], values: Mapping[str, float],
+                  fill: float) -> Tensor:
     """``(P,)`` in :func:`~torchvm.rollout.tunable_vector` order: ``ln(value / scale)`` on every entry of
-    the parameters named in ``values`` (physical values; 0 gives ``-inf``), ``fill`` elsewhere."""
+    the parameters named in ``values`` (physical values; 0 gives ``-inf``), ``fill`` elsewhere (and on
+    every weight tensor's entries)."""
     parts = []
     for name, p in tunable.items():
         n = p.theta.numel()
-        if name in values:
+        if name in values and not is_weight(p):
             v = float(values[name])
             theta = math.log(v / float(p.scale)) if v > 0 else -math.inf
             parts.append(torch.full((n,), theta, dtype=torch.float64))
@@ -312,6 +346,24 @@ def _entry_vector(tunable: Mapping[str, PositiveParameter], values: Mapping[str,
 def soft_limits(tunable: Mapping[str, PositiveParameter], limits: Mapping[str, float], weight: float) -> SoftLimits:
     """The paper's soft limits as a :class:`~torchvm.minimax.SoftLimits` on the flattened θ."""
     return SoftLimits(_entry_vector(tunable, limits, math.inf), weight)
+
+
+def regulariser(tunable: Mapping[str, PositiveParameter | WeightParameter], settings: TunerSettings,
+                centre: Tensor | None = None) -> SoftLimits:
+    """The SQP's penalty: the soft limits plus the weight decay ``½ γ ‖θ_w − centre_w‖²`` on the weight
+    tensors' entries (``settings.weight_decay``; none if it is 0 or there are no weights). ``centre``
+    (P,): the θ the decay pulls towards (default: the current θ)."""
+    limits = soft_limits(tunable, settings.limits, settings.limit_weight)
+    mask = torch.cat([torch.full((p.theta.numel(),), is_weight(p)) for p in tunable.values()])
+    if settings.weight_decay == 0 or not bool(mask.any()):
+        return limits
+    centre = tunable_vector_of(tunable) if centre is None else centre.to(torch.float64)
+    return SoftLimits(limits.upper, limits.weight, settings.weight_decay * mask.to(torch.float64), centre)
+
+
+def tunable_vector_of(tunable: Mapping[str, PositiveParameter | WeightParameter]) -> Tensor:
+    """``(P,)``: the θ of the entries of ``tunable`` flattened (float64, detached)."""
+    return torch.cat([p.theta.detach().reshape(-1).to(torch.float64) for p in tunable.values()])
 
 
 def soft_limit_penalty(tunable: Mapping[str, PositiveParameter], limits: Mapping[str, float], weight: float) -> Tensor:
@@ -331,10 +383,12 @@ def hard_bounds(tunable: Mapping[str, PositiveParameter], bounds: Mapping[str, t
 def start_points(tunable: Mapping[str, PositiveParameter], settings: TunerSettings, generator: torch.Generator) -> Tensor:
     """``(starts, P)``: the configured θ, then ``starts − 1`` log-uniform draws per entry: between its
     hard bounds if it has both; else in the ``start_decades`` decades below its soft limit (or its upper
-    bound); else in the ``start_decades`` decades centred on its configured value (clipped into bounds)."""
-    x0 = torch.cat([p.theta.detach().reshape(-1).to(torch.float64) for p in tunable.values()])
+    bound); else in the ``start_decades`` decades centred on its configured value (clipped into bounds).
+    Weight tensors keep their configured values in every start."""
+    x0 = tunable_vector_of(tunable)
     if settings.starts == 1:
         return x0[None]
+    weights = torch.cat([torch.full((p.theta.numel(),), is_weight(p)) for p in tunable.values()])
     lo, hi = hard_bounds(tunable, settings.bounds)
     upper = torch.minimum(_entry_vector(tunable, settings.limits, math.inf), hi)
     span = settings.start_decades * math.log(10.0)
@@ -343,7 +397,7 @@ def start_points(tunable: Mapping[str, PositiveParameter], settings: TunerSettin
     both = torch.isfinite(lo) & torch.isfinite(hi)
     a, b = torch.where(both, lo, torch.maximum(a, lo)), torch.where(both, hi, b)
     u = torch.rand(settings.starts - 1, len(x0), generator=generator, dtype=torch.float64)
-    return torch.cat([x0[None], a + (b - a) * u])
+    return torch.cat([x0[None], torch.where(weights, x0, a + (b - a) * u)])
 
 
 def worst_case(costs: Tensor, kind: str = "hard", temperature: float = 0.01) -> Tensor:
@@ -481,10 +535,14 @@ _STATE_FIELDS = ("round", "phase_step", "step", "history", "done", "stop_reason"
                  "pool_added")
 
 
-def _values(tunable: Mapping[str, PositiveParameter], thetas: Mapping[str, Tensor]) -> dict[str, float | str]:
-    """Physical parameter values for a history row (a per-axis value as a list string)."""
+def _values(tunable: Mapping[str, PositiveParameter | WeightParameter], thetas: Mapping[str, Tensor]) -> dict[str, float | str]:
+    """Physical parameter values for a history row (a per-axis value as a list string; a weight
+    tensor as its 2-norm, ``<name>_norm``)."""
     out: dict[str, float | str] = {}
     for name, p in tunable.items():
+        if is_weight(p):
+            out[f"{name}_norm"] = float(thetas[name].detach().norm())
+            continue
         v = (p.scale * torch.exp(thetas[name].to(p.scale))).detach()
         out[name] = float(v) if v.ndim == 0 else str(v.tolist())
     return out
@@ -538,6 +596,17 @@ class _Run:
     _local: nn.Module | None = None
     _solver: MinimaxSQP | None = None
     _hard: dict = field(default_factory=dict)  # hard max of the costs at the points the SQP saw (logsumexp runs)
+    centre: Tensor | None = None  # θ at the configured start: where the weight decay pulls
+
+    def decay(self) -> Tensor:
+        """``½ γ ‖θ_w − centre_w‖²`` over the weight tensors (differentiable; Adam)."""
+        total, offset = 0.0, 0
+        for p in self.system.tunable.values():
+            n = p.theta.numel()
+            if is_weight(p):
+                total = total + ((p.theta.reshape(-1) - self.centre[offset : offset + n].to(p.theta)) ** 2).sum()
+            offset += n
+        return 0.5 * self.settings.weight_decay * total
 
     def elapsed(self) -> float:
         return time.perf_counter() - self.t_start
@@ -598,6 +667,8 @@ class _Run:
                 raise self.diverged(e, f"controller step {st.step}, round {st.round}") from None
             worst = costs.detach().max()
             penalty = soft_limit_penalty(self.system.tunable, s.limits, s.limit_weight)
+            if s.weight_decay:
+                penalty = penalty + self.decay()
             smooth = worst_case(costs, s.max, s.temperature)
             loss = smooth + penalty
             self.row("controller", worst_cost=float(worst), worst_scenario=int(costs.detach().argmax()),
@@ -669,8 +740,8 @@ class _Run:
     def solver(self) -> MinimaxSQP:
         if self._solver is None:
             s = self.settings
-            self._solver = MinimaxSQP(soft_limits(self.system.tunable, s.limits, s.limit_weight),
-                                      *hard_bounds(self.system.tunable, s.bounds), s.solver())
+            self._solver = minimax_solver(regulariser(self.system.tunable, s, self.centre),
+                                          *hard_bounds(self.system.tunable, s.bounds), s.solver())
             if self.state.solver is not None:
                 self._solver.starts = [Start.from_dict(d) for d in self.state.solver]
         return self._solver
@@ -858,10 +929,8 @@ def tune(
             scenario set; a diverging trial point is only a rejected step); the last good state is
             checkpointed first.
     """
-    for key, names in (("limits", settings.limits), ("bounds", settings.bounds)):
-        unknown = sorted(set(names) - set(system.tunable))
-        if unknown:
-            raise ValueError(f"tuner.{key}.{unknown[0]}: unknown parameter (tunable: {', '.join(system.tunable)})")
+    check_parameter_names(system.tunable, settings)
+    centre = tunable_vector(system)  # the configured start (before a resume moves the system)
     if settings.robust is not None and pool is None:
         raise ValueError("tuner.robust: the robust loop needs its candidate pool (tune(..., pool=(system, signals)))")
     ck_path = Path(checkpoint) if checkpoint is not None else None
@@ -871,7 +940,7 @@ def tune(
     else:
         state = _State(signals=scenarios)
     run = _Run(system, metric, integrator, settings, opt, state, ck_path, fingerprint, seed,
-               time.perf_counter() - state.elapsed, pool, (system, scenarios))
+               time.perf_counter() - state.elapsed, pool, (system, scenarios), centre=centre)
     if state.pool_added:
         run.use_pool_rows()
     total = settings.steps * (settings.rounds + 1)

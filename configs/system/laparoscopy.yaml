@@ -8,3 +8,5 @@ inputs: [d_ee, d_rcm, n_q, n_qd, r]
 weights: {d_ee: 8.0, d_rcm: 4.0, n_q: 0.002, n_qd: 0.1, r: 0.05}   # W_w
 stiffness: 1000.0                  # initial stiffness of the 3 springs [N/m] (theta = 6.91)
 damping: 10.0                      # initial damping of the 5 dampers [N s/m, N m s/rad] (exp(6.91)/100)
+initial: {}                        # initial values of single parameters, e.g. {ee_ref_spring.stiffness: 3000.0}
+learned: {}                        # learned elements in place of springs/dampers, e.g. {ee_ref_spring: {hidden: [32, 32], length_scale: 0.005}}

@@ -16,6 +16,10 @@ radius: 0.5
 active_radius: null
 lr: 0.05             # adam: step size
 heldout: 0
+weight_decay: 0.0    # 1/2 gamma |theta_w - theta_w,start|^2 on learned elements' network weights (towards their start)
+hessian: auto        # sqp curvature: dense | limited (L-BFGS, QP in its dual: many parameters) | auto (limited above dense_max)
+memory: 20           # sqp, limited: curvature pairs kept
+dense_max: 200       # sqp, auto: the most parameters solved with the dense matrix
 adversary:
   rounds: 19         # signals added at most
   iterations: 500    # paper: 500 Adam iterations per search

@@ -17,4 +17,8 @@ radius: 0.5          # sqp: initial trust radius (theta units)
 active_radius: null  # sqp: a scenario is active if it reaches the max within this theta distance (null: = tolerance)
 lr: 0.05             # adam: step size
 heldout: 0           # fresh scenarios (other seeds) the tuned point is judged on
+weight_decay: 0.0    # 1/2 gamma |theta_w - theta_w,start|^2 on learned elements' network weights (towards their start)
+hessian: auto        # sqp curvature: dense | limited (L-BFGS, QP in its dual: many parameters) | auto (limited above dense_max)
+memory: 20           # sqp, limited: curvature pairs kept
+dense_max: 200       # sqp, auto: the most parameters solved with the dense matrix
 robust: null         # sampled sqp: {pool: 400, rounds: 3, add: 5, tol: 0.0}: add the worst of a fresh candidate pool, re-solve warm

@@ -1,4 +1,5 @@
-"""Virtual elements of a virtual mechanism: springs, dampers, inerters and their positive parameters.
+"""Virtual elements of a virtual mechanism: springs, dampers, inerters, their positive parameters, and
+learned elements (a convex learned potential, a learned damping matrix) with their network weights.
 
 Sign convention shared by all elements: for a coordinate ``z`` (e.g. ``z = z1 - z2``), the
 element's ``force`` returns the force ``F`` it carries (``F = dV/dz`` for a spring); the
@@ -8,6 +9,7 @@ generalized force it applies to the mechanism along ``z`` is ``-F``, realised on
 
 from .dampers import Damper, LinearDamper, LocalisedDamper, TanhDamper
 from .inerters import Inerter, LinearInerter
+from .learned import LearnedDamper, LearnedOptions, LearnedSpring, softplus, softplus_bregman
 from .positive import (
     DAMPING_SCALE,
     INERTANCE_SCALE,
@@ -30,6 +32,7 @@ from .springs import (
     saturating_linear,
     tanh_ratio,
 )
+from .weights import WeightParameter, is_weight, weight_entries
 
 __all__ = [
     "ContactSpring",
@@ -56,4 +59,12 @@ __all__ = [
     "log_cosh",
     "log_cosh_sqrt",
     "saturating_linear",
+    "LearnedSpring",
+    "LearnedDamper",
+    "LearnedOptions",
+    "softplus",
+    "softplus_bregman",
+    "WeightParameter",
+    "is_weight",
+    "weight_entries",
 ]

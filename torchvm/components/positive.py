@@ -17,6 +17,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from .weights import WeightParameter
+
 __all__ = [
     "STIFFNESS_SCALE",
     "DAMPING_SCALE",
@@ -182,9 +184,10 @@ def as_positive_parameter(
     return PositiveParameter(value, scale=scale, unit=unit, name=name)
 
 
-def physical_parameters(module: nn.Module) -> dict[str, PositiveParameter]:
-    """The direct children of ``module`` that are :class:`PositiveParameter`, by attribute name."""
-    return {n: m for n, m in module.named_children() if isinstance(m, PositiveParameter)}
+def physical_parameters(module: nn.Module) -> dict[str, PositiveParameter | WeightParameter]:
+    """The direct children of ``module`` that are :class:`PositiveParameter` or
+    :class:`~torchvm.components.weights.WeightParameter` (a learned element's network), by attribute name."""
+    return {n: m for n, m in module.named_children() if isinstance(m, (PositiveParameter, WeightParameter))}
 
 
 def require_scalar(param: PositiveParameter, owner: str) -> None:

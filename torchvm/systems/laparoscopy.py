@@ -28,14 +28,22 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from ..closed_loop import Channel, ClosedLoop, Output
-from ..components import DAMPING_SCALE, LinearDamper, LinearInerter, LinearSpring, PositiveParameter, TanhSpring
+from ..components import (
+    DAMPING_SCALE,
+    LearnedOptions,
+    LinearDamper,
+    LinearInerter,
+    LinearSpring,
+    PositiveParameter,
+    TanhSpring,
+)
 from ..controller import Controller
 from ..coordinates import (
     AxisPointNearest,
@@ -75,6 +83,7 @@ __all__ = [
     "JOINT_MARGIN",
     "RANGES",
     "LaparoscopyConfig",
+    "LEARNABLE",
     "laparoscopy_system",
 ]
 
@@ -209,6 +218,7 @@ def laparoscopy_closed_loop(
     inputs: Sequence[str] = CHANNELS,
     weights: Mapping[str, float] | None = None,
     start: tuple[Tensor, Tensor] | None = None,
+    learned: Mapping[str, LearnedOptions] | None = None,
 ) -> ClosedLoop:
     """The closed loop of paper Sec. VI.B: channels ``d_ee`` (8 N at the tip), ``d_rcm`` (4 N on
     the instrument at the point nearest the RCM), ``n_q`` (0.002 rad), ``n_qd`` (0.1 rad/s),
@@ -217,8 +227,11 @@ def laparoscopy_closed_loop(
 
     ``rcm`` (3,) or one row per scenario (B, 3); ``reference`` the tip reference at the start
     (default: ``rcm + REFERENCE_OFFSET``); ``start`` the start poses ``(q, q_c)`` if already solved
-    (:func:`initial_configurations`). Raises ``ValueError`` naming the field for an unknown
-    channel, a negative or non-finite weight, or an RCM no start pose can reach.
+    (:func:`initial_configurations`). ``learned``: ``{component: options}`` puts a learned element
+    (:class:`~torchvm.components.LearnedSpring` / :class:`~torchvm.components.LearnedDamper`, whose
+    linear part has the parameter's value) in place of a spring or damper (:data:`LEARNABLE`). Raises
+    ``ValueError`` naming the field for an unknown channel or component, a negative or non-finite
+    weight, or an RCM no start pose can reach.
     """
     unknown = [c for c in inputs if c not in CHANNELS]
     if unknown:
@@ -254,24 +267,34 @@ def laparoscopy_closed_loop(
     vi_base = StructurePoint("vi_insert", (0.0, 0.0, VI_HALF))
     ee_ref, base_vi, ee_vi = Difference(tip, Reference(ref_v)), Difference(base, vi_base), Difference(tip, vi_tip)
 
-    def spring(k: float, name: str, saturating: bool = True):
+    learned = dict(learned or {})
+    unknown = sorted(set(learned) - set(LEARNABLE))
+    if unknown:
+        raise ValueError(f"laparoscopy.learned.{unknown[0]}: not a learnable component (learnable: {', '.join(LEARNABLE)})")
+
+    def spring(component: str, k: float, name: str, saturating: bool = True):
         stiffness = PositiveParameter(k, 1.0, "N/m", name)
+        if component in learned:
+            return learned[component].spring(stiffness, 3, f"{name.removesuffix(' stiffness')} spring network")
         if params.saturation is None or not saturating:
             return LinearSpring(stiffness)
         return TanhSpring(stiffness, params.saturation)
 
-    def damper(c: float, name: str, unit: str = "N·s/m"):
-        return LinearDamper(PositiveParameter(c, DAMPING_SCALE, unit, name))
+    def damper(component: str, c: float, name: str, unit: str = "N·s/m", dim: int = 3):
+        damping = PositiveParameter(c, DAMPING_SCALE, unit, name)
+        if component in learned:
+            return learned[component].damper(damping, dim, f"{name.removesuffix(' damping')} damper network")
+        return LinearDamper(damping)
 
     components = {
-        "ee_ref_spring": (ee_ref, spring(params.ee_ref_k, "EE-ref stiffness", saturating=False)),
-        "base_vi_spring": (base_vi, spring(params.base_vi_k, "Base-VI stiffness")),
-        "ee_vi_spring": (ee_vi, spring(params.ee_vi_k, "EE-VI stiffness")),
-        "ee_ref_damper": (ee_ref, damper(params.ee_ref_c, "EE-ref damping")),
-        "base_vi_damper": (base_vi, damper(params.base_vi_c, "Base-VI damping")),
-        "ee_vi_damper": (ee_vi, damper(params.ee_vi_c, "EE-VI damping")),
-        "j1_damper": (RobotJoints(["joint1"]), damper(params.j1_c, "J1 damping", "N·m·s/rad")),
-        "j4_damper": (RobotJoints(["joint4"]), damper(params.j4_c, "J4 damping", "N·m·s/rad")),
+        "ee_ref_spring": (ee_ref, spring("ee_ref_spring", params.ee_ref_k, "EE-ref stiffness", saturating=False)),
+        "base_vi_spring": (base_vi, spring("base_vi_spring", params.base_vi_k, "Base-VI stiffness")),
+        "ee_vi_spring": (ee_vi, spring("ee_vi_spring", params.ee_vi_k, "EE-VI stiffness")),
+        "ee_ref_damper": (ee_ref, damper("ee_ref_damper", params.ee_ref_c, "EE-ref damping")),
+        "base_vi_damper": (base_vi, damper("base_vi_damper", params.base_vi_c, "Base-VI damping")),
+        "ee_vi_damper": (ee_vi, damper("ee_vi_damper", params.ee_vi_c, "EE-VI damping")),
+        "j1_damper": (RobotJoints(["joint1"]), damper("j1_damper", params.j1_c, "J1 damping", "N·m·s/rad", 1)),
+        "j4_damper": (RobotJoints(["joint4"]), damper("j4_damper", params.j4_c, "J4 damping", "N·m·s/rad", 1)),
         "vi_inerter": (Difference(StructurePoint("vi_insert"), WorldPoint(rcm_v)), LinearInerter(params.vi_inertance)),
     }
     controller = Controller(robot, components, structure=virtual_instrument(), structure_origin=rcm_v)
@@ -290,6 +313,14 @@ def laparoscopy_closed_loop(
     tunable = [n for n in controller.parameters_by_name() if not n.startswith("vi_inerter")]
     return ClosedLoop(controller, q0, channels, outputs, qc0=qc0, tunable=tunable)
 
+
+#: The springs and dampers a learned element may replace, and the field of
+#: :class:`LaparoscopyParameters` holding each one's value (``initial``).
+LEARNABLE = {"ee_ref_spring": "ee_ref_k", "base_vi_spring": "base_vi_k", "ee_vi_spring": "ee_vi_k",
+             "ee_ref_damper": "ee_ref_c", "base_vi_damper": "base_vi_c", "ee_vi_damper": "ee_vi_c",
+             "j1_damper": "j1_c", "j4_damper": "j4_c"}
+#: ``initial`` keys: the tuned parameters' names.
+_INITIAL = {f"{name}.{'stiffness' if name.endswith('spring') else 'damping'}": field for name, field in LEARNABLE.items()}
 
 # --------------------------------------------------------------------------------- scenarios
 
@@ -409,6 +440,11 @@ class LaparoscopyConfig:
         weights: W_w per channel (default the paper's: 8, 4, 0.002, 0.1, 0.05).
         stiffness, damping: initial values of the three springs [N/m] and of the five dampers
             [N·s/m, N·m·s/rad] (paper: θ = 6.91, i.e. 1000 and 10).
+        initial: initial values of single parameters by name (e.g. ``{ee_ref_spring.stiffness: 3000}``),
+            over ``stiffness`` / ``damping`` (e.g. to start from another run's tuned point).
+        learned: ``{component: options}``: learned elements in place of these springs or dampers
+            (:data:`LEARNABLE`; options: :class:`~torchvm.components.LearnedOptions`), with the
+            component's value as their linear part.
     """
 
     rcm: tuple[float, float, float] = RCM
@@ -419,6 +455,8 @@ class LaparoscopyConfig:
     weights: Mapping[str, float] = None  # type: ignore[assignment]
     stiffness: float = 1000.0
     damping: float = 10.0
+    initial: Mapping[str, float] = None  # type: ignore[assignment]
+    learned: Mapping[str, Mapping] = None  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         for name in ("rcm", "reference_offset"):
@@ -434,6 +472,37 @@ class LaparoscopyConfig:
         unknown = [c for c in self.inputs if c not in CHANNELS]
         if unknown:
             raise ValueError(f"laparoscopy.inputs: unknown channels {unknown} (channels: {', '.join(CHANNELS)})")
+        for name, v in (self.initial or {}).items():
+            if name not in _INITIAL:
+                raise ValueError(f"laparoscopy.initial.{name}: unknown parameter (parameters: {', '.join(_INITIAL)})")
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"laparoscopy.initial.{name}: must be a finite number > 0, got {v!r}")
+        if self.learned is not None and not isinstance(self.learned, Mapping):
+            raise ValueError(f"laparoscopy.learned: must be a mapping {{component: options}}, got {self.learned!r}")
+        for name, options in (self.learned or {}).items():
+            if name not in LEARNABLE:
+                raise ValueError(f"laparoscopy.learned.{name}: not a learnable component (learnable: {', '.join(LEARNABLE)})")
+            LearnedOptions.parse(f"laparoscopy.learned.{name}", options)
+
+    def parameters(self) -> LaparoscopyParameters:
+        """The initial physical values: ``stiffness`` / ``damping``, then ``initial``."""
+        k, c = self.stiffness, self.damping
+        base = LaparoscopyParameters(k, k, k, c, c, c, c, c, saturation=self.saturation)
+        return replace(base, **{_INITIAL[name]: float(v) for name, v in (self.initial or {}).items()})
+
+    def learned_options(self) -> dict[str, LearnedOptions]:
+        return {name: LearnedOptions.parse(f"laparoscopy.learned.{name}", o) for name, o in (self.learned or {}).items()}
+
+
+def _dotted(values: Mapping, prefix: str = "") -> dict:
+    """``{"a": {"b": 1}}`` → ``{"a.b": 1}``."""
+    out = {}
+    for k, v in values.items():
+        if isinstance(v, Mapping):
+            out.update(_dotted(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 def laparoscopy_system(scenario_count: int | None = None, seed: int = 0, **options) -> ClosedLoop:
@@ -443,18 +512,20 @@ def laparoscopy_system(scenario_count: int | None = None, seed: int = 0, **optio
     unknown = sorted(set(options) - {f for f in LaparoscopyConfig.__dataclass_fields__})
     if unknown:
         raise ValueError(f"laparoscopy.{unknown[0]}: unknown option (options: {', '.join(LaparoscopyConfig.__dataclass_fields__)})")
+    if isinstance(options.get("initial"), Mapping):  # a command line override nests the dotted names
+        options = {**options, "initial": _dotted(options["initial"])}
     cfg = LaparoscopyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in options.items()})
-    k, c = cfg.stiffness, cfg.damping
-    params = LaparoscopyParameters(k, k, k, c, c, c, c, c, saturation=cfg.saturation)
+    params, learned = cfg.parameters(), cfg.learned_options()
     offset = torch.tensor(cfg.reference_offset, dtype=torch.float64)
     if cfg.rcm_std > 0:
         if scenario_count is None:
             raise ValueError("laparoscopy.rcm_std: one RCM per scenario needs the scenario count")
         draw = draw_rcms(scenario_count, cfg.rcm_std, seed, cfg.rcm)
-        loop = laparoscopy_closed_loop(params, draw.rcm, draw.rcm + offset, cfg.inputs, cfg.weights, start=(draw.q0, draw.qc0))
+        loop = laparoscopy_closed_loop(params, draw.rcm, draw.rcm + offset, cfg.inputs, cfg.weights,
+                                       start=(draw.q0, draw.qc0), learned=learned)
         loop.build_info = {"rcm_draws_rejected": draw.redrawn, "rcm": draw.rcm.tolist()}
         return loop
     rcm = torch.tensor(cfg.rcm, dtype=torch.float64)
-    loop = laparoscopy_closed_loop(params, rcm, rcm + offset, cfg.inputs, cfg.weights)
+    loop = laparoscopy_closed_loop(params, rcm, rcm + offset, cfg.inputs, cfg.weights, learned=learned)
     loop.build_info = {}
     return loop
