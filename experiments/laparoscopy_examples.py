@@ -9,7 +9,7 @@ parameters (springs 1000 N/m, dampers 10 N·s/m, J1/J4 dampers 10 N·m·s/rad).
 
 Writes laparoscopy_nullspace.png and laparoscopy_rcm_force.png.
 
-    python experiments/laparoscopy_examples.py [--quick] [--out DIR]
+    python -m experiments.laparoscopy_examples [--quick] [--out DIR]
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from common import save_figure, trajectory
+from experiments.common import save_figure, trajectory
 from torchvm.closed_loop import Channel, ClosedLoop
 from torchvm.coordinates import RobotJoints
 from torchvm.systems.laparoscopy import LaparoscopyParameters, laparoscopy_closed_loop

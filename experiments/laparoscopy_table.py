@@ -1,6 +1,6 @@
 """Laparoscopy experiments of the paper (Sec. VI.B–C, VII): the optimal virtual instrument.
 
-    python experiments/laparoscopy_table.py [--quick] [--out DIR] [--jobs 1]
+    python -m experiments.laparoscopy_table [--quick] [--out DIR] [--jobs 1]
 
 Runs ``train.py experiment=laparoscopy_7`` (the seven scenarios of Table III) and
 ``experiment=laparoscopy_50`` (fifty random scenarios with one RCM each) into ``OUT/runs/<name>``
@@ -30,18 +30,16 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "experiments"))
 
-from common import machine  # noqa: E402
-from torchvm import Integrator, Metric  # noqa: E402
-from torchvm.closed_loop import EnergyAudit  # noqa: E402
-from torchvm.components import positive  # noqa: E402
-from torchvm.config import parse_config, training_system  # noqa: E402
-from torchvm.deploy import load_system  # noqa: E402
-from torchvm.io import load_tuned_params, write_atomic  # noqa: E402
-from torchvm.rollout import final_state, rollout_costs, trajectory  # noqa: E402
-from torchvm.signals import Sines  # noqa: E402
+from experiments.common import machine
+from torchvm import Integrator, Metric
+from torchvm.closed_loop import EnergyAudit
+from torchvm.components import positive
+from torchvm.config import parse_config, training_system
+from torchvm.deploy import load_system
+from torchvm.io import load_tuned_params, write_atomic
+from torchvm.rollout import final_state, rollout_costs, trajectory
+from torchvm.signals import Sines
 
 #: The runs: ``name: (experiment, extra overrides)``; the ``_adam`` runs are the paper's method.
 RUNS = {
@@ -174,7 +172,7 @@ def figures(name: str, rows, before, after, out: Path, best: int = 0) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from common import save_figure
+    from experiments.common import save_figure
 
     controller = [r for r in rows if r["phase"] == "controller"]
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8), layout="constrained")
@@ -200,7 +198,7 @@ def error_figure(series: dict, out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from common import save_figure
+    from experiments.common import save_figure
 
     fig, axes = plt.subplots(2, 2, figsize=(10, 5.5), sharex=True, layout="constrained")
     for col, scenario in enumerate((1, 3)):
@@ -353,8 +351,9 @@ def report(name: str, d: Path, out: Path) -> tuple[list[str], dict]:
 
 
 def comparison(rows: list[dict]) -> list[str]:
-    """The two methods side by side on both experiments."""
-    lines = ["| experiment | method | worst case | vs. the paper's parameters | held out: worst / mean | iterations | wall [s] "
+    """The two methods side by side on both experiments (wall times: each run's own)."""
+    lines = ["Wall times are each run's own, measured when it ran (`python -m experiments.benchmarks.tuner_quality` "
+             "times both methods in one process).", "","| experiment | method | worst case | vs. the paper's parameters | held out: worst / mean | iterations | wall [s] "
              "| certificate |", "|---|---|---:|---:|---:|---:|---:|---|"]
     for r in rows:
         lines.append(f"| {r['experiment']} | {r['method']} | {r['worst']:.5f} | {r['worst'] / r['paper']:.3f} × {r['paper']:.5f} "
@@ -382,7 +381,7 @@ def main(argv=None) -> str:
     write_atomic(args.out / "table.md", text.encode())
     print(text)
     if not args.skip_robustness:
-        import laparoscopy_robustness
+        from experiments import laparoscopy_robustness
 
         laparoscopy_robustness.main(dirs["laparoscopy_7"], quick=args.quick, out=args.out)
     return text

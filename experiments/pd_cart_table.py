@@ -1,7 +1,7 @@
 """PD cart experiments of the paper (Sec. VI.A): Table I and the cost landscapes (Figs. 9-11).
 
-    python experiments/pd_cart_table.py            # full runs, reuses finished runs
-    python experiments/pd_cart_table.py --quick    # tiny settings and the seed-0 runs only, for the tests
+    python -m experiments.pd_cart_table            # full runs, reuses finished runs
+    python -m experiments.pd_cart_table --quick    # tiny settings and the seed-0 runs only, for the tests
 
 Every run tunes the framework-built cart (``system=pd_cart``, on the fast path): the sampled banks of
 24, 40, 80 and 400 sinusoids with five seeds each (the seed draws the directions of the sinusoids),
@@ -30,14 +30,13 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from torchvm.baselines import pd_cart_hinf, pd_cart_hinf_landscape, pd_cart_hinf_optimum  # noqa: E402
-from torchvm.config import build_metric, parse_config  # noqa: E402
-from torchvm.systems.cart import pd_cart_closed_loop  # noqa: E402
-from torchvm.rollout import parameter_sweep  # noqa: E402
-from torchvm.io import save_figure  # noqa: E402
-from torchvm.signals import Sines  # noqa: E402
+from torchvm.baselines import pd_cart_hinf, pd_cart_hinf_landscape, pd_cart_hinf_optimum
+from torchvm.config import build_metric, parse_config
+from torchvm.systems.cart import pd_cart_closed_loop
+from torchvm.rollout import parameter_sweep
+from torchvm.io import save_figure
+from torchvm.signals import Sines
 
 #: Paper Table I: (cost, k, b).
 PAPER_TRUE_GAIN = (5.5362, 237.68, 50.0)
@@ -205,7 +204,10 @@ def table(results: list[RunResult], optimum: tuple[float, float, float]) -> str:
             lines.append(f"| {r.run.label} | {r.scenarios} | {r.cost:.4f} | {r.k:.2f} | {r.b:.2f} | {true:.4f} | {rel} "
                          f"| {_heldout(r)} | {r.iterations} | {r.wall:.1f} | {r.certificate()} | {pc} |")
         lines.append("")
-    lines += [f"Paper's true-gain point (k, b) = ({PAPER_TRUE_GAIN[1]}, {PAPER_TRUE_GAIN[2]}) has true H-inf norm "
+    lines += ["Wall times are each run's own (its `tuned_params.json`), measured when and where it ran, so they compare "
+              "runs made together only; `python -m experiments.benchmarks.tuner_quality` times both methods in one "
+              "process.", "",
+              f"Paper's true-gain point (k, b) = ({PAPER_TRUE_GAIN[1]}, {PAPER_TRUE_GAIN[2]}) has true H-inf norm "
               f"{pd_cart_hinf(PAPER_TRUE_GAIN[1], PAPER_TRUE_GAIN[2]):.4f} (its 5.5362 equals the feedthrough ||D||)."]
     spread = ["", "Sampled runs over seeds (the seed draws the directions η of the sinusoids; the frequencies are fixed); "
               "each cell: estimated worst case, SQP / Adam, and the SQP point's true H-inf vs the optimum:", "",
@@ -237,6 +239,41 @@ def table(results: list[RunResult], optimum: tuple[float, float, float]) -> str:
                 f"{'PASS' if ok1 else 'FAIL'}; estimated cost {r.cost:.4f}, {100 * (r.cost / h_opt - 1):+.2f} % "
                 f"(target within 2 %): {'PASS' if ok2 else 'FAIL'}.",
             ]
+    return "\n".join(lines) + "\n"
+
+
+def judged(r: RunResult, d: Path, quick: bool) -> dict[str, float]:
+    """The worst signal that a fresh adversarial search (256 candidates, 4 restarts, 500 iterations,
+    seed 7) finds at the run's tuned point, with the paper's signal ``eta sin`` and with phases:
+    the adversarial runs judged by the same two searches (cached in the run folder's ``judged.json``)."""
+    from torchvm.tuning import AdversarySettings, find_worst_signal
+
+    cache = d / "judged.json"
+    if cache.exists() and cache.stat().st_mtime > (d / "tuned_params.json").stat().st_mtime:
+        return json.loads(cache.read_text())
+    cfg = parse_config(r.config)
+    system = pd_cart_closed_loop(r.k, r.b)
+    metric = build_metric(cfg.metric, system)
+    out = {}
+    for label, phases in (("paper", False), ("phases", True)):
+        settings = AdversarySettings(iterations=2 if quick else 500, lr=2.0, candidates=4 if quick else 256,
+                                     restarts=1 if quick else 4, phases=phases)
+        out[label] = find_worst_signal(system, metric, cfg.integrator, settings, torch.Generator().manual_seed(7))[1]
+    cache.write_text(json.dumps(out))
+    return out
+
+
+def judged_table(results: list[RunResult], dirs: dict[str, Path], quick: bool) -> str:
+    """Every adversarial run's tuned point judged by the same two fresh searches."""
+    lines = ["", "Adversarial runs judged by the same fresh searches at their tuned points (the worst signal found; "
+             "a lower value is a better controller for that cost):", "",
+             "| Run | method | cost | k [N/m] | b [N s/m] | paper's signal η sin Ωt | phased signal η sin Ωt + ζ cos Ωt |",
+             "|---|---|---|---:|---:|---:|---:|"]
+    for r in results:
+        if r.run.adversarial:
+            j = judged(r, dirs[r.run.name], quick)
+            lines.append(f"| {r.run.label} | {'Adam' if is_adam(r.run) else 'SQP'} | {'L2' if r.run.l2 else 'L-inf'} "
+                         f"| {r.k:.2f} | {r.b:.2f} | {j['paper']:.4f} | {j['phases']:.4f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -319,7 +356,7 @@ def main(argv: list[str] | None = None) -> str:
     dirs = run_all(args.out, args.quick, args.jobs, names)
     results = [load_run(r, dirs[r.name]) for r in RUNS if r.name in dirs]
     optimum = pd_cart_hinf_optimum(starts=((237.68, 50.0),) if args.quick else ((237.68, 50.0), (100.0, 20.0)))
-    text = table(results, optimum)
+    text = table(results, optimum) + judged_table(results, dirs, args.quick)
     (args.out / "table.md").write_text(text)
     ks, bs = grid(args.quick, args.grid)
     true = pd_cart_hinf_landscape(ks, bs)

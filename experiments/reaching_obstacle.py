@@ -7,7 +7,7 @@ far the target is; with a linear spring of the same stiffness it is k × (remain
 The impact peak is larger than the static force: it also stops the arm's momentum. Prints the
 peak and final (static) wall forces for both; writes reaching_obstacle.png.
 
-    python experiments/reaching_obstacle.py [--quick] [--out DIR]
+    python -m experiments.reaching_obstacle [--quick] [--out DIR]
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from common import save_figure, trajectory
+from experiments.common import save_figure, trajectory
 from torchvm.closed_loop import ClosedLoop, Output
 from torchvm.components import ContactSpring, LinearDamper, LinearSpring, LocalisedDamper, TanhDamper, TanhSpring
 from torchvm.controller import Controller

@@ -4,7 +4,7 @@ to a virtual cart on a linear rail; a constant force pulls the cart, its frictio
 Prints, for several cart masses and frictions, the flange speed along the rail at the end, the
 prediction F / c_cart, and the time to reach 63 % of the final speed; writes virtual_cart.png.
 
-    python experiments/virtual_cart.py [--quick] [--out DIR]
+    python -m experiments.virtual_cart [--quick] [--out DIR]
 """
 
 from __future__ import annotations

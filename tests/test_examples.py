@@ -1,16 +1,11 @@
 """The examples of experiments/ in quick mode: their key numbers as assertions."""
 
-import sys
-from pathlib import Path
-
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-
 
 def test_virtual_cart_trends(tmp_path):
-    import virtual_cart
+    from experiments import virtual_cart
 
     runs = virtual_cart.main(quick=True, out=tmp_path)
     light, heavy, rough = runs
@@ -25,7 +20,7 @@ def test_virtual_cart_trends(tmp_path):
 
 
 def test_reaching_static_force_is_bounded_by_sigma(tmp_path):
-    import reaching_obstacle as ro
+    from experiments import reaching_obstacle as ro
 
     out = ro.main(quick=True, out=tmp_path)
     assert out["tanh"]["final"] <= ro.SIGMA_SPRING * (1 + 1e-3)
@@ -34,7 +29,7 @@ def test_reaching_static_force_is_bounded_by_sigma(tmp_path):
 
 
 def test_laparoscopy_null_space_and_rcm_force(tmp_path):
-    import laparoscopy_examples as lap
+    from experiments import laparoscopy_examples as lap
 
     out = lap.main(quick=True, out=tmp_path)
     ns = out["null_space"]

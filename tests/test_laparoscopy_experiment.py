@@ -17,14 +17,13 @@ from torchvm.rollout import rollout_costs
 from torchvm.signals import Sines
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "experiments"))
 
 
 @pytest.fixture(scope="module")
 def quick_runs(tmp_path_factory):
     out = tmp_path_factory.mktemp("laparoscopy")
-    p = subprocess.run([sys.executable, str(ROOT / "experiments" / "laparoscopy_table.py"), "--quick", "--skip-robustness", "--jobs", "2",
-                        "--out", str(out)], capture_output=True, text=True, timeout=900)
+    p = subprocess.run([sys.executable, "-m", "experiments.laparoscopy_table", "--quick", "--skip-robustness", "--jobs", "2",
+                        "--out", str(out)], capture_output=True, text=True, timeout=900, cwd=ROOT)
     assert p.returncode == 0, p.stderr[-3000:]
     return out
 
@@ -53,7 +52,7 @@ def test_report_and_figures(quick_runs):
 
 
 def test_robustness_quick(tmp_path):
-    import laparoscopy_robustness as rob
+    from experiments import laparoscopy_robustness as rob
 
     res = rob.main(run=None, quick=True, out=tmp_path)
     assert set(res) == {"A", "B", "C", "D"}

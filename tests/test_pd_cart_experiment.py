@@ -6,8 +6,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_pd_cart_table_quick(tmp_path):
-    p = subprocess.run([sys.executable, str(ROOT / "experiments" / "pd_cart_table.py"), "--quick", "--out", str(tmp_path)],
-                       capture_output=True, text=True, timeout=600)
+    p = subprocess.run([sys.executable, "-m", "experiments.pd_cart_table", "--quick", "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert p.returncode == 0, p.stderr[-3000:]
     table = (tmp_path / "table.md").read_text()
     for label in ("True gain (H-inf optimum", "24 Scenarios", "40 Scenarios", "80 Scenarios", "400 Scenarios",

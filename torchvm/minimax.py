@@ -14,10 +14,16 @@ One iteration at ``x`` (per start) solves the quadratic programme, in ``(d, t)``
 
 with ``G_i = ∇J_i(x)`` (all rows from one adjoint pass), the soft-limit penalty ``p`` kept exact
 (it is piecewise quadratic: auxiliary variables make it a QP term), and ``B`` a damped-BFGS
-approximation of the Hessian of ``Σ λ_i J_i`` (updated with the QP's multipliers ``λ``). The step is taken when the true
-``φ`` drops by at least ``accept`` times what the model predicted; the trust radius ``Δ`` grows or
-shrinks with that ratio (a textbook trust-region SQP for minimax problems; GRANSO's BFGS-SQP and
-HANSO's BFGS are its relatives for nonsmooth H∞ tuning). Rejected trial points still update ``B``.
+approximation of the Hessian of ``Σ λ_i J_i`` (updated with the QP's multipliers ``λ``; the first
+pair sets its scale, ``sᵀy / sᵀs``). The step is taken when the true ``φ`` drops by at least
+``accept`` times what the model predicted (the ratio ρ); a rejected step shrinks the radius to a
+quarter of its length, a step with ρ > 3/4 on the boundary doubles it (a textbook trust-region SQP
+for minimax problems; GRANSO's BFGS-SQP and HANSO's BFGS are its relatives for nonsmooth H∞
+tuning). Trial points update ``B`` unless the model missed by more than its own prediction
+(ρ < −1: past a cliff, such as the integrator's stability edge) or the rollout diverged. Before
+the first pair ``B`` is nearly zero, so the first step is the linear programme's and fills the
+trust region. Where both the predicted and the actual decrease are at the rounding level of ``φ``,
+the values cannot rank two points and a step is taken if it lowers the stationarity measure.
 
 **Certificate.** At every accepted point a scenario is *active* when, to first order, it reaches the
 max within a θ distance ``r = active_radius``: ``max J − J_i <= r (‖∇J_i‖ + ‖∇J_max‖)`` (a
@@ -210,12 +216,12 @@ class Start:
         radius: the trust radius.
         certificate: at ``x``.
         status: ``"running"``, ``"converged"``, ``"budget"`` (iterations used up),
-            ``"collapsed"`` (trust radius below ``radius_min``, or no predicted decrease, before the
-            certificate), ``"diverged"`` (its rollout diverged at the start point), ``"failed"``
+            ``"collapsed"`` (trust radius below ``radius_min``, or steps at the rounding level that no
+            longer lower the measure, before the certificate), ``"diverged"`` (its rollout diverged at the start point), ``"failed"``
             (a QP subproblem could not be solved) or ``"pruned"`` (stopped by :meth:`MinimaxSQP.halve`
             or :meth:`MinimaxSQP.settle`).
         iterations: iterations taken; accepted: steps accepted.
-        scaled: whether ``H`` has had its first (Shanno–Phua) scaling.
+        scaled: whether ``H`` has been scaled by its first curvature pair.
     """
 
     x: Tensor
@@ -348,8 +354,8 @@ class MinimaxSQP:
         return step, lam, float(s.phi - model)
 
     def _bfgs(self, s: Start, d: Tensor, y: Tensor) -> None:
-        """Damped BFGS update (Powell) of ``s.H`` with the pair ``(d, y)``; the first pair also
-        rescales ``H`` (Shanno–Phua)."""
+        """Damped BFGS update (Powell) of ``s.H`` with the pair ``(d, y)``; the first pair also sets
+        the scale of ``H`` (``sᵀy / sᵀs``, the curvature along the first step)."""
         sy = float(d @ y)
         if not s.scaled and sy > 0:
             s.H = torch.eye(len(d), dtype=torch.float64) * (sy / float(d @ d))

@@ -1,6 +1,6 @@
 """Benchmark (not a test): one tuning step on 1 and on 2 ranks (torch.distributed, gloo, CPU).
 
-    python experiments/benchmarks/distributed_step.py [--scenarios 500] [--horizon 5] [--steps 4] [--out FILE]
+    python -m experiments.benchmarks.distributed_step [--scenarios 500] [--horizon 5] [--steps 4] [--out FILE]
 
 The laparoscopy loop with ``--scenarios`` random scenarios, each with its own RCM (paper Sec.
 VI.C), RK4 at dt = 2 ms on the fast path, one thread per rank. A step is what the tuner does:
@@ -23,13 +23,10 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from report import emit  # noqa: E402
+from experiments.benchmarks.report import emit
 
-sys.path.insert(0, str(ROOT / "experiments"))
-from common import machine  # noqa: E402
+from experiments.common import machine
 
 
 def worker(scenarios: int, horizon: float, steps: int, out: str) -> None:
@@ -79,9 +76,10 @@ def main(argv=None) -> str:
     for n in args.ranks:
         with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
             target = f.name
-        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={n}", __file__,
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={n}", "-m",
+               "experiments.benchmarks.distributed_step",
                "--scenarios", str(args.scenarios), "--horizon", str(args.horizon), "--steps", str(args.steps), "--worker", target]
-        p = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+        p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=dict(os.environ, OMP_NUM_THREADS="1"))
         if p.returncode != 0:
             raise RuntimeError(p.stderr[-3000:])
         results[n] = json.loads(Path(target).read_text())

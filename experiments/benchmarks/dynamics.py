@@ -15,14 +15,13 @@ per sample), all measured in the same process. Pinocchio always runs in float64.
 
 Usage::
 
-    python experiments/benchmarks/dynamics.py [--quick] [--out FILE] [--threads T]
+    python -m experiments.benchmarks.dynamics [--quick] [--out FILE] [--threads T]
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
 from pathlib import Path
 from typing import Callable
@@ -32,13 +31,11 @@ import pinocchio as pin
 import torch
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
 URDF_PATH = ROOT / "torchvm" / "rigid" / "data" / "panda.urdf"
 
-from torchvm.io import write_atomic  # noqa: E402
+from torchvm.io import write_atomic
 
-sys.path.insert(0, str(ROOT / "experiments"))
-from common import machine  # noqa: E402
+from experiments.common import machine
 
 
 def time_per_call(fn: Callable[[], object], repeats: int, min_time: float = 0.02) -> float:

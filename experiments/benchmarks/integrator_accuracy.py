@@ -1,7 +1,7 @@
 """Which fixed step keeps the laparoscopy costs accurate (not a test): RK4 at several steps
 against a tight adaptive reference.
 
-    python experiments/benchmarks/integrator_accuracy.py [--scenarios table3|random50] [--quick]
+    python -m experiments.benchmarks.integrator_accuracy [--scenarios table3|random50] [--quick]
 
 The reference is torchvm's eager rollout with torchdiffeq's dopri5 at ``rtol = 1e-10``,
 ``atol = 1e-12`` (its own accuracy is checked against the same run at 1e-9/1e-11); the fixed-step
@@ -20,13 +20,11 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from report import emit  # noqa: E402
-from torchvm import Integrator, Metric  # noqa: E402
-from torchvm.rollout import rollout_costs  # noqa: E402
-from torchvm.systems.laparoscopy import RANGES, laparoscopy_system, table3_signals  # noqa: E402
+from experiments.benchmarks.report import emit
+from torchvm import Integrator, Metric
+from torchvm.rollout import rollout_costs
+from torchvm.systems.laparoscopy import RANGES, laparoscopy_system, table3_signals
 
 #: Paper Table II, final column (7 scenarios): stiffnesses [N/m], dampings [N s/m, N m s/rad].
 PAPER_TUNED = {"ee_ref_spring.stiffness": 3056.4, "base_vi_spring.stiffness": 1368.4, "ee_vi_spring.stiffness": 2993.7,
