@@ -21,7 +21,6 @@ Systems are built in float64, the framework's dtype.
 
 from __future__ import annotations
 
-import functools
 import itertools
 import logging
 import os
@@ -125,14 +124,9 @@ def _hinf_optimum(config: Config) -> tuple[float, float] | None:
     """``(k, b)`` of the true H∞ optimum for the PD cart systems (python-control), else ``None``."""
     if config.system.name not in ("pd_cart", "pd_cart_closed_form"):
         return None
-    return _pd_cart_optimum(float(config.system.params.get("mass", 1.0)))
-
-
-@functools.lru_cache(maxsize=None)
-def _pd_cart_optimum(mass: float) -> tuple[float, float]:
     from torchvm.baselines import pd_cart_hinf_optimum
 
-    _, k, b = pd_cart_hinf_optimum(mass)
+    _, k, b = pd_cart_hinf_optimum(float(config.system.params.get("mass", 1.0)))
     return k, b
 
 

@@ -189,8 +189,8 @@ def kernel_for(system: nn.Module, metric: Metric, n_terms: int, method: str, n_x
     if kernel is None:
         try:
             kernel = compile_kernel(trace_rhs(system, metric, n_terms, n_x), method)
-        except Unavailable as exc:  # remembered: the same system is not traced again
-            kernel = exc
+        except Unavailable as exc:  # remembered (without its traceback): the same system is not traced again
+            kernel = Unavailable(str(exc))
         while len(cache) >= _KEEP:
             cache.pop(next(iter(cache)))
         cache[key] = kernel
