@@ -21,8 +21,8 @@ from torchvm import registry
 from torchvm.metrics import Metric
 from torchvm.rollout import Integrator
 from torchvm.signals import Sines
-from torchvm.system import check_system, scenario_buffers
-from torchvm.tuning import AdversarySettings, TunerSettings
+from torchvm.system import check_system, join_scenarios, scenario_buffers
+from torchvm.tuning import AdversarySettings, RobustSettings, TunerSettings
 
 __all__ = [
     "ConfigError",
@@ -35,7 +35,18 @@ __all__ = [
     "build_scenarios",
     "build_metric",
     "check_against_system",
+    "HELDOUT_SEED",
+    "POOL_SEED",
+    "build_fresh",
+    "build_heldout",
+    "training_system",
+    "evaluate_heldout",
 ]
+
+#: Held-out scenarios are drawn with ``seed + HELDOUT_SEED + i`` and the robust loop's candidate pool
+#: with ``seed + POOL_SEED + i`` (never the training draws, never each other's).
+HELDOUT_SEED = 1_000_003
+POOL_SEED = 2_000_003
 
 #: Scenario kinds whose parameters are the typed fields of :class:`ScenarioConfig`.
 GENERIC_KINDS = {"sine_bank": ("f_min", "f_max"), "sum_of_sines": ("ranges", "terms", "amplitude_max"),
@@ -186,6 +197,10 @@ def _convert(where: str, value: Any, kind: Any) -> Any:
     return kind(where, value)
 
 
+def _optional_float(where: str, value: Any) -> float | None:
+    return None if value is None else _convert(where, value, float)
+
+
 def _names_or_all(where: str, value: Any) -> str | tuple:
     if value == "all":
         return "all"
@@ -218,6 +233,24 @@ def _limits(where: str, value: Any) -> dict:
         out[k] = _convert(f"{where}.{k}", v, float)
         if not out[k] > 0:
             raise ConfigError(f"{where}.{k}: must be > 0, got {out[k]}")
+    return out
+
+
+def _bounds(where: str, value: Any) -> dict:
+    """``{parameter name: (lower, upper)}`` on physical values; nested mappings are joined with dots
+    (as :func:`_limits`)."""
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{where}: must be a mapping {{parameter: [lower, upper]}}, got {value!r}")
+    out = {}
+    for k, v in value.items():
+        if isinstance(v, Mapping):
+            out.update({f"{k}.{name}": pair for name, pair in _bounds(f"{where}.{k}", v).items()})
+            continue
+        if not isinstance(v, list | tuple) or len(v) != 2:
+            raise ConfigError(f"{where}.{k}: must be [lower, upper], got {v!r}")
+        out[k] = (_convert(f"{where}.{k}", v[0], float), _convert(f"{where}.{k}", v[1], float))
     return out
 
 
@@ -265,8 +298,14 @@ def _adversary(where: str, value: Any) -> AdversarySettings | None:
     if value is None:
         return None
     kinds = {"rounds": int, "iterations": int, "lr": float, "candidates": int, "restarts": int,
-             "frequency_min": float, "frequency_max": float, "tol": float, "patience": int}
+             "frequency_min": float, "frequency_max": float, "tol": float, "patience": int, "phases": bool}
     return _section(where, value, AdversarySettings, kinds)
+
+
+def _robust(where: str, value: Any) -> RobustSettings | None:
+    if value is None:
+        return None
+    return _section(where, value, RobustSettings, {"pool": int, "rounds": int, "add": int, "tol": float})
 
 
 def parse_config(d: Mapping[str, Any]) -> Config:
@@ -307,8 +346,10 @@ def parse_config(d: Mapping[str, Any]) -> Config:
     )
     tuner = _section(
         "tuner", d["tuner"], TunerSettings,
-        {"kind": str, "lr": float, "steps": int, "max": str, "temperature": float, "limits": _limits,
-         "limit_weight": float, "checkpoint_every": int, "adversary": _adversary},
+        {"kind": str, "method": str, "lr": float, "steps": int, "max": str, "temperature": float, "limits": _limits,
+         "limit_weight": float, "bounds": _bounds, "checkpoint_every": int, "adversary": _adversary,
+         "tolerance": float, "starts": int, "halve_every": int, "start_decades": float, "radius": float, "active_radius": _optional_float,
+         "heldout": int, "robust": _robust},
     )
     kwargs = {k: _convert(k, d[k], kind) for k, kind in top.items() if k in d}
     if "name" not in kwargs:
@@ -391,9 +432,10 @@ def check_against_system(cfg: Config, system: nn.Module) -> None:
     """Cross-checks needing the system: names in ``tuner.limits`` must be tunable parameters; a
     system with per-scenario data needs exactly ``scenarios.count`` scenarios (so not the
     adversarial tuner, which adds scenarios)."""
-    for name in cfg.tuner.limits:
-        if name not in system.tunable:
-            raise ConfigError(f"tuner.limits.{name}: unknown parameter (tunable: {', '.join(system.tunable)})")
+    for key in ("limits", "bounds"):
+        for name in getattr(cfg.tuner, key):
+            if name not in system.tunable:
+                raise ConfigError(f"tuner.{key}.{name}: unknown parameter (tunable: {', '.join(system.tunable)})")
     rows = scenario_buffers(system)
     if rows:
         if cfg.tuner.kind == "adversarial":
@@ -402,3 +444,69 @@ def check_against_system(cfg: Config, system: nn.Module) -> None:
         count = next(iter(rows.values())).shape[0]
         if count != cfg.scenarios.count:
             raise ConfigError(f"scenarios.count: the system holds data for {count} scenarios, got {cfg.scenarios.count}")
+
+
+def build_fresh(cfg: Config, count: int, offset: int = HELDOUT_SEED) -> tuple[nn.Module, Sines]:
+    """At least ``count`` fresh scenarios of the run's own distribution: whole banks of
+    ``scenarios.count`` drawn as the training bank is, with the seeds ``cfg.seed + offset + i``
+    (:data:`HELDOUT_SEED` for held-out draws, :data:`POOL_SEED` for the robust loop's pool; never the
+    training draws), and the system built for them (a system with per-scenario data, e.g. one RCM per
+    scenario, is built for each bank and joined). A builder that ignores its seed (a fixed bank)
+    gives the training scenarios again."""
+    banks = -(-count // cfg.scenarios.count)
+    systems, signals = [], []
+    for i in range(banks):
+        seed = cfg.seed + offset + i
+        system = build_system(cfg.system, cfg.scenarios.count, seed)
+        systems.append(system)
+        signals.append(build_scenarios(cfg.scenarios, system, seed))
+    joined = join_scenarios(systems)
+    infos = [getattr(s, "build_info", None) or {} for s in systems]
+    if banks > 1 and infos[0]:  # counts add up, per-scenario lists are joined
+        joined.build_info = {k: sum(i[k] for i in infos) if isinstance(v, int) else
+                             [x for i in infos for x in i[k]] if isinstance(v, list) else v for k, v in infos[0].items()}
+    return joined, Sines.cat(signals)
+
+
+def build_heldout(cfg: Config, count: int) -> tuple[nn.Module, Sines]:
+    """:func:`build_fresh` with the held-out seeds."""
+    return build_fresh(cfg, count, HELDOUT_SEED)
+
+
+def evaluate_heldout(cfg: Config, system: nn.Module, count: int) -> dict:
+    """``system``'s tuned parameters judged on at least ``count`` fresh scenarios
+    (:func:`build_heldout`): ``{"count", "seed", "worst_cost", "mean_cost"}`` (plus
+    ``rcm_draws_rejected`` where the system draws RCMs); with a process group each rank simulates
+    its shard."""
+    import torch
+
+    from torchvm import distributed
+    from torchvm.system import select_scenarios
+    from torchvm.tuning import all_costs
+
+    fresh, signals = build_heldout(cfg, count)
+    with torch.no_grad():
+        for name, p in fresh.tunable.items():
+            p.theta.copy_(system.tunable[name].theta)
+        local = select_scenarios(fresh, distributed.shard(signals.batch)) if distributed.world()[1] > 1 else None
+        costs = all_costs(fresh, signals, build_metric(cfg.metric, fresh), cfg.integrator, local)
+    info = {"count": signals.batch, "seed": cfg.seed + HELDOUT_SEED, "worst_cost": float(costs.max()),
+            "mean_cost": float(costs.mean())}
+    rejected = (getattr(fresh, "build_info", None) or {}).get("rcm_draws_rejected")
+    if rejected is not None:
+        info["rcm_draws_rejected"] = rejected
+    return info
+
+
+def training_system(cfg: Config, doc: Mapping) -> tuple[nn.Module, int]:
+    """The system a run was tuned on, rebuilt from its configuration and its ``tuned_params.json``
+    document: with the robust loop's added pool scenarios (``doc["robust"]["added"]``) joined to the
+    training ones. Returns ``(system, scenario count)``."""
+    system = build_system(cfg.system, cfg.scenarios.count, cfg.seed)
+    added = ((doc.get("robust") or {}).get("added")) or []
+    if not added or not scenario_buffers(system):
+        return system, cfg.scenarios.count + len(added)
+    pool, _ = build_fresh(cfg, cfg.tuner.robust.pool, POOL_SEED)
+    from torchvm.system import select_scenarios
+
+    return join_scenarios([system, select_scenarios(pool, added)]), cfg.scenarios.count + len(added)

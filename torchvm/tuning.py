@@ -1,7 +1,7 @@
 """Min-max tuning of the controller parameters ``theta`` over scenarios (paper Sec. V.B).
 
-- Sampled: ``min_theta max_{w in W} L(theta, w)`` over a fixed bank ``W`` (Adam; hard max or a
-  smooth log-sum-exp).
+- Sampled: ``min_theta max_{w in W} L(theta, w)`` over a fixed bank ``W`` (hard max or a smooth
+  log-sum-exp).
 - Adversarial (paper eq. 10): alternate the controller update on ``W_k`` with a search for the
   worst parameterised signal ``w(omega)`` (Adam ascent on ``omega``, controller frozen), and add it:
   ``W_{k+1} = W_k + {w(omega*)}``. Stops after ``rounds`` rounds, or when the worst case stops
@@ -9,8 +9,16 @@
   (relative) in ``patience`` consecutive searches.
 
 The loss is the worst case plus a soft-limit regulariser on the physical values,
-``weight · Σ_p max(0, ln value_p − ln limit_p)²`` (the paper's, in θ). Gradients come from the rollout
-(backpropagation through the solver, or the adjoint method, per the :class:`Integrator`).
+``weight · Σ_p max(0, ln value_p − ln limit_p)²`` (the paper's, in θ), optionally with hard bounds.
+Two methods minimise it (``TunerSettings.method``):
+
+- ``"sqp"`` (default): the trust-region SQP of :mod:`torchvm.minimax` on the epigraph form, fed with
+  every scenario's gradient from one batched rollout (:func:`~torchvm.rollout.scenario_gradients`);
+  it stops when its Clarke-stationarity certificate is below ``tolerance`` (or the iteration budget
+  or the trust region runs out, and says which). ``starts > 1`` adds log-uniform random starts
+  within the limits, simulated as rows of the same rollouts; the best is kept, every start's end is
+  reported. The adversarial tuner re-solves warm (same BFGS matrix and radius) after each signal.
+- ``"adam"``: the paper's method, Adam steps on the (hard or smooth) max with a fixed step size.
 
 A run can be checkpointed (atomic writes) and resumed bit-for-bit: the Adam state, ``theta``,
 the scenario set, the history and the position in the schedule are saved; the adversary's
@@ -25,7 +33,7 @@ import io
 import math
 import os
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,12 +46,23 @@ from torchvm.errors import CheckpointError
 from torchvm.components import PositiveParameter
 from torchvm.io import write_atomic
 from torchvm.metrics import Metric
-from torchvm.rollout import DivergenceError, Integrator, rollout_costs, tunable_thetas
+from torchvm.minimax import MinimaxSQP, SoftLimits, SolverSettings, Start
+from torchvm.rollout import (
+    DivergenceError,
+    Integrator,
+    rollout_costs,
+    scenario_gradients,
+    set_tunable_vector,
+    tunable_split,
+    tunable_thetas,
+    tunable_vector,
+)
 from torchvm.signals import Sines, random_sine_parameters, sines_from_parameters
-from torchvm.system import select_scenarios
+from torchvm.system import join_scenarios, select_scenarios
 
 __all__ = [
     "AdversarySettings",
+    "RobustSettings",
     "TunerSettings",
     "TuningResult",
     "soft_limit_penalty",
@@ -55,7 +74,7 @@ __all__ = [
     "write_history_csv",
 ]
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -74,6 +93,9 @@ class AdversarySettings:
         tol: a search "grows" the worst case if its signal costs more than ``(1 + tol)`` times the
             worst case on the set.
         patience: stop after this many consecutive searches that did not grow the worst case.
+        phases: search ``w = eta sin(Omega t) + zeta cos(Omega t)`` (every channel its own phase)
+            instead of the paper's ``eta sin(Omega t)``: the worst input of a loop with several
+            channels at one frequency is a complex direction, which one real ``eta`` cannot take.
     """
 
     rounds: int = 19
@@ -85,6 +107,7 @@ class AdversarySettings:
     frequency_max: float = 500.0
     tol: float = 0.0
     patience: int = 1
+    phases: bool = False
 
     def __post_init__(self) -> None:
         for name in ("rounds",):
@@ -109,34 +132,92 @@ class AdversarySettings:
 
 
 @dataclass(frozen=True)
+class RobustSettings:
+    """The robust-tuning loop of a sampled run (as MATLAB's systune does with its "hard" samples):
+    after a solve, the tuned point is judged on a pool of fresh candidate scenarios (forward only,
+    batched), the worst ``add`` of those above the training worst case join the training set, and
+    the solver continues warm; at most ``rounds`` times, or until no candidate is above it.
+
+    Attributes:
+        pool: candidate scenarios (drawn as the training bank is, with other seeds than the
+            training and held-out draws).
+        rounds: most re-solves.
+        add: candidates added per round.
+        tol: a candidate violates when its cost exceeds ``(1 + tol)`` times the training worst case.
+    """
+
+    pool: int = 400
+    rounds: int = 3
+    add: int = 5
+    tol: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("pool", "rounds", "add"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"tuner.robust.{name}: must be >= 1, got {getattr(self, name)}")
+        if self.tol < 0:
+            raise ValueError(f"tuner.robust.tol: must be >= 0, got {self.tol}")
+
+
+METHODS = ("sqp", "adam")
+
+
+@dataclass(frozen=True)
 class TunerSettings:
     """Controller optimisation settings.
 
     Attributes:
         kind: ``"sampled"`` or ``"adversarial"``.
-        lr: Adam step size on ``theta``.
-        steps: Adam steps (per round for the adversarial tuner).
+        method: ``"sqp"`` (the min–max solver of :mod:`torchvm.minimax`) or ``"adam"`` (the paper's).
+        steps: most iterations (per round for the adversarial tuner): SQP iterations or Adam steps.
         max: ``"hard"`` (max over scenarios) or ``"logsumexp"`` (``T log sum exp(L / T)``).
         temperature: ``T`` of the log-sum-exp.
         limits: soft upper limits on physical values, ``{parameter name: limit}``.
         limit_weight: weight of the soft-limit penalty.
+        bounds: hard bounds on physical values, ``{parameter name: (lower, upper)}`` (SQP only).
         checkpoint_every: controller steps between checkpoints.
         adversary: settings of the adversarial search (adversarial tuner only).
+        lr: Adam step size on ``theta`` (Adam only).
+        tolerance: the SQP stops when its stationarity measure (θ units) is at most this.
+        starts: SQP starts: the configured point and ``starts − 1`` log-uniform draws within the limits
+            (see :func:`start_points`); adversarial runs keep the best after the first round.
+        halve_every: with several starts, every this many iterations the worse half of the running
+            starts (by objective) is stopped, and once the best start is certified the others stop
+            (successive halving on a budget; 0: every start runs to its end).
+        start_decades: how far below a parameter's soft limit (or around its configured value, where
+            it has none) the random starts are drawn, in decades of the physical value.
+        radius: the SQP's initial trust radius (∞-norm, θ units).
+        active_radius: a scenario is active in the certificate when it reaches the max within this
+            θ distance, to first order (``None``: the tolerance's value).
+        heldout: fresh scenarios drawn (other seeds) to judge the tuned point on (``train.py``; 0: none).
+        robust: the robust-tuning loop (:class:`RobustSettings`; sampled SQP runs only; ``None``: off).
     """
 
     kind: str = "sampled"
-    lr: float = 0.05
+    method: str = "sqp"
     steps: int = 100
     max: str = "hard"
     temperature: float = 0.01
     limits: Mapping[str, float] = field(default_factory=dict)
     limit_weight: float = 1.0
+    bounds: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     checkpoint_every: int = 10
     adversary: AdversarySettings | None = None
+    lr: float = 0.05
+    tolerance: float = 1e-6
+    starts: int = 1
+    halve_every: int = 0
+    start_decades: float = 2.0
+    radius: float = 0.5
+    active_radius: float | None = None
+    heldout: int = 0
+    robust: RobustSettings | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ("sampled", "adversarial"):
             raise ValueError(f"tuner.kind: must be 'sampled' or 'adversarial', got {self.kind!r}")
+        if self.method not in METHODS:
+            raise ValueError(f"tuner.method: must be 'sqp' or 'adam', got {self.method!r}")
         if self.max not in ("hard", "logsumexp"):
             raise ValueError(f"tuner.max: must be 'hard' or 'logsumexp', got {self.max!r}")
         if not self.lr > 0:
@@ -152,14 +233,39 @@ class TunerSettings:
         for name, limit in self.limits.items():
             if not (isinstance(limit, int | float) and math.isfinite(limit) and limit > 0):
                 raise ValueError(f"tuner.limits.{name}: must be a finite number > 0, got {limit!r}")
+        for name, pair in self.bounds.items():
+            if not (len(pair) == 2 and all(isinstance(v, int | float) for v in pair) and 0 <= pair[0] < pair[1]):
+                raise ValueError(f"tuner.bounds.{name}: must be [lower, upper] with 0 <= lower < upper, got {list(pair)}")
+        if self.bounds and self.method != "sqp":
+            raise ValueError("tuner.bounds: hard bounds need method 'sqp'")
+        if self.starts < 1:
+            raise ValueError(f"tuner.starts: must be >= 1, got {self.starts}")
+        if self.starts > 1 and self.method != "sqp":
+            raise ValueError("tuner.starts: several starts need method 'sqp'")
+        if self.halve_every < 0:
+            raise ValueError(f"tuner.halve_every: must be >= 0, got {self.halve_every}")
+        if not self.start_decades > 0:
+            raise ValueError(f"tuner.start_decades: must be > 0, got {self.start_decades}")
+        if self.heldout < 0:
+            raise ValueError(f"tuner.heldout: must be >= 0, got {self.heldout}")
         if self.kind == "adversarial" and self.adversary is None:
             raise ValueError("tuner.adversary: required by the adversarial tuner")
         if self.kind == "sampled" and self.adversary is not None:
             raise ValueError("tuner.adversary: only used by the adversarial tuner (kind is 'sampled')")
+        if self.robust is not None and (self.kind != "sampled" or self.method != "sqp"):
+            raise ValueError("tuner.robust: the robust loop needs a sampled run with method 'sqp'")
+        self.solver()  # validates the solver's own settings
 
     @property
     def rounds(self) -> int:
-        return 0 if self.adversary is None else self.adversary.rounds
+        if self.adversary is not None:
+            return self.adversary.rounds
+        return 0 if self.robust is None else self.robust.rounds
+
+    def solver(self) -> SolverSettings:
+        """The :class:`~torchvm.minimax.SolverSettings` of these settings."""
+        return SolverSettings(iterations=self.steps, tolerance=self.tolerance, active_radius=self.active_radius,
+                              radius=self.radius, radius_max=max(4.0, self.radius))
 
 
 @dataclass
@@ -169,26 +275,75 @@ class TuningResult:
     Attributes:
         cost: final worst-case cost over the final scenario set (no penalty).
         signals: the final scenario set.
-        history: one row per controller step, adversary search and the final state.
+        history: one row per controller step (per start, for the SQP), adversary search and the final state.
         stop_reason: why the run ended.
+        certificate: the SQP's stationarity at the tuned point: ``measure``, ``tolerance``,
+            ``converged``, ``active`` scenarios and their ``multipliers`` (``None`` for Adam).
+        starts: the end of every SQP start (``start``, ``objective``, ``worst_cost``, ``status``,
+            ``iterations``, ``stationarity``); the tuned point is the best.
+        pool_added: the robust loop's pool scenarios added to the training set, in order (their
+            signals are the last rows of ``signals``).
     """
 
     cost: float
     signals: Sines
     history: list[dict]
     stop_reason: str
+    certificate: dict | None = None
+    starts: list[dict] = field(default_factory=list)
+    pool_added: list[int] = field(default_factory=list)
+
+
+def _entry_vector(tunable: Mapping[str, PositiveParameter], values: Mapping[str, float], fill: float) -> Tensor:
+    """``(P,)`` in :func:`~torchvm.rollout.tunable_vector` order: ``ln(value / scale)`` on every entry of
+    the parameters named in ``values`` (physical values; 0 gives ``-inf``), ``fill`` elsewhere."""
+    parts = []
+    for name, p in tunable.items():
+        n = p.theta.numel()
+        if name in values:
+            v = float(values[name])
+            theta = math.log(v / float(p.scale)) if v > 0 else -math.inf
+            parts.append(torch.full((n,), theta, dtype=torch.float64))
+        else:
+            parts.append(torch.full((n,), fill, dtype=torch.float64))
+    return torch.cat(parts)
+
+
+def soft_limits(tunable: Mapping[str, PositiveParameter], limits: Mapping[str, float], weight: float) -> SoftLimits:
+    """The paper's soft limits as a :class:`~torchvm.minimax.SoftLimits` on the flattened θ."""
+    return SoftLimits(_entry_vector(tunable, limits, math.inf), weight)
 
 
 def soft_limit_penalty(tunable: Mapping[str, PositiveParameter], limits: Mapping[str, float], weight: float) -> Tensor:
-    """``weight · Σ_p max(0, θ_p − ln(limit_p / scale_p))²`` over the limited parameters (scalar):
-    the paper's regulariser (eq. regularization), quadratic in how far ``ln value`` exceeds
-    ``ln limit``."""
-    some = next(iter(tunable.values())).theta
-    total = some.new_zeros(())
-    for name, limit in limits.items():
-        p = tunable[name]
-        total = total + (torch.relu(p.theta - torch.log(limit / p.scale)) ** 2).sum()
-    return weight * total
+    """``weight · Σ_p max(0, θ_p − ln(limit_p / scale_p))²`` over the limited parameters (scalar,
+    differentiable in θ): the paper's regulariser (eq. regularization), quadratic in how far
+    ``ln value`` exceeds ``ln limit``."""
+    theta = torch.cat([p.theta.reshape(-1) for p in tunable.values()])
+    return soft_limits(tunable, limits, weight)(theta)[0].to(theta.dtype)
+
+
+def hard_bounds(tunable: Mapping[str, PositiveParameter], bounds: Mapping[str, tuple[float, float]]) -> tuple[Tensor, Tensor]:
+    """``(lo, hi)`` (P,) in θ of hard bounds ``{name: (lower, upper)}`` on physical values (±inf: none)."""
+    return (_entry_vector(tunable, {n: b[0] for n, b in bounds.items()}, -math.inf),
+            _entry_vector(tunable, {n: b[1] for n, b in bounds.items()}, math.inf))
+
+
+def start_points(tunable: Mapping[str, PositiveParameter], settings: TunerSettings, generator: torch.Generator) -> Tensor:
+    """``(starts, P)``: the configured θ, then ``starts − 1`` log-uniform draws per entry: between its
+    hard bounds if it has both; else in the ``start_decades`` decades below its soft limit (or its upper
+    bound); else in the ``start_decades`` decades centred on its configured value (clipped into bounds)."""
+    x0 = torch.cat([p.theta.detach().reshape(-1).to(torch.float64) for p in tunable.values()])
+    if settings.starts == 1:
+        return x0[None]
+    lo, hi = hard_bounds(tunable, settings.bounds)
+    upper = torch.minimum(_entry_vector(tunable, settings.limits, math.inf), hi)
+    span = settings.start_decades * math.log(10.0)
+    a = torch.where(torch.isfinite(upper), upper - span, x0 - span / 2)
+    b = torch.where(torch.isfinite(upper), upper, x0 + span / 2)
+    both = torch.isfinite(lo) & torch.isfinite(hi)
+    a, b = torch.where(both, lo, torch.maximum(a, lo)), torch.where(both, hi, b)
+    u = torch.rand(settings.starts - 1, len(x0), generator=generator, dtype=torch.float64)
+    return torch.cat([x0[None], a + (b - a) * u])
 
 
 def worst_case(costs: Tensor, kind: str = "hard", temperature: float = 0.01) -> Tensor:
@@ -245,15 +400,17 @@ def find_worst_signal(
     """Adam ascent on ``omega`` for the worst ``w(omega)`` with the controller frozen.
 
     Returns:
-        ``omega (1, 1 + n_w)`` of the best signal seen, and its cost.
+        ``omega (1, 1 + n_w)`` (``(1, 1 + 2 n_w)`` with ``settings.phases``) of the best signal seen,
+        and its cost.
     """
     dtype = next(system.parameters()).dtype
     n_w = system.n_w
     with frozen(system):
-        omega = random_sine_parameters(settings.candidates, n_w, settings.frequency_max, generator, dtype)
+        omega = random_sine_parameters(settings.candidates, n_w * (2 if settings.phases else 1), settings.frequency_max,
+                                       generator, dtype)
         if settings.candidates > settings.restarts:
             with torch.no_grad():
-                costs = all_costs(system, sines_from_parameters(omega), metric, integrator)
+                costs = all_costs(system, sines_from_parameters(omega, settings.phases), metric, integrator)
             omega = omega[costs.argsort(descending=True)[: settings.restarts]]
         rows = distributed.shard(omega.shape[0])  # with a process group, each rank refines its share
         everyone = omega
@@ -265,7 +422,7 @@ def find_worst_signal(
         best_cost = torch.full((omega.shape[0],), -math.inf, dtype=dtype)
         best_omega = omega.detach().clone()
         for _ in range(settings.iterations):
-            costs = rollout_costs(system, sines_from_parameters(omega), metric, integrator)
+            costs = rollout_costs(system, sines_from_parameters(omega, settings.phases), metric, integrator)
             better = costs.detach() > best_cost
             best_cost = torch.where(better, costs.detach(), best_cost)
             best_omega[better] = omega.detach()[better]
@@ -316,13 +473,19 @@ class _State:
     stop_reason: str = ""
     elapsed: float = 0.0
     stale: int = 0  # consecutive adversary searches that did not grow the worst case
+    solver: list[dict] | None = None  # the SQP's starts (``Start.to_dict``) once it has begun
+    pool_added: list[int] = field(default_factory=list)  # the robust loop's pool scenarios in the training set
 
 
-def _param_columns(system: nn.Module) -> dict[str, float | str]:
+_STATE_FIELDS = ("round", "phase_step", "step", "history", "done", "stop_reason", "elapsed", "stale", "solver",
+                 "pool_added")
+
+
+def _values(tunable: Mapping[str, PositiveParameter], thetas: Mapping[str, Tensor]) -> dict[str, float | str]:
     """Physical parameter values for a history row (a per-axis value as a list string)."""
     out: dict[str, float | str] = {}
-    for name, p in system.tunable.items():
-        v = p.value.detach()
+    for name, p in tunable.items():
+        v = (p.scale * torch.exp(thetas[name].to(p.scale))).detach()
         out[name] = float(v) if v.ndim == 0 else str(v.tolist())
     return out
 
@@ -347,10 +510,13 @@ def _load_checkpoint(path: Path, system: nn.Module, opt: torch.optim.Optimizer, 
             for name, theta in tunable_thetas(system).items():
                 theta.copy_(saved[name])
         opt.load_state_dict(ck["optimizer"])
-        fields = {k: ck[k] for k in ("round", "phase_step", "step", "history", "done", "stop_reason", "elapsed", "stale")}
-        return _State(signals=Sines.from_dict(ck["signals"]), **fields)
+        return _State(signals=Sines.from_dict(ck["signals"]), **{k: ck[k] for k in _STATE_FIELDS})
     except (KeyError, TypeError, RuntimeError) as exc:
         raise CheckpointError(f"{path}: incomplete checkpoint ({type(exc).__name__}: {exc})") from exc
+
+
+def _joined(values) -> str:
+    return ";".join(str(v) if isinstance(v, int) else f"{v:.6g}" for v in values)
 
 
 @dataclass
@@ -367,16 +533,22 @@ class _Run:
     fingerprint: dict | None
     seed: int
     t_start: float
+    pool: tuple[nn.Module, Sines] | None = None
+    base: tuple[nn.Module, Sines] | None = None  # the caller's system and scenarios (before any pool rows)
     _local: nn.Module | None = None
+    _solver: MinimaxSQP | None = None
+    _hard: dict = field(default_factory=dict)  # hard max of the costs at the points the SQP saw (logsumexp runs)
 
     def elapsed(self) -> float:
         return time.perf_counter() - self.t_start
 
     def save(self) -> None:
         """Checkpoint the current state (atomic write; rank 0 only with a process group)."""
+        st = self.state
+        if self._solver is not None and self._solver.starts:
+            st.solver = [start.to_dict() for start in self._solver.starts]
         if self.checkpoint_path is None or not distributed.is_writer():
             return
-        st = self.state
         st.elapsed = self.elapsed()
         save_atomic(
             {
@@ -384,18 +556,18 @@ class _Run:
                 "tunable": {n: t.detach().clone() for n, t in tunable_thetas(self.system).items()},
                 "optimizer": self.opt.state_dict(),
                 "signals": st.signals.to_dict(),
-                **{k: getattr(st, k) for k in ("round", "phase_step", "step", "history", "done", "stop_reason",
-                                              "elapsed", "stale")},
+                **{k: getattr(st, k) for k in _STATE_FIELDS},
                 "fingerprint": self.fingerprint,
             },
             self.checkpoint_path,
         )
 
-    def row(self, phase: str, **values) -> None:
-        """Append a history row."""
+    def row(self, phase: str, thetas: Mapping[str, Tensor] | None = None, **values) -> None:
+        """Append a history row (parameter values of ``thetas``, default the system's own)."""
         st = self.state
+        thetas = tunable_thetas(self.system) if thetas is None else thetas
         st.history.append({"step": st.step, "round": st.round, "phase": phase, "scenarios": st.signals.batch,
-                           **values, **_param_columns(self.system), "elapsed_s": self.elapsed()})
+                           **values, **_values(self.system.tunable, thetas), "elapsed_s": self.elapsed()})
 
     def costs(self, grad: bool = True) -> Tensor:
         with torch.set_grad_enabled(grad):
@@ -415,7 +587,8 @@ class _Run:
         saved = f"; last good state saved to {self.checkpoint_path}" if self.checkpoint_path else ""
         return e.with_context(f"{where}{saved}")
 
-    def controller_phase(self, bar) -> None:
+    # ------------------------------------------------------------------------- Adam (the paper's)
+    def adam_phase(self, bar) -> None:
         """Adam steps on theta minimising the worst case over the current set (plus the penalty)."""
         st, s = self.state, self.settings
         while st.phase_step < s.steps:
@@ -441,6 +614,190 @@ class _Run:
             if st.phase_step % s.checkpoint_every == 0:
                 self.save()
 
+    # -------------------------------------------------------------------------------- the SQP
+    def gradients(self, X: Tensor) -> tuple[Tensor, Tensor]:
+        """Every scenario's cost ``(M, B)`` and gradient ``(M, B, P)`` at ``M`` points (each rank
+        simulates its shard of the scenarios; the results are gathered, so every rank solves the
+        same QPs); the log-sum-exp max makes them one smooth piece ``(M, 1)``."""
+        st = self.state
+        B, size = st.signals.batch, distributed.world()[1]
+        if size == 1:
+            J, G = scenario_gradients(self.system, st.signals, self.metric, self.integrator, X)
+        else:
+            rows = distributed.shard(B)
+            n_local, status = rows.stop - rows.start, None
+            J = X.new_zeros(X.shape[0], 0)
+            G = X.new_zeros(X.shape[0], 0, X.shape[1])
+            if n_local:
+                try:
+                    J, G = scenario_gradients(self.local_system(), st.signals[rows], self.metric, self.integrator, X)
+                except DivergenceError as e:
+                    status = (e.time, e.scenario // n_local, e.scenario % n_local + rows.start, e.detail)
+            statuses = [None] * size
+            torch.distributed.all_gather_object(statuses, status)
+            failed = sorted(v for v in statuses if v is not None)
+            if failed:
+                t, start, scenario, detail = failed[0]
+                raise DivergenceError(start * B + scenario, t, detail)
+            J = torch.cat(distributed.gather(J.T.contiguous(), B)).T
+            G = torch.cat(distributed.gather(G.transpose(0, 1).contiguous(), B)).transpose(0, 1)
+        for x, j in zip(X, J):
+            self._hard[x.numpy().tobytes()] = (float(j.max()), int(j.argmax()))
+        if self.settings.max == "logsumexp":
+            T = self.settings.temperature
+            weights = torch.softmax(J / T, 1)
+            J, G = T * torch.logsumexp(J / T, 1, keepdim=True), (weights[..., None] * G).sum(1, keepdim=True)
+        return J, G
+
+    def evaluate(self, X: Tensor, strict: int | None = None) -> tuple[Tensor, Tensor]:
+        """:meth:`gradients`, where a point whose rollout diverges gets ``J = inf`` (the SQP rejects
+        it) unless it is point ``strict``, whose divergence is raised."""
+        B = self.state.signals.batch
+        try:
+            return self.gradients(X)
+        except DivergenceError as e:
+            bad = e.scenario // B
+            if bad == strict:
+                raise DivergenceError(e.scenario % B, e.time, e.detail) from None
+            keep = [m for m in range(X.shape[0]) if m != bad]
+            J = X.new_full((X.shape[0], 1 if self.settings.max == "logsumexp" else B), math.inf)
+            G = X.new_zeros((*J.shape, X.shape[1]))
+            if keep:
+                J[keep], G[keep] = self.evaluate(X[keep], None if strict is None else keep.index(strict) if strict in keep else None)
+            return J, G
+
+    def solver(self) -> MinimaxSQP:
+        if self._solver is None:
+            s = self.settings
+            self._solver = MinimaxSQP(soft_limits(self.system.tunable, s.limits, s.limit_weight),
+                                      *hard_bounds(self.system.tunable, s.bounds), s.solver())
+            if self.state.solver is not None:
+                self._solver.starts = [Start.from_dict(d) for d in self.state.solver]
+        return self._solver
+
+    def sqp_row(self, n: int, start: Start, record: Mapping | None = None) -> None:
+        worst, scenario = self._hard.get(start.x.numpy().tobytes(), (float(start.J.max()), int(start.J.argmax())))
+        cert = start.certificate
+        self.row("controller", tunable_split(self.system, start.x), start=n, worst_cost=worst, worst_scenario=scenario,
+                 penalty=start.phi - float(start.J.max()), loss=start.phi, stationarity=cert.measure,
+                 active=_joined(cert.active), multipliers=_joined(cert.multipliers), radius=start.radius,
+                 ratio=(record or {}).get("ratio", ""), accepted=(record or {}).get("accepted", ""), status=start.status)
+
+    def sqp_phase(self, bar) -> None:
+        """SQP iterations on the current set until every start has its certificate or the budget
+        (``steps`` iterations this round) is used up; the system ends at the best start."""
+        st, s = self.state, self.settings
+        sqp = self.solver()
+        if not sqp.starts:
+            X0 = start_points(self.system.tunable, s, torch.Generator().manual_seed(self.seed))
+            try:
+                sqp.initialise(X0, lambda X: self.evaluate(X, strict=0))
+            except DivergenceError as e:
+                raise self.diverged(e, "at the start point") from None
+            for n, start in enumerate(sqp.starts):
+                self.sqp_row(n, start)
+            self.save()
+        while st.phase_step < s.steps and any(start.status == "running" for start in sqp.starts):
+            try:
+                records = sqp.iterate(lambda X: self.evaluate(X))
+            except DivergenceError as e:  # only from a rank mismatch; the SQP rejects diverging trials
+                raise self.diverged(e, f"controller step {st.step}, round {st.round}") from None
+            st.step += 1
+            st.phase_step += 1
+            if s.halve_every:
+                if st.phase_step % s.halve_every == 0:
+                    sqp.halve()
+                sqp.settle()
+            for record in records:
+                self.sqp_row(record["start"], sqp.starts[record["start"]], record)
+            best = sqp.starts[sqp.best()]
+            bar.update(1)
+            bar.set_postfix(worst=f"{float(best.J.max()):.4g}", stationarity=f"{best.certificate.measure:.2g}",
+                            scenarios=st.signals.batch)
+            if st.phase_step % s.checkpoint_every == 0:
+                self.save()
+        for start in sqp.starts:
+            if start.status == "running":
+                start.status = "budget"
+        set_tunable_vector(self.system, sqp.starts[sqp.best()].x)
+
+    def controller_phase(self, bar) -> None:
+        (self.sqp_phase if self.settings.method == "sqp" else self.adam_phase)(bar)
+
+    def summary(self) -> tuple[str, dict | None, list[dict]]:
+        """The SQP's stop reason, certificate and starts (``("", None, [])`` for Adam)."""
+        if self._solver is None:
+            return "", None, []
+        sqp, tol = self._solver, self.settings.tolerance
+        n = sqp.best()
+        best = sqp.starts[n]
+        m = best.certificate.measure
+        reasons = {"converged": f"converged: stationarity {m:.3g} <= tolerance {tol:g}",
+                   "budget": f"iteration budget used up ({self.settings.steps} per round): stationarity {m:.3g} > tolerance {tol:g}",
+                   "collapsed": f"trust region collapsed (radius {best.radius:.3g}): stationarity {m:.3g} > tolerance {tol:g}",
+                   "failed": f"QP subproblem failed ({best.last.get('error', '')})",
+                   "diverged": "the start point diverged", "pruned": "pruned"}
+        where = f" (start {n} of {len(sqp.starts)})" if len(sqp.starts) > 1 else ""
+        cert = {"measure": m, "tolerance": tol, "converged": best.status == "converged" or m <= tol,
+                "active": best.certificate.active, "multipliers": best.certificate.multipliers, "start": n,
+                "iterations": best.iterations}
+        starts = [{"start": k, "objective": start.phi, "worst_cost": self._hard.get(start.x.numpy().tobytes(), (float(start.J.max()),))[0],
+                   "status": start.status, "iterations": start.iterations, "stationarity": start.certificate.measure}
+                  for k, start in enumerate(sqp.starts)]
+        return reasons.get(best.status, best.status) + where, cert, starts
+
+    def use_pool_rows(self) -> None:
+        """The training system and scenarios: the caller's, with the pool rows added so far."""
+        system, signals = self.base
+        added = self.state.pool_added
+        if added:
+            pool_system, pool_signals = self.pool
+            system = join_scenarios([system, select_scenarios(pool_system, added)])
+            signals = Sines.cat([signals, pool_signals[added]])
+        self.system, self.state.signals, self._local = system, signals, None
+
+    def robust_phase(self) -> None:
+        """Judge the tuned point on the pool; add its worst violators and continue warm, or stop."""
+        st, rob = self.state, self.settings.robust
+        pool_system, pool_signals = self.pool
+        set_tunable_vector(pool_system, tunable_vector(self.system))
+        local = select_scenarios(pool_system, distributed.shard(pool_signals.batch)) if distributed.world()[1] > 1 else None
+        try:
+            current = float(self.costs(grad=False).max())
+            with torch.no_grad():
+                costs = all_costs(pool_system, pool_signals, self.metric, self.integrator, local)
+        except DivergenceError as e:
+            raise self.diverged(e, f"robust loop, round {st.round}") from None
+        order = [int(i) for i in costs.argsort(descending=True) if int(i) not in st.pool_added]
+        violators = [i for i in order if float(costs[i]) > current * (1.0 + rob.tol)][: rob.add]
+        self.row("pool", worst_cost=current, pool_worst=float(costs.max()), pool_mean=float(costs.mean()),
+                 pool_violators=int((costs > current * (1.0 + rob.tol)).sum()), added=_joined(violators))
+        if not violators:
+            st.done = True
+            st.stop_reason = f"no pool scenario above the training worst case {current:.6g} (round {st.round})"
+        else:
+            st.pool_added = st.pool_added + violators
+            self.use_pool_rows()
+            st.round += 1
+            st.phase_step = 0
+            self._warm_restart(f"robust loop, round {st.round}")
+        self.save()
+
+    def _warm_restart(self, where: str) -> None:
+        """Re-evaluate the SQP at its point on the grown scenario set, from the best start only."""
+        if self._solver is None:
+            return
+        sqp = self._solver
+        sqp.starts = [sqp.starts[sqp.best()]]
+        try:
+            sqp.rescenario(lambda X: self.evaluate(X, strict=0))
+        except DivergenceError as e:
+            raise self.diverged(e, where) from None
+        self.sqp_row(0, sqp.starts[0])
+
+    def grow_phase(self) -> None:
+        (self.adversary_phase if self.settings.kind == "adversarial" else self.robust_phase)()
+
     def adversary_phase(self) -> None:
         """Search the worst signal for the frozen controller; add it, or stop when the worst case stopped growing."""
         st, adv = self.state, self.settings.adversary
@@ -458,9 +815,10 @@ class _Run:
             st.stop_reason = (f"worst case stopped growing in round {st.round} "
                               f"({st.stale} search(es) without growth; last {found:.6g} <= {current:.6g})")
         else:
-            st.signals = Sines.cat([st.signals, sines_from_parameters(omega)])
+            st.signals = Sines.cat([st.signals, sines_from_parameters(omega, adv.phases)])
             st.round += 1
             st.phase_step = 0
+            self._warm_restart(f"controller, round {st.round}")
         self.save()
 
 
@@ -476,26 +834,36 @@ def tune(
     resume: bool = False,
     fingerprint: dict | None = None,
     progress: bool = True,
+    pool: tuple[nn.Module, Sines] | None = None,
 ) -> TuningResult:
-    """Tune ``system.tunable`` in place (sampled or adversarial, per ``settings.kind``).
+    """Tune ``system.tunable`` in place (sampled or adversarial, per ``settings.kind``; SQP or Adam,
+    per ``settings.method``).
 
-    A round is a controller phase (``settings.steps`` Adam steps on the current set) followed,
-    for the adversarial tuner, by an adversary phase; the last round has no adversary phase.
+    A round is a controller phase (up to ``settings.steps`` SQP iterations or Adam steps on the
+    current set) followed, for the adversarial tuner, by an adversary phase; the last round has no
+    adversary phase.
 
     Args:
         scenarios: the bank (sampled) or the initial set ``W_0`` (adversarial).
-        seed: seeds the adversary's draws (one generator per round).
+        seed: seeds the SQP's random starts and the adversary's draws (one generator per round).
         checkpoint: file for checkpoints (``None``: no checkpoints).
         resume: continue from ``checkpoint`` if it exists.
         fingerprint: settings stored in the checkpoint; a resume with different ones is refused.
         progress: show a tqdm progress bar.
+        pool: the robust loop's candidates ``(system built for them, their signals)``
+            (``settings.robust``; :func:`torchvm.config.build_fresh`).
 
     Raises:
-        DivergenceError: a rollout diverged; the last good state is checkpointed first.
+        DivergenceError: a rollout diverged (for the SQP: at the configured start, or on the grown
+            scenario set; a diverging trial point is only a rejected step); the last good state is
+            checkpointed first.
     """
-    unknown = sorted(set(settings.limits) - set(system.tunable))
-    if unknown:
-        raise ValueError(f"tuner.limits.{unknown[0]}: unknown parameter (tunable: {', '.join(system.tunable)})")
+    for key, names in (("limits", settings.limits), ("bounds", settings.bounds)):
+        unknown = sorted(set(names) - set(system.tunable))
+        if unknown:
+            raise ValueError(f"tuner.{key}.{unknown[0]}: unknown parameter (tunable: {', '.join(system.tunable)})")
+    if settings.robust is not None and pool is None:
+        raise ValueError("tuner.robust: the robust loop needs its candidate pool (tune(..., pool=(system, signals)))")
     ck_path = Path(checkpoint) if checkpoint is not None else None
     opt = torch.optim.Adam(list(tunable_thetas(system).values()), lr=settings.lr)
     if resume and ck_path is not None and ck_path.exists():
@@ -503,7 +871,9 @@ def tune(
     else:
         state = _State(signals=scenarios)
     run = _Run(system, metric, integrator, settings, opt, state, ck_path, fingerprint, seed,
-               time.perf_counter() - state.elapsed)
+               time.perf_counter() - state.elapsed, pool, (system, scenarios))
+    if state.pool_added:
+        run.use_pool_rows()
     total = settings.steps * (settings.rounds + 1)
     with tqdm(total=total, initial=min(state.step, total), disable=not progress, desc="tuning",
               dynamic_ncols=True) as bar:
@@ -511,11 +881,20 @@ def tune(
             run.controller_phase(bar)
             if state.round >= settings.rounds:
                 state.done = True
-                state.stop_reason = "steps done" if settings.kind == "sampled" else f"{settings.rounds} rounds done"
+                state.stop_reason = ("steps done" if settings.rounds == 0 else
+                                     f"{settings.rounds} rounds done" if settings.kind == "adversarial" else
+                                     f"{settings.rounds} robust rounds done")
             else:
-                run.adversary_phase()
+                run.grow_phase()
+    if settings.method == "sqp":
+        set_tunable_vector(system, run.solver().starts[run.solver().best()].x)
+    reason, cert, starts = run.summary()
+    if reason:
+        state.stop_reason = reason if settings.rounds == 0 else f"{state.stop_reason}; last round {reason}"
     final = run.costs(grad=False)
     if not state.history or state.history[-1]["phase"] != "final":
-        run.row("final", worst_cost=float(final.max()), worst_scenario=int(final.argmax()))
+        run.row("final", worst_cost=float(final.max()), worst_scenario=int(final.argmax()),
+                mean_cost=float(final.mean()))
         run.save()
-    return TuningResult(float(final.max()), state.signals, state.history, state.stop_reason)
+    return TuningResult(float(final.max()), state.signals, state.history, state.stop_reason, cert, starts,
+                        list(state.pool_added))
