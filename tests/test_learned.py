@@ -102,10 +102,32 @@ def test_softplus_bregman_is_nonnegative_and_matches_its_definition(a, delta):
     # the definition, in higher precision where it can be evaluated directly
     import mpmath
 
-    mpmath.mp.dps = 80 + int(abs(a) + abs(delta)) // 2
+    # digits enough for the cancellation: D is at least ~e^-|a| δ² of the terms (~|a| + |δ|)
+    mpmath.mp.dps = 60 + int(abs(a) / 2.3) + int(math.log10(1.0 + abs(delta))) + (int(-2 * math.log10(abs(delta))) if 0 < abs(delta) < 1 else 0)
     sp = lambda x: mpmath.log1p(mpmath.exp(x))  # noqa: E731
     exact = sp(mpmath.mpf(a) + mpmath.mpf(delta)) - sp(mpmath.mpf(a)) - mpmath.mpf(delta) / (1 + mpmath.exp(-mpmath.mpf(a)))
     assert D == pytest.approx(float(exact), rel=1e-8, abs=1e-300)
+
+
+@settings(max_examples=40, deadline=None)
+@given(a=st.floats(-700, 700), delta=st.one_of(st.floats(-1e3, 1e3), st.floats(-1e-6, 1e-6), st.floats(-3, 3)))
+def test_softplus_and_sigmoid_differences_match_their_definitions(a, delta):
+    """s(a + δ) − s(a) and σ(a + δ) − σ(a) to relative accuracy (the learned spring's force and potential
+    propagate these differences; a plain subtraction would lose a small δ against a large a)."""
+    import mpmath
+
+    from torchvm.components import sigmoid_difference, softplus_difference
+
+    at, dt = torch.tensor([a], dtype=torch.float64), torch.tensor([delta], dtype=torch.float64)
+    mpmath.mp.dps = 60 + int(abs(a) / 2.3) + int(abs(delta) / 2.3) + (int(-math.log10(abs(delta))) if 0 < abs(delta) < 1 else 0)
+    A, D = mpmath.mpf(a), mpmath.mpf(delta)
+    sp = lambda x: mpmath.log1p(mpmath.exp(x))  # noqa: E731
+    sg = lambda x: 1 / (1 + mpmath.exp(-x))  # noqa: E731
+    assert float(softplus_difference(at, dt)) == pytest.approx(float(sp(A + D) - sp(A)), rel=1e-9, abs=1e-300)
+    exact = float(sg(A + D) - sg(A))
+    assert float(sigmoid_difference(at, dt)) == pytest.approx(exact, rel=1e-9, abs=1e-300)
+    if delta == 0:
+        assert float(softplus_difference(at, dt)) == 0 and float(sigmoid_difference(at, dt)) == 0
 
 
 @settings(max_examples=40, deadline=None)
@@ -141,7 +163,7 @@ def test_learned_elements_start_at_their_linear_parts():
     spring = LearnedSpring(100.0, 2, (8, 8), length_scale=0.01, init_scale=1e-3, seed=1)
     z = 0.01 * torch.randn(50, 2, dtype=torch.float64)
     share = (spring.force(z) - 100.0 * z).norm(dim=-1) / (100.0 * z.norm(dim=-1))
-    assert float(share.max()) < 1e-2  # the network's part: about init_scale of the linear one
+    assert float(share.detach().max()) < 1e-2  # the network's part: about init_scale of the linear one
 
 
 def test_bad_options_name_the_field():

@@ -9,7 +9,15 @@ generalized force it applies to the mechanism along ``z`` is ``-F``, realised on
 
 from .dampers import Damper, LinearDamper, LocalisedDamper, TanhDamper
 from .inerters import Inerter, LinearInerter
-from .learned import LearnedDamper, LearnedOptions, LearnedSpring, softplus, softplus_bregman
+from .learned import (
+    LearnedDamper,
+    LearnedOptions,
+    LearnedSpring,
+    sigmoid_difference,
+    softplus,
+    softplus_bregman,
+    softplus_difference,
+)
 from .positive import (
     DAMPING_SCALE,
     INERTANCE_SCALE,
@@ -64,6 +72,8 @@ __all__ = [
     "LearnedOptions",
     "softplus",
     "softplus_bregman",
+    "softplus_difference",
+    "sigmoid_difference",
     "WeightParameter",
     "is_weight",
     "weight_entries",

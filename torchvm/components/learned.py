@@ -35,6 +35,11 @@ only equilibrium is ``z = 0``.
 tangent plane), ``R₁ = D(a₁(0), W₀u)`` and ``R_{l+1} = D(a_{l+1}(0), a_{l+1}(u) − a_{l+1}(0)) +
 σ(a_{l+1}(0)) ⊙ U_l⁺ R_l``, ``ψ = c⁺ᵀ R_L``, where ``D(a, δ) = s(a + δ) − s(a) − σ(a) δ ≥ 0`` is the
 softplus' Bregman divergence (:func:`softplus_bregman`, evaluated without cancellation).
+The changes ``δ_l = a_l(u) − a_l(0)`` and the force's ``∇φ(u) − ∇φ(0)`` are likewise propagated as
+differences (:func:`softplus_difference`, :func:`sigmoid_difference`), never as a subtraction of two
+nearly equal values, so at a small ``z`` the network's share of ``V`` and of ``F`` is kept to relative
+rounding accuracy and the two stay consistent (``Fᵀz ≥ V(z)``, the convexity bound, holds in floating
+point) even with saturated units.
 
 **LearnedDamper.** ``F = D(z, ż) ż`` with ``D = c [(1 − δ) A Aᵀ + δ I]`` and ``A = I + N(z/ℓ, ż/v)``,
 ``N`` a tanh network giving a ``d × d`` matrix. That is ``D = L Lᵀ + εI`` with ``L = √(c(1 − δ)) A``
@@ -62,7 +67,8 @@ from .positive import DAMPING_SCALE, STIFFNESS_SCALE, PositiveParameter, ValueLi
 from .springs import Spring
 from .weights import WeightParameter
 
-__all__ = ["LearnedSpring", "LearnedDamper", "LearnedOptions", "softplus", "softplus_bregman"]
+__all__ = ["LearnedSpring", "LearnedDamper", "LearnedOptions", "softplus", "softplus_bregman", "softplus_difference",
+           "sigmoid_difference"]
 
 #: ``|δ|`` below which :func:`softplus_bregman` uses its Taylor series (truncation ~1e-11 relative)
 #: and above which the ``expm1`` form (relative rounding ~ 2 eps / |δ| ≤ 5e-13).
@@ -96,6 +102,27 @@ def softplus_bregman(a: Tensor, delta: Tensor) -> Tensor:
     a1, a2 = -softplus(a) - p * dl, -softplus(-a) + q * dl
     far = torch.maximum(a1, a2) + torch.log1p(torch.exp(-(a1 - a2).abs()))
     return torch.clamp_min(torch.where(small, series, torch.where(large, far, middle)), 0.0)
+
+
+def softplus_difference(a: Tensor, delta: Tensor) -> Tensor:
+    """``s(a + δ) − s(a)`` (element-wise) without cancellation: ``log1p(expm1(δ) σ(a))`` for ``|δ| ≤ 1``;
+    above, ``δ + s(−a − δ) − s(−a)`` for ``a > 0`` (``s(x) = x + s(−x)``) and the plain difference for
+    ``a ≤ 0`` (both terms small and exact)."""
+    b = a + delta
+    near = torch.log1p(torch.expm1(delta.clamp(-1.0, 1.0)) * torch.sigmoid(a))
+    far = torch.where(a > 0, delta + (softplus(-b) - softplus(-a)), softplus(b) - softplus(a))
+    return torch.where(delta.abs() <= 1.0, near, far)
+
+
+def sigmoid_difference(a: Tensor, delta: Tensor) -> Tensor:
+    """``σ(a + δ) − σ(a)`` (element-wise) without cancellation: ``expm1(δ) σ(a) σ(−a − δ)`` for
+    ``|δ| ≤ 1``; above, ``σ(−a) − σ(−a − δ)`` for ``a > 0`` and the plain difference for ``a ≤ 0`` (the
+    terms that are not near 1)."""
+    d = delta.clamp(-1.0, 1.0)
+    b = a + delta
+    near = torch.expm1(d) * torch.sigmoid(a) * torch.sigmoid(-(a + d))
+    far = torch.where(a > 0, torch.sigmoid(-a) - torch.sigmoid(-b), torch.sigmoid(b) - torch.sigmoid(a))
+    return torch.where(delta.abs() <= 1.0, near, far)
 
 
 def _hidden(hidden: Sequence[int], owner: str) -> tuple[int, ...]:
@@ -181,26 +208,37 @@ class LearnedSpring(Spring):
     def _weights(self) -> dict[str, Tensor]:
         return self.layout.split(self.network.theta)
 
-    def _layers(self, w: dict[str, Tensor], u: Tensor) -> list[Tensor]:
-        """The pre-activations ``a_l`` at ``u`` (..., d). (At ``u = 0`` they are evaluated on zeros of the
-        same shape, so that ``F(0) = 0`` and ``V(0) = 0`` hold exactly, without a rounding difference
-        between two summation orders.)"""
-        a = [nnf.linear(u, w["W0"], w["b0"])]
+    def _differences(self, w: dict[str, Tensor], u: Tensor) -> tuple[list[Tensor], list[Tensor]]:
+        """The pre-activations ``a_l(0)`` (evaluated on zeros of ``u``'s shape) and their changes
+        ``δ_l = a_l(u) − a_l(0)`` (..., h_l), the changes propagated as differences (``δ₁ = W₀u``,
+        ``δ_{l+1} = U⁺ (s(a_l(0) + δ_l) − s(a_l(0))) + W_l u``, :func:`softplus_difference`), so that a
+        small ``u`` is not lost against large pre-activations and ``δ = 0`` exactly at ``u = 0``."""
+        zero = torch.zeros_like(u)
+        a0 = [nnf.linear(zero, w["W0"], w["b0"])]
+        delta = [nnf.linear(u, w["W0"])]
         for l in range(1, len(self.hidden)):
-            pre = nnf.linear(softplus(a[-1]), w[f"U{l}"] * w[f"U{l}"])
-            a.append(pre + nnf.linear(u, w[f"W{l}"], w[f"b{l}"]))
-        return a
+            U = w[f"U{l}"] * w[f"U{l}"]
+            a0.append(nnf.linear(softplus(a0[-1]), U) + nnf.linear(zero, w[f"W{l}"], w[f"b{l}"]))
+            delta.append(nnf.linear(softplus_difference(a0[-2], delta[-1]), U) + nnf.linear(u, w[f"W{l}"]))
+        return a0, delta
 
-    def _potential_gradient(self, w: dict[str, Tensor], a: list[Tensor]) -> Tensor:
-        """``∇φ`` from the pre-activations (reverse-mode chain rule, by hand)."""
-        g = (w["c"] * w["c"]) * torch.sigmoid(a[-1])
-        grad = None
-        for l in range(len(self.hidden) - 1, 0, -1):
-            term = g @ w[f"W{l}"]
-            grad = term if grad is None else grad + term
-            g = (g @ (w[f"U{l}"] * w[f"U{l}"])) * torch.sigmoid(a[l - 1])
-        term = g @ w["W0"]
-        return term if grad is None else grad + term
+    def _gradient_change(self, w: dict[str, Tensor], a0: list[Tensor], delta: list[Tensor]) -> Tensor:
+        """``∇φ(u) − ∇φ(0)`` (..., d): the reverse-mode chain rule written by hand on the differences
+        (``g = g₀ + Δg`` at every layer, ``Δσ`` by :func:`sigmoid_difference`), so the force keeps the
+        network's share at small ``u`` where ``∇φ(u)`` and ``∇φ(0)`` agree to many digits."""
+        c2 = w["c"] * w["c"]
+        top = len(self.hidden) - 1
+        g0, dg = c2 * torch.sigmoid(a0[top]), c2 * sigmoid_difference(a0[top], delta[top])
+        change = None
+        for l in range(top, 0, -1):
+            term = dg @ w[f"W{l}"]
+            change = term if change is None else change + term
+            U = w[f"U{l}"] * w[f"U{l}"]
+            sigma_u = torch.sigmoid(a0[l - 1] + delta[l - 1])
+            dg = (dg @ U) * sigma_u + (g0 @ U) * sigmoid_difference(a0[l - 1], delta[l - 1])
+            g0 = (g0 @ U) * torch.sigmoid(a0[l - 1])
+        term = dg @ w["W0"]
+        return term if change is None else change + term
 
     def _check(self, z: Tensor) -> None:
         if z.ndim == 0 or z.shape[-1] != self.dim:
@@ -211,20 +249,18 @@ class LearnedSpring(Spring):
         self._check(z)
         w = {n: t.to(z) for n, t in self._weights().items()}
         u = z / self.length_scale
-        grad = self._potential_gradient(w, self._layers(w, u))
-        grad0 = self._potential_gradient(w, self._layers(w, torch.zeros_like(u)))
-        return self.stiffness.value_for(z) * z + (self.reference_stiffness * self.length_scale) * (grad - grad0)
+        change = self._gradient_change(w, *self._differences(w, u))
+        return self.stiffness.value_for(z) * z + (self.reference_stiffness * self.length_scale) * change
 
     def network_potential(self, u: Tensor) -> Tensor:
         """``ψ(u) ≥ 0`` (...,) at normalised extensions ``u = z/ℓ`` (..., d), as the sum of non-negative
         terms of the module docstring."""
         w = {n: t.to(u) for n, t in self._weights().items()}
-        a_u, a_0 = self._layers(w, u), self._layers(w, torch.zeros_like(u))  # same shapes: exact zeros at u = 0
-        R = softplus_bregman(a_0[0], nnf.linear(u, w["W0"]))
+        a0, delta = self._differences(w, u)
+        R = softplus_bregman(a0[0], delta[0])
         for l in range(1, len(self.hidden)):
             U = w[f"U{l}"] * w[f"U{l}"]
-            delta = nnf.linear(softplus(a_u[l - 1]) - softplus(a_0[l - 1]), U) + nnf.linear(u, w[f"W{l}"])
-            R = softplus_bregman(a_0[l], delta) + torch.sigmoid(a_0[l]) * nnf.linear(R, U)
+            R = softplus_bregman(a0[l], delta[l]) + torch.sigmoid(a0[l]) * nnf.linear(R, U)
         return (R * (w["c"] * w["c"])).sum(-1)
 
     def energy(self, z: Tensor) -> Tensor:
