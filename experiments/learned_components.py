@@ -88,7 +88,7 @@ def _tune(config: dict, out: Path, scenarios: Sines | None = None) -> dict:
     return doc
 
 
-def _loaded(config: dict, run: Path):
+def tuned_system(config: dict, run: Path):
     """The system of ``config`` with the tuned parameters of ``run`` (weights checked against their digest)."""
     cfg = parse_config(config)
     system = build_system(cfg.system, cfg.scenarios.count, cfg.seed)
@@ -123,7 +123,7 @@ def cart(out: Path, quick: bool) -> dict:
     start = Sines.from_dict(torch.load(LINEAR_CART / "scenarios.pt", weights_only=True))
     run = out / "runs" / "learned_cart"
     doc = _tune(config, run, start)
-    cfg, learned = _loaded(config, run)
+    cfg, learned = tuned_system(config, run)
     linear_cfg = parse_config({**config, "system": {"name": "pd_cart", "k": values["spring.stiffness"],
                                                     "b": values["damper.damping"], "mass": 1.0}})
     linear = build_system(linear_cfg.system)
@@ -181,13 +181,13 @@ def laparoscopy(name: str, out: Path, quick: bool) -> dict:
     config["system"] = {**config["system"], "initial": values, "learned": learned_options}
     config["tuner"].update(method="sqp", starts=1, halve_every=0, heldout=0, robust=None, weight_decay=1e-6,
                            steps=2 if quick else (60 if name == "laparoscopy_50" else 100))
-    if quick:
-        config["integrator"]["horizon"] = 0.05
+    if quick:  # the eager path: a laparoscopy kernel takes about a minute to compile on a cold cache
+        config["integrator"].update(horizon=0.05, fast=False)
         if config["system"].get("rcm_std", 0) > 0:
             config["scenarios"]["count"] = 4
     run = out / "runs" / f"learned_{name}"
     doc = _tune(config, run)
-    cfg, learned = _loaded(config, run)
+    cfg, learned = tuned_system(config, run)
     # the linear design on the same training scenarios (and integrator: the quick mode's is shorter)
     linear_config = {**config, "system": {k: v for k, v in config["system"].items() if k not in ("learned", "initial")}}
     linear_cfg = parse_config(linear_config)
@@ -234,7 +234,7 @@ def figure(out: Path, quick: bool, names: list[str]) -> Path:
     fig, ax = plt.subplots(2, 3, figsize=(14, 7.5))
     # cart
     cart_config = json.loads((out / "runs" / "learned_cart" / "tuned_params.json").read_text())["config"]
-    _, cart_sys = _loaded(cart_config, out / "runs" / "learned_cart")
+    _, cart_sys = tuned_system(cart_config, out / "runs" / "learned_cart")
     comps = cart_sys.controller.components
     k, b = float(comps["spring"].stiffness.value), float(comps["damper"].damping.value)
     q = torch.linspace(-0.1, 0.1, 201, dtype=torch.float64)[:, None]
@@ -254,7 +254,7 @@ def figure(out: Path, quick: bool, names: list[str]) -> Path:
     name = names[-1]
     run = out / "runs" / f"learned_{name}"
     config = json.loads((run / "tuned_params.json").read_text())["config"]
-    _, lap = _loaded(config, run)
+    _, lap = tuned_system(config, run)
     comps = lap.controller.components
     linear_values = _linear_values(json.loads((LINEAR_LAPAROSCOPY / name / "tuned_params.json").read_text()))
     e = torch.linspace(-0.02, 0.02, 201, dtype=torch.float64)
