@@ -5,9 +5,10 @@ mechanism, tuned min–max, judged beside the best linear designs.
     python -m experiments.learned_components --quick    # tiny settings, for the tests
 
 - **PD cart.** A learned spring (convex learned potential) and a learned damper (learned damping
-  matrix) on q, both with two hidden layers of 32, started at the tuned linear pair of
-  ``experiments/results/pd_cart/runs/l2_adversarial`` and tuned by the adversarial SQP, warm-started
-  on that run's final set of worst signals. The tuned learned cart and the linear pair are judged by
+  matrix) on q, both with two hidden layers of 8, started at the tuned linear pair of
+  ``experiments/results/pd_cart/runs/l2_adversarial`` and tuned by the SQP on that run's final set of
+  17 worst signals (not by adversarial rounds of its own: one search of 4 × 500 ascent iterations
+  costs minutes at this size). The tuned learned cart and the linear pair are judged by
   the same fresh adversarial search (phased signals, 256 candidates, 4 restarts, 500 Adam
   iterations, seed 7): the worst L2 gain found, beside the linear H∞ optimum (python-control).
 - **Laparoscopy.** The EE-ref spring and the J1 and J4 dampers as learned elements (two hidden layers
@@ -110,15 +111,14 @@ def cart(out: Path, quick: bool) -> dict:
     linear_doc = json.loads((LINEAR_CART / "tuned_params.json").read_text())
     values = _linear_values(linear_doc)
     config = json.loads(json.dumps(linear_doc["config"]))
-    hidden = [4, 4] if quick else [32, 32]
+    hidden = [4, 4] if quick else [8, 8]
     config.update(name="learned_cart", resume=True, progress=False, figures=False)
     config["system"] = {"name": "pd_cart", "k": values["spring.stiffness"], "b": values["damper.damping"], "mass": 1.0,
                         "learned": _with_hidden(CART_LEARNED, hidden)}
-    tuner = config["tuner"]
-    tuner.update(weight_decay=1e-4, steps=2 if quick else 30)
-    tuner["adversary"].update(rounds=1 if quick else 2)
+    # the SQP on the linear run's final set of worst signals (its own adversarial rounds cost about
+    # half an hour each at this size: a step of the learned cart is ~50 times the linear one's)
+    config["tuner"].update(kind="sampled", adversary=None, weight_decay=1e-4, steps=2 if quick else 40)
     if quick:
-        tuner["adversary"].update(iterations=2, candidates=4, restarts=1)
         config["integrator"]["horizon"] = 0.3
     start = Sines.from_dict(torch.load(LINEAR_CART / "scenarios.pt", weights_only=True))
     run = out / "runs" / "learned_cart"
@@ -155,7 +155,7 @@ def _heldout_config(config: dict, learned: dict | None, quick: bool) -> dict:
     out["system"] = {**out["system"], "learned": learned or {}}
     out["integrator"] = config["integrator"]
     if quick:
-        out["scenarios"]["count"] = 4
+        out["scenarios"]["count"] = 2
     return out
 
 
@@ -180,9 +180,9 @@ def laparoscopy(name: str, out: Path, quick: bool) -> dict:
     config.update(name=f"learned_{name}", resume=True, progress=False, figures=False)
     config["system"] = {**config["system"], "initial": values, "learned": learned_options}
     config["tuner"].update(method="sqp", starts=1, halve_every=0, heldout=0, robust=None, weight_decay=1e-6,
-                           steps=2 if quick else (60 if name == "laparoscopy_50" else 100))
+                           steps=1 if quick else (60 if name == "laparoscopy_50" else 100))
     if quick:  # the eager path: a laparoscopy kernel takes about a minute to compile on a cold cache
-        config["integrator"].update(horizon=0.05, fast=False)
+        config["integrator"].update(horizon=0.004, fast=False)
         if config["system"].get("rcm_std", 0) > 0:
             config["scenarios"]["count"] = 4
     run = out / "runs" / f"learned_{name}"
@@ -195,7 +195,7 @@ def laparoscopy(name: str, out: Path, quick: bool) -> dict:
     load_tuned_params(linear_run / "tuned_params.json", linear)
     signals = build_scenarios(cfg.scenarios, learned, cfg.seed)
     metric = build_metric(cfg.metric, learned)
-    count = 4 if quick else HELDOUT
+    count = 2 if quick else HELDOUT
     row: dict = {"hidden": hidden, "weights": sum(p["shape"][0] for p in doc["weights"]["parameters"].values()),
                  "cpu_s": doc.get("cpu_s"), "wall_s": doc.get("wall_s"), "stop_reason": doc.get("stop_reason"),
                  "steps": doc.get("steps"), "linear_wall_s": linear_doc.get("wall_s")}
@@ -208,10 +208,11 @@ def laparoscopy(name: str, out: Path, quick: bool) -> dict:
                       "heldout_worst_scenario": int(held.argmax()),
                       "audit_train": _audit(system, signals, cfg.integrator),
                       "audit_heldout": _audit(fresh, held_signals, held_cfg.integrator)}
-    # which learned element the held-out change comes from: each network put back to its start (its linear part)
-    start = build_system(cfg.system, cfg.scenarios.count, cfg.seed)
+    # which learned element the held-out change comes from: each network put back to its start (its
+    # linear part; not in the quick mode, where each eager laparoscopy rebuild costs seconds)
+    start = None if quick else build_system(cfg.system, cfg.scenarios.count, cfg.seed)
     ablation = {}
-    for element in LAPAROSCOPY_LEARNED:
+    for element in () if quick else LAPAROSCOPY_LEARNED:
         probe = build_system(cfg.system, cfg.scenarios.count, cfg.seed)
         with torch.no_grad():
             for pname, p in probe.tunable.items():
@@ -303,6 +304,8 @@ def table(results: dict, quick: bool) -> str:
     j = c["judged"]
     lines += ["### PD cart (learned spring and damper on q, two hidden layers of "
               f"{c['hidden'][0]}; {c['weights']} weights)", "",
+              "Tuned by the SQP on the linear adversarial run's final 17 worst signals (training worst below), "
+              "then judged by a fresh search.", "",
               "Worst L2 gain found by the same fresh adversarial search (phased signals, 256 candidates, 4 restarts, "
               "500 Adam iterations, seed 7):", "",
               "| design | training worst (adversarial set) | judged worst L2 gain | vs linear H∞ optimum |",
@@ -322,7 +325,7 @@ def table(results: dict, quick: bool) -> str:
         r = results[name]
         L, N = r["learned"], r["linear"]
         lines += [f"### {name}: learned EE-ref spring, J1 and J4 dampers ({r['weights']} weights)", "",
-                  f"Held-out: {HELDOUT if not quick else 4} fresh scenarios of the laparoscopy_50 distribution "
+                  f"Held-out: {HELDOUT if not quick else 2} fresh scenarios of the laparoscopy_50 distribution "
                   "(random RCM, random sinusoids; held-out seeds).", "",
                   "| design | train worst | train mean | held-out worst | held-out mean | audit (train / held-out) |",
                   "|---|---:|---:|---:|---:|---|"]

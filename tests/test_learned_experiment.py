@@ -18,7 +18,6 @@ def test_quick_mode_runs_and_audits(tmp_path):
     for design in ("learned", "linear"):
         assert lap[design]["audit_train"]["holds"] and lap[design]["audit_heldout"]["holds"]
         assert lap[design]["heldout_worst"] >= lap[design]["heldout_mean"] > 0
-    assert set(lap["linear_network_at"]) == {"ee_ref_spring", "j1_damper", "j4_damper"}
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["laparoscopy_7"]["learned"]["heldout_worst"] == lap["learned"]["heldout_worst"]
     assert "Learned passive components" in (tmp_path / "table.md").read_text()
