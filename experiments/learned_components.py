@@ -29,11 +29,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from experiments.common import machine
@@ -42,7 +40,7 @@ from torchvm.baselines import pd_cart_hinf_optimum
 from torchvm.config import build_heldout, build_metric, build_scenarios, build_system, parse_config
 from torchvm.io import load_tuned_params, save_figure, save_tuned_params, write_atomic
 from torchvm.rollout import rollout_costs
-from torchvm.signals import Sines
+from torchvm.signals import Sines, sines_from_parameters
 from torchvm.tuning import AdversarySettings, find_worst_signal, tune, write_history_csv
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -135,8 +133,6 @@ def cart(out: Path, quick: bool) -> dict:
         t0 = time.process_time()
         omega, gain = find_worst_signal(system, metric, cfg.integrator, judge, torch.Generator().manual_seed(7))
         gains[label] = {"gain": gain, "cpu_s": time.process_time() - t0}
-        from torchvm.signals import sines_from_parameters
-
         worst = Sines.cat([Sines.from_dict(torch.load(run / "scenarios.pt", weights_only=True)),
                            sines_from_parameters(omega, True)])
         audits[label] = _audit(system, worst, cfg.integrator)
@@ -237,7 +233,7 @@ def figure(out: Path, quick: bool, names: list[str]) -> Path:
     cart_config = json.loads((out / "runs" / "learned_cart" / "tuned_params.json").read_text())["config"]
     _, cart_sys = tuned_system(cart_config, out / "runs" / "learned_cart")
     comps = cart_sys.controller.components
-    k, b = float(comps["spring"].stiffness.value), float(comps["damper"].damping.value)
+    k = float(comps["spring"].stiffness.value)
     q = torch.linspace(-0.1, 0.1, 201, dtype=torch.float64)[:, None]
     with torch.no_grad():
         ax[0, 0].plot(q[:, 0], comps["spring"].energy(q), label="learned V(q)")
