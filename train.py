@@ -10,7 +10,13 @@ Each run writes into its hydra output directory: ``tuned_params.json``, ``histor
 ``parameters.png``). Every job's configuration is composed and validated before hydra starts (and
 before any run folder is made): a broken config — an unknown group option or key, or a bad value —
 fails with a message naming the field and exit status 2; a diverging rollout stops the run naming
-the scenario and time, after the last good state was checkpointed (exit status 3).
+the scenario and time, after the last good state was checkpointed (exit status 3); ``resume=true``
+with a ``checkpoint.pt`` that cannot be resumed from (truncated, of other settings) stops naming the
+file and why (exit status 4).
+
+Your own system: ``python train.py system=custom system.factory=my_pkg.my_module:factory
+system.params.k=30`` (the factory gets ``system.params`` as keyword arguments; see README).
+Systems are built in float64, the framework's dtype.
 """
 
 from __future__ import annotations
@@ -45,7 +51,7 @@ from torchvm.config import (
     parse_config,
 )
 from torchvm.io import save_figure, save_tuned_params
-from torchvm.rollout import DivergenceError
+from torchvm.errors import CheckpointError, DivergenceError
 from torchvm.system import select_scenarios
 from torchvm.tuning import TuningResult, all_costs, tune, write_history_csv
 
@@ -264,6 +270,9 @@ def main(cfg: DictConfig) -> float:
     except DivergenceError as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(3)
+    except CheckpointError as exc:
+        print(f"checkpoint error: {exc}", file=sys.stderr)
+        sys.exit(4)
     if not doc:  # a rank other than 0 of a distributed run
         return float("nan")
     params = ", ".join(f"{n} = {p['value']:.6g} {p['unit']}" for n, p in doc["parameters"].items())
