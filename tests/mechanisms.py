@@ -9,6 +9,8 @@ import torch
 from torchvm.closed_loop import Channel, ClosedLoop, Output
 from torchvm.components import (
     Damper,
+    EndStopDamper,
+    EndStopSpring,
     LinearDamper,
     LinearInerter,
     LinearSpring,
@@ -61,7 +63,9 @@ def random_closed_loop(tmp_path, seed: int, dampers: bool = True, inputs: bool =
     rp1, rp2 = RobotPoint(link(), pt()), RobotPoint(link(), pt())
     sp1, sp2 = StructurePoint("v3", pt()), StructurePoint("v2", pt())
     ref = Reference(torch.randn(3, generator=g) * 0.2)
+    stops = RobotJoints([1, robot.nq - 2])  # a narrow safe range: the end stops act from the start
     comps = {
+        "s_stop": (stops, EndStopSpring([-0.1, -0.05], [0.1, 0.05], [15.0, 25.0])),
         "s_robot_vs": (Difference(rp1, sp1), LinearSpring(20.0)),
         "s_robot_ref": (Difference(rp2, ref), TanhSpring(30.0, 3.0)),
         "s_vs_world": (Difference(sp2, WorldPoint(pt())), PowerSpring(10.0, 1.5)),
@@ -75,6 +79,7 @@ def random_closed_loop(tmp_path, seed: int, dampers: bool = True, inputs: bool =
             "d_robot_ref": (Difference(rp2, ref), TanhDamper(1.5, 2.0)),
             "d_local": (Difference(sp2, WorldPoint(pt())), LocalisedDamper(1.0, lambda z: torch.exp(-(z * z).sum(-1)))),
             "d_joints": (RobotJoints(list(range(robot.nq))), LinearDamper(0.3)),
+            "d_stop": (stops, EndStopDamper([-0.1, -0.05], [0.1, 0.05], 0.1, 1.5)),
         }
     controller = Controller(robot, comps, structure=structure)
     channels = None

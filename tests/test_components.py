@@ -13,6 +13,8 @@ from torch.func import functional_call
 from torchvm.components import (
     DAMPING_SCALE,
     Damper,
+    EndStopDamper,
+    EndStopSpring,
     Inerter,
     LinearDamper,
     LinearInerter,
@@ -46,6 +48,7 @@ def springs() -> dict[str, Spring]:
         "power_1.5": PowerSpring(2.0, 1.5),
         "power_2": PowerSpring(0.7, 2),
         "power_3": PowerSpring(1.3, 3.0),
+        "end_stop": EndStopSpring([-0.1, -1.0, -0.5], [0.2, 0.3, 1.0], [40.0, 3.0, 500.0]),
     }
 
 
@@ -56,6 +59,7 @@ def dampers() -> dict[str, Damper]:
         "tanh": TanhDamper(30.0, 5.0),
         "localised": LocalisedDamper(10.0, lambda z: torch.exp(-(z * z).sum(-1))),
         "localised_axes": LocalisedDamper([1.0, 2.0, 3.0], lambda z: torch.sigmoid(z[..., 0])),
+        "end_stop": EndStopDamper([-0.2, -0.1, -0.25], [0.05, 0.5, 0.5], 0.1, [4.0, 0.5, 20.0]),
     }
 
 
@@ -460,3 +464,62 @@ def test_log_cosh_large_arguments():
     y32 = log_cosh(x32)
     (g32,) = torch.autograd.grad(y32.sum(), x32)
     assert torch.isfinite(y32).all() and torch.equal(g32, torch.ones(2))
+
+
+# ---------------------------------------------------------------- end stops
+
+
+@given(
+    z=st.lists(st.floats(-10.0, 10.0, allow_nan=False), min_size=3, max_size=3),
+    zd=st.lists(st.floats(-1e3, 1e3, allow_nan=False), min_size=3, max_size=3),
+    k=st.floats(1e-2, 1e4),
+    c=st.floats(1e-2, 1e3),
+)
+@FAST
+def test_end_stop_is_one_sided_and_passive(z, zd, k, c):
+    lower, upper = t([-1.0, -0.5, 0.0]), t([1.0, 0.25, 2.0])
+    spring, damper = EndStopSpring(lower, upper, k), EndStopDamper(lower, upper, 0.2, c)
+    z, zd = t(z), t(zd)
+    inside = (z >= lower) & (z <= upper)
+    above, below = (z - upper).clamp(min=0), (lower - z).clamp(min=0)
+    F, V = spring.force(z), spring.energy(z)
+    torch.testing.assert_close(F, k * (above - below), rtol=1e-12, atol=0)
+    torch.testing.assert_close(V, 0.5 * k * (above**2 + below**2).sum(), rtol=1e-12, atol=0)
+    assert (F[inside] == 0).all() and V >= 0 and (F * (z - z.clamp(lower, upper)) >= 0).all()  # pushes back in
+    w = torch.minimum((above + below) / 0.2, torch.ones(3, dtype=D64))
+    torch.testing.assert_close(damper.force(z, zd), c * w * zd, rtol=1e-12, atol=0)
+    assert (damper.force(z, zd)[inside] == 0).all() and damper.power(z, zd) >= 0
+
+
+def test_end_stop_is_continuous_at_the_boundary_and_reaches_full_damping_at_the_ramp():
+    spring, damper = EndStopSpring([-1.0], [1.0], 50.0), EndStopDamper([-1.0], [1.0], 0.1, 3.0)
+    for edge, side in ((1.0, 1.0), (-1.0, -1.0)):
+        eps = 1e-9 * side
+        assert abs(spring.force(t([edge + eps])).item()) < 1e-6 and spring.force(t([edge - eps])).item() == 0
+        assert abs(damper.force(t([edge + eps]), t([1.0])).item()) < 1e-6
+        torch.testing.assert_close(damper.force(t([edge + 0.1 * side]), t([2.0])), t([6.0]))
+        torch.testing.assert_close(damper.force(t([edge + 0.5 * side]), t([2.0])), t([6.0]))  # saturated beyond
+
+
+def test_end_stops_on_the_panda_and_their_errors():
+    from torchvm.components import end_stops
+    from torchvm.rigid import load_robot
+
+    panda = load_robot("panda")
+    stops = end_stops(panda, 0.2, 30.0, 2.0)
+    (coord, spring), (coord_d, damper) = stops["end_stop_spring"], stops["end_stop_damper"]
+    assert coord is coord_d and coord.joints == list(range(7))
+    torch.testing.assert_close(spring.lower, panda.lower.double() + 0.2)
+    torch.testing.assert_close(damper.upper, panda.upper.double() - 0.2)
+    wrist = end_stops(panda, 0.1, 30.0, 2.0, joints=["joint5", "joint7"], name="wrist")
+    torch.testing.assert_close(wrist["wrist_spring"][1].upper, panda.upper.double()[[4, 6]] - 0.1)
+    with pytest.raises(ValueError, match="joint .joint4. has limits .* more than 2 margin"):
+        end_stops(panda, 1.6, 30.0, 2.0)
+    with pytest.raises(ValueError, match="margin must be a finite number > 0"):
+        end_stops(panda, -0.1, 30.0, 2.0)
+    with pytest.raises(ValueError, match="has no joint 'elbow'"):
+        end_stops(panda, 0.1, 30.0, 2.0, joints=["elbow"])
+    with pytest.raises(ValueError, match="lower < upper"):
+        EndStopSpring([0.0, 1.0], [1.0, 0.5], 1.0)
+    with pytest.raises(ValueError, match=r"z must have shape \(\.\.\., 2\)"):
+        EndStopSpring([0.0, 0.0], [1.0, 1.0], 1.0).force(t([0.5, 0.5, 0.5]))

@@ -7,6 +7,8 @@ contracts between the layers.
 from .closed_loop import Channel, ClosedLoop, Output
 from .components import (
     ContactSpring,
+    EndStopDamper,
+    EndStopSpring,
     LinearDamper,
     LinearInerter,
     LinearSpring,
@@ -15,6 +17,7 @@ from .components import (
     PowerSpring,
     TanhDamper,
     TanhSpring,
+    end_stops,
 )
 from .controller import Controller
 from .coordinates import (
@@ -63,11 +66,12 @@ __version__ = "0.2.0"
 
 __all__ = [
     "AxisPointNearest", "Body", "BodyInertias", "BodyKinematics", "Channel", "ClosedLoop", "ClosedLoopSystem",
-    "ContactSpring", "Controller", "DEFAULT_GRAVITY", "Difference", "DivergenceError", "Inertial", "Integrator",
+    "ContactSpring", "Controller", "DEFAULT_GRAVITY", "Difference", "DivergenceError", "EndStopDamper",
+    "EndStopSpring", "Inertial", "Integrator",
     "Joint", "LinearDamper", "LinearInerter", "LinearSpring", "LocalisedDamper", "Metric", "Output",
     "PositiveParameter", "PowerSpring", "Projection", "RCMError", "Reference", "RigidBodyModel", "RobotJoints",
     "RobotPoint", "Sines", "StructureJoints", "StructurePoint", "TanhDamper", "TanhSpring", "UrdfError",
-    "UrdfWarning", "WorldPoint", "body_kinematics", "build_model", "check_system", "crba", "forward_dynamics",
+    "UrdfWarning", "WorldPoint", "body_kinematics", "build_model", "check_system", "crba", "end_stops", "forward_dynamics",
     "forward_kinematics", "gravity_torque", "kinetic_energy", "link_pose", "load_robot", "point_jacobian",
     "point_position", "potential_energy", "read_urdf", "rigid_tree", "rnea", "rollout_costs",
 ]

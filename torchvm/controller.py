@@ -150,6 +150,18 @@ class Controller(nn.Module):
             masses.append((body, local, self.components[name].parameters_physical()["inertance"].value))
         return point_mass_inertias(self.structure, masses)
 
+    def with_components(self, extra: Mapping[str, tuple[Coordinate, nn.Module]]) -> "Controller":
+        """A new controller with this one's robot, structure, options and components (the same
+        objects, so the same parameters) plus ``extra`` (e.g. :func:`~torchvm.components.end_stops`).
+        Raises ``ValueError`` for a name this controller already has."""
+        clash = sorted(set(extra) & set(self.components))
+        if clash:
+            raise ValueError(f"with_components: the controller already has components {clash}")
+        mine = {name: (self.coordinates[name], self.components[name]) for name in self.components}
+        return Controller(self.robot, {**mine, **extra}, structure=self.structure,
+                          gravity_compensation=self.gravity_compensation, gravity=self.gravity,
+                          structure_origin=self.structure_origin)
+
     def parameters_by_name(self) -> dict[str, PositiveParameter]:
         """Every positive parameter, named ``component.parameter`` (in component order)."""
         return {

@@ -7,6 +7,7 @@ generalized force it applies to the mechanism along ``z`` is ``-F``, realised on
 """
 
 from .dampers import Damper, LinearDamper, LocalisedDamper, TanhDamper
+from .end_stops import EndStopDamper, EndStopSpring, end_stops
 from .inerters import Inerter, LinearInerter
 from .positive import (
     DAMPING_SCALE,
@@ -50,6 +51,9 @@ __all__ = [
     "LinearDamper",
     "TanhDamper",
     "LocalisedDamper",
+    "EndStopSpring",
+    "EndStopDamper",
+    "end_stops",
     "Inerter",
     "LinearInerter",
     "tanh_ratio",
