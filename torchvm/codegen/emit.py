@@ -27,7 +27,7 @@ from pathlib import Path
 from .expr import Node, Program, affine, topological
 from .ops import OPS, VMATH
 
-__all__ = ["Source", "Output", "literal", "write_function", "head"]
+__all__ = ["Source", "Output", "literal", "write_function", "head", "head99"]
 
 PRELUDE = Path(__file__).with_name("prelude.h")
 #: Runs of this many consecutive outputs of one dense product are written as a loop.
@@ -94,6 +94,36 @@ def head(lanes: int, mvec_prefix: str | None, programs: Sequence[Program] = ()) 
     return src
 
 
+#: The plain C99 counterpart of ``prelude.h``: one ``double`` per value, ``int`` 0 / 1 masks.
+PRELUDE99 = """#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+typedef double V; /* one value */
+typedef int M;    /* a condition: 1 true, 0 false */
+#define C(x) ((double)(x))
+#define MTRUE 1
+#define MFALSE 0
+static inline double v_sqrt(double x) { return sqrt(x); }"""
+
+
+def head99() -> Source:
+    """The start of a plain C99 source (the exported controller step): scalar types and the C99
+    helpers of every operation of the op table (``helper99``, else ``helper``)."""
+    src = Source()
+    src.verbatim(PRELUDE99)
+    for f in VMATH:
+        src.line(f"static inline double v_{f}(double x) {{ return {f}(x); }}")
+    seen = set()
+    for op in OPS.values():
+        helper = op.helper99 if op.helper99 is not None else op.helper
+        for part in helper.split("\n") if helper else []:
+            if part not in seen:
+                seen.add(part)
+                src.line(part)
+    return src
+
+
 @dataclass(frozen=True)
 class Output:
     """``array[index] = value`` (or ``+=`` when ``accumulate``; a zero is then skipped)."""
@@ -108,8 +138,9 @@ class _Writer:
     """The statements of one function (see :func:`write_function`)."""
 
     def __init__(self, src: Source, arrays: Mapping[str, str], scalars: Mapping[object, str], prefix: str,
-                 uniform: Mapping[str, str]):
+                 uniform: Mapping[str, str], c99: bool = False):
         self.src, self.arrays, self.scalars, self.prefix, self.uniform = src, arrays, scalars, prefix, uniform
+        self.c99 = c99
         self.names: dict[int, str] = {}
         self.workspace = 0
         self.fused: dict[int, tuple[str, int]] = {}  # outer products adding into an output array
@@ -142,7 +173,8 @@ class _Writer:
         name = f"{self.prefix}{n.idx}"
         self.names[n.idx] = name
         kind = "M" if n.kind == "m" else "V"
-        self.src.line(f"const {kind} {name} = {op.c([self.ref(a) for a in n.args], n.params)};")
+        c = op.c99 if self.c99 and op.c99 is not None else op.c
+        self.src.line(f"const {kind} {name} = {c([self.ref(a) for a in n.args], n.params)};")
 
     def _operand(self, entries: Sequence, rows: int, cols: int, label: str):
         """How a loop reads a (rows, cols) operand: ``(f, u, name)`` with ``f(i, l) -> C++`` for loop
@@ -275,7 +307,7 @@ def _checked(needed: Sequence[Node], computed: set[int]) -> list[Node]:
 
 def write_function(src: Source, signature: str, outputs: Sequence[Output], arrays: Mapping[str, str],
                    scalars: Mapping[object, str] | None = None, finite: str | None = None, prefix: str = "t",
-                   uniform: Mapping[str, str] | None = None) -> int:
+                   uniform: Mapping[str, str] | None = None, c99: bool = False) -> int:
     """Write ``static void <signature> { ... }`` computing ``outputs``; returns the workspace
     (``V ws[]``, a parameter of the signature when used) it needs, in vectors.
 
@@ -283,13 +315,13 @@ def write_function(src: Source, signature: str, outputs: Sequence[Output], array
     input names to C++ expressions. With ``finite`` (a C++ mask lvalue), the values the program
     assumed finite are checked into it (see the module docstring). ``uniform`` maps input kinds to
     a ``const double*`` that, where not null, holds the one value all lanes share (dense products
-    read it then)."""
+    read it then). ``c99``: write plain C99 on ``double`` (after :func:`head99`) instead."""
     scalars = dict(scalars or {})
     values = [o.value for o in outputs]
     program = next((v.program for v in values if isinstance(v, Node)), None)
     assumed = [s for z in program.assumed.values() for s in program.finite_sources(z)] if (finite and program is not None) else []
     checks = _checked(assumed, {n.idx for n in topological(values)}) if assumed else []
-    writer = _Writer(src, arrays, scalars, prefix, dict(uniform or {}))
+    writer = _Writer(src, arrays, scalars, prefix, dict(uniform or {}), c99)
     order = topological(values + checks)
     outputs = _fuse_outer_products(writer, outputs, order)
     with src.block(f"static void {signature}"):

@@ -18,6 +18,8 @@ Each :class:`Op` keeps together everything the fast path knows about an operatio
   helper it needs in ``helper``); ``propagates``: for each operand, whether a non-finite operand
   always gives a non-finite result, and ``closed``: whether finite operands always give a finite
   result, barring overflow (both used to check the absorbed zeros' assumptions cheaply);
+* ``c99`` and ``helper99``: the same as plain C99 on ``double`` (masks ``int`` 0 / 1), for the
+  exported controller step (:mod:`torchvm.export`), where they differ from the C++ ones;
 * ``aten``: the aten overloads that lower to it one to one (others are adapted in
   :mod:`torchvm.codegen.lower`), and ``torch``: the eager operation, which the property tests draw
   random systems from.
@@ -69,6 +71,8 @@ class Op:
     torch: Callable | None = None
     statement: Callable | None = None
     closed: bool = False
+    c99: Callable[[list[str], tuple], str] | None = None
+    helper99: str | None = None
 
     def arg_kinds(self, n: int) -> str:
         """The kinds of ``n`` operands (a trailing ``*`` repeats the last kind)."""
@@ -289,6 +293,9 @@ _POW = """static inline V v_pow(V a, double e) { V r; for (int i = 0; i < LANES;
 _ATAN2 = """static inline V v_atan2(V y, V x) { V r; for (int i = 0; i < LANES; i++) r[i] = std::atan2(y[i], x[i]); return r; }"""
 _ABS = """static inline V v_abs(V x) { return (V)((M)x & ((M){} + 0x7fffffffffffffffLL)); }"""
 _SIGN = """static inline V v_sign(V x) { return (C(0.0) < x ? C(1.0) : C(0.0)) - (x < C(0.0) ? C(1.0) : C(0.0)); }"""
+_ABS99 = "static inline double v_abs(double x) { return fabs(x); }"
+_POW99 = "static inline double v_pow(double a, double e) { return pow(a, e); }"
+_ATAN299 = "static inline double v_atan2(double y, double x) { return atan2(y, x); }"
 _NAN_TO_NUM = """static inline V v_nan_to_num(V x, V nan, V posinf, V neginf) {
   return x != x ? nan : (x == C(INFINITY) ? posinf : (x == C(-INFINITY) ? neginf : x)); }"""
 
@@ -541,7 +548,7 @@ _OPS: list[Op] = [
     _unary("asin", _ieee(np.arcsin), lambda p, n, x: p.apply("rsqrt", p.apply("add", p.apply("mul", p.apply("neg", x), x), 1.0)), "1"),
     _unary("acos", _ieee(np.arccos),
            lambda p, n, x: p.apply("neg", p.apply("rsqrt", p.apply("add", p.apply("mul", p.apply("neg", x), x), 1.0))), "1"),
-    _unary("abs", abs, lambda p, n, x: p.apply("sign", x), "1", helper=_ABS),
+    replace(_unary("abs", abs, lambda p, n, x: p.apply("sign", x), "1", helper=_ABS), helper99=_ABS99),
     Op("sign", "v", "v", lambda a: float((0.0 < a) - (a < 0.0)), _call("v_sign"), lambda p, n, g: (None,),
        lambda p, n, t: None, propagates="0", helper=_SIGN, aten=(aten.sign.default,), torch=torch.sign),
     Op("sigmoid", "v", "v", _ieee(lambda x: 1.0 / (1.0 + np.exp(-x))), lambda a, prm: f"(C(1.0) / (C(1.0) + v_exp(-{a[0]})))",
@@ -557,10 +564,10 @@ _OPS: list[Op] = [
     Op("pow", "v", "v", lambda a, e: _pow_fold(a, e), lambda a, prm: f"v_pow({a[0]}, {float(prm[0])!r})",
        lambda p, n, g: (p.apply("mul", g, p.apply("mul", n.params[0], p.apply("pow", n.args[0], params=(n.params[0] - 1.0,)))),),
        _unary_jvp(lambda p, n, x: p.apply("mul", n.params[0], p.apply("pow", x, params=(n.params[0] - 1.0,)))),
-       _pow_simplify, helper=_POW, torch=torch.pow),
+       _pow_simplify, helper=_POW, torch=torch.pow, helper99=_POW99),
     Op("atan2", "vv", "v", _ieee(np.arctan2), _call("v_atan2"),
        lambda p, n, g: _atan2_vjp(p, n, g), lambda p, n, t: _atan2_jvp(p, n, t), propagates="00", helper=_ATAN2,
-       aten=(aten.atan2.default,), torch=torch.atan2),
+       aten=(aten.atan2.default,), torch=torch.atan2, helper99=_ATAN299),
     _extreme("max", False),
     _extreme("min", True),
     Op("clamp", "vvv", "v", lambda x, lo, hi: _min_fold(_max_fold(x, lo), hi), _call("v_clamp"), _clamp_vjp, _clamp_jvp,
@@ -577,7 +584,7 @@ _OPS: list[Op] = [
        lambda p, n, g: (None, p.apply("where", n.args[0], g, 0.0), p.apply("where", n.args[0], 0.0, g)),
        _where_jvp, _select_simplify("where"), "000", torch=torch.where),
     Op("mwhere", "mmm", "m", lambda c, a, b: a if c else b, lambda a, prm: f"(({a[0]} & {a[1]}) | (~{a[0]} & {a[2]}))",
-       simplify=_select_simplify("mwhere")),
+       simplify=_select_simplify("mwhere"), c99=lambda a, prm: f"({a[0]} ? {a[1]} : {a[2]})"),
     Op("to_value", "m", "v", lambda c: 1.0 if c else 0.0, lambda a, prm: f"({a[0]} ? C(1.0) : C(0.0))",
        lambda p, n, g: (None,), lambda p, n, t: None),
     Op("isfinite", "v", "m", lambda x: math.isfinite(x), lambda a, prm: f"(({a[0]} - {a[0]}) == C(0.0))",
@@ -587,7 +594,8 @@ _OPS: list[Op] = [
     Op("eq", "vv", "m", lambda a, b: a == b, _binary("=="), commutative=True, torch=torch.eq),
     Op("and", "mm", "m", lambda a, b: a and b, _binary("&"), simplify=_and_simplify, commutative=True),
     Op("or", "mm", "m", lambda a, b: a or b, _binary("|"), simplify=_or_simplify, commutative=True),
-    Op("not", "m", "m", lambda a: not a, lambda a, prm: f"(~{a[0]})", simplify=_not_simplify),
+    Op("not", "m", "m", lambda a: not a, lambda a, prm: f"(~{a[0]})", simplify=_not_simplify,
+       c99=lambda a, prm: f"(!{a[0]})"),
     Op("gemm", "v*", "a", _no_fold, None, _gemm_vjp, _gemm_jvp, statement=_gemm_statement),
     Op("elem", "a", "v", _no_fold, None),
 ]

@@ -19,6 +19,7 @@ from __future__ import annotations
 import ctypes
 import math
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +31,7 @@ from .emit import Output, Source, head, write_function
 from .expr import Program
 from .lower import lower
 
-__all__ = ["RowKernel", "compile_rows", "MAX_OPERATIONS"]
+__all__ = ["RowKernel", "RowTrace", "compile_rows", "trace_rows", "MAX_OPERATIONS"]
 
 DRIVER = Path(__file__).with_name("rows.cpp")
 #: Largest row program compiled (scalar operations); larger functions are left to PyTorch.
@@ -45,10 +46,13 @@ class RowKernel:
         sizes_in, shapes_out: the row sizes of the inputs, the row shapes of the outputs.
         entry: the C function ``tvm_rows(B, inputs, outputs, valid, threads)``, for callers that
             keep their own buffers (``valid``: one ``int8`` per row, 0 where ``fn`` must be used).
+        trace: the :class:`RowTrace` it was generated from (the exported controller step prints
+            the same one as C99).
     """
 
-    def __init__(self, lib: ctypes.CDLL, sizes_in: list[int], shapes_out: list[tuple[int, ...]], fn: Callable):
-        self.entry, self.sizes_in, self.shapes_out, self.fn = lib.tvm_rows, sizes_in, shapes_out, fn
+    def __init__(self, lib: ctypes.CDLL, sizes_in: list[int], shapes_out: list[tuple[int, ...]], fn: Callable,
+                 trace: "RowTrace | None" = None):
+        self.entry, self.sizes_in, self.shapes_out, self.fn, self.trace = lib.tvm_rows, sizes_in, shapes_out, fn, trace
 
     def __call__(self, *inputs: Tensor) -> Tensor | tuple[Tensor, ...]:
         if len(inputs) != len(self.sizes_in):
@@ -77,11 +81,29 @@ class RowKernel:
         return result[0] if len(result) == 1 else result
 
 
-def compile_rows(fn: Callable[..., Tensor | tuple[Tensor, ...]], sizes: Sequence[int], what: str = "a function") -> RowKernel:
-    """Trace ``fn`` on rows of ``sizes`` (one ``(1, n)`` float64 input each) and compile it."""
+@dataclass(frozen=True)
+class RowTrace:
+    """A row-wise function traced into one scalar program: the values of its outputs
+    (``outputs[k][j]``: entry j of output k), the input row sizes and the output row shapes."""
+
+    program: Program
+    outputs: list[list]
+    sizes_in: list[int]
+    shapes_out: list[tuple[int, ...]]
+
+    def writes(self, array: str = "out") -> list[Output]:
+        """``array[k][j] = value`` for every output entry (a ``bool`` as 1.0 / 0.0)."""
+        def as_value(v):
+            return self.program.apply("to_value", v) if isinstance(v, bool) or getattr(v, "kind", "v") == "m" else v
+
+        return [Output(f"{array}[{k}]", j, as_value(v)) for k, values in enumerate(self.outputs) for j, v in enumerate(values)]
+
+
+def trace_rows(fn: Callable[..., Tensor | tuple[Tensor, ...]], sizes: Sequence[int]) -> RowTrace:
+    """Trace ``fn`` on rows of ``sizes`` (one ``(1, n)`` float64 input each) into a scalar program;
+    input entry j of input a is ``program.input((a, j))``."""
     from torch.fx.experimental.proxy_tensor import make_fx
 
-    tgt = target()
     example = [torch.zeros(1, n, dtype=torch.float64) for n in sizes]
     gm = make_fx(lambda *rows: fn(*rows), tracing_mode="fake", _allow_non_fake_inputs=True)(*example)
     program = Program(limit=MAX_OPERATIONS)
@@ -89,14 +111,18 @@ def compile_rows(fn: Callable[..., Tensor | tuple[Tensor, ...]], sizes: Sequence
     out = lower(gm, inputs, program)
     out = list(out) if isinstance(out, (tuple, list)) else [out]
     arrays = [np.asarray(o) for o in out]
-    shapes = [tuple(a.shape[1:]) for a in arrays]
-    def as_value(v):  # a bool output comes back as 1.0 / 0.0
-        return program.apply("to_value", v) if isinstance(v, bool) or getattr(v, "kind", "v") == "m" else v
+    return RowTrace(program, [list(a.ravel()) for a in arrays], list(sizes), [tuple(a.shape[1:]) for a in arrays])
 
-    outputs = [Output(f"out[{k}]", j, as_value(v)) for k, a in enumerate(arrays) for j, v in enumerate(a.ravel())]
+
+def compile_rows(fn: Callable[..., Tensor | tuple[Tensor, ...]], sizes: Sequence[int], what: str = "a function") -> RowKernel:
+    """Trace ``fn`` on rows of ``sizes`` (one ``(1, n)`` float64 input each) and compile it."""
+    tgt = target()
+    trace = trace_rows(fn, sizes)
+    program, shapes = trace.program, trace.shapes_out
+    outputs = trace.writes()
     src = head(tgt.lanes, tgt.mvec_prefix)
     sizes_out = [math.prod(s) for s in shapes]
-    src.line(f"constexpr int NIN = {len(sizes)}, NOUT = {len(arrays)};")
+    src.line(f"constexpr int NIN = {len(sizes)}, NOUT = {len(shapes)};")
     src.line(f"static const int NI[NIN] = {{ {', '.join(map(str, sizes))} }};")
     src.line(f"static const int NO[NOUT] = {{ {', '.join(map(str, sizes_out))} }};")
     src.line(f"constexpr int NI_TOTAL = {sum(sizes)}, NO_TOTAL = {sum(sizes_out)};")
@@ -107,4 +133,4 @@ def compile_rows(fn: Callable[..., Tensor | tuple[Tensor, ...]], sizes: Sequence
     src.verbatim(function.text())
     src.verbatim(DRIVER.read_text())
     lib = build(src.text(), f"compiling {what} ({len(program)} scalar operations) — once; cached")
-    return RowKernel(lib, list(sizes), shapes, fn)
+    return RowKernel(lib, list(sizes), shapes, fn, trace)
