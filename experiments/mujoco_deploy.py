@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT / "experiments"))
 
 from torchvm import Integrator, link_pose  # noqa: E402
 from torchvm.deploy import ControllerRuntime, load_system  # noqa: E402
-from torchvm.rigid import bundled_urdf, gravity_torque  # noqa: E402
+from torchvm.rigid import bundled_urdf  # noqa: E402
 from torchvm.rollout import trajectory  # noqa: E402
 from torchvm.signals import Sines  # noqa: E402
 from torchvm.systems.laparoscopy import laparoscopy_system  # noqa: E402
@@ -55,9 +55,11 @@ def figure8_signal(loop) -> Sines:
     return Sines(a, f, torch.zeros_like(f))
 
 
-def mujoco_panda(timestep: float = 2.5e-4):
+def mujoco_panda(timestep: float = 2.5e-4, gravity_compensation: bool = False):
     """MuJoCo's model of the bundled Panda URDF with the instrument payload on link8; no joint
-    damping, armature, friction or limits; RK4 at ``timestep``."""
+    damping, armature, friction or limits; RK4 at ``timestep``. ``gravity_compensation``: the plant
+    adds its own gravity compensation (MuJoCo's ``gravcomp`` on every body, from its own model), as
+    a Franka does under libfranka."""
     import mujoco
 
     spec = mujoco.MjSpec.from_file(str(bundled_urdf("panda")))
@@ -65,6 +67,8 @@ def mujoco_panda(timestep: float = 2.5e-4):
     payload = link8.add_body(name="instrument")
     payload.mass, payload.ipos, payload.inertia = PAYLOAD["mass"], list(PAYLOAD["com"]), list(PAYLOAD["inertia"])
     payload.explicitinertial = True
+    for body in spec.bodies:  # set before compiling: MuJoCo counts the compensated bodies at compile time
+        body.gravcomp = 1.0 if gravity_compensation else 0.0
     model = spec.compile()
     model.jnt_limited[:] = 0
     model.dof_damping[:] = 0.0
@@ -75,33 +79,46 @@ def mujoco_panda(timestep: float = 2.5e-4):
     return model
 
 
-def run_mujoco(runtime: ControllerRuntime, q0: np.ndarray, horizon: float, rate: float = 1000.0,
-               torque_sign: float = 1.0, gravity_compensation: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """Times and joint positions of MuJoCo's Panda driven by ``runtime`` (zero-order hold over each
-    control period). ``torque_sign = -1`` and ``gravity_compensation = False`` are the negative
-    controls (a wrong sign, the gravity torque left out)."""
+def run_mujoco(runtime, q0: np.ndarray, horizon: float, rate: float = 1000.0, torque_sign: float = 1.0,
+               plant_gravity: bool = False, reference_step: tuple[float, np.ndarray] | None = None,
+               record: bool = False):
+    """Times and joint positions of MuJoCo's Panda driven by ``runtime`` (anything with the
+    runtime's ``reset(q, qd)`` and ``step(q, qd, r, ṙ)``: a :class:`ControllerRuntime` or an
+    exported C step, :class:`torchvm.export.ExportedStep`), its torque held over each control
+    period. ``plant_gravity``: the plant adds its own gravity compensation (a Franka);
+    ``torque_sign = -1`` is a negative control; ``reference_step = (t, Δr)`` adds Δr to the
+    reference from time t on. ``record``: also return the measured inputs of every period
+    ``(q, q̇, r, ṙ)`` (steps, 2 n + 6) and the torques sent (steps, n)."""
     import mujoco
 
     period = 1.0 / rate
-    model = mujoco_panda()
+    model = mujoco_panda(gravity_compensation=plant_gravity)
     substeps = round(period / model.opt.timestep)
     data = mujoco.MjData(model)
     data.qpos[:], data.qvel[:] = q0, 0.0
     runtime.reset(q0, np.zeros_like(q0))
-    robot = runtime.robot
     steps = round(horizon * rate)
     ts, qs = np.arange(steps + 1) * period, np.empty((steps + 1, len(q0)))
+    inputs, torques = np.empty((steps, 2 * len(q0) + 6)), np.empty((steps, len(q0)))
     for k in range(steps):
         qs[k] = data.qpos
         r, rd = figure8(k * period)
+        if reference_step is not None and k * period >= reference_step[0]:
+            r = r + np.asarray(reference_step[1])
+        inputs[k] = np.concatenate([data.qpos, data.qvel, r, rd])
         tau = runtime.step(data.qpos, data.qvel, r, rd)
-        if not gravity_compensation:
-            tau = tau - gravity_torque(robot, torch.from_numpy(data.qpos.copy())).numpy()
+        torques[k] = tau
         data.qfrc_applied[:] = torque_sign * tau
         for _ in range(substeps):
             mujoco.mj_step(model, data)
     qs[steps] = data.qpos
-    return ts, qs
+    return (ts, qs, inputs, torques) if record else (ts, qs)
+
+
+def torque_rates(torques: np.ndarray, rate: float = 1000.0, start: np.ndarray | None = None) -> np.ndarray:
+    """``max_j |τ_j(k) − τ_j(k − 1)| · rate`` per period [N·m/s] (the first against ``start``, default zero)."""
+    previous = np.vstack([np.zeros(torques.shape[1]) if start is None else start, torques[:-1]])
+    return np.abs(torques - previous).max(axis=1) * rate
 
 
 def run_torchvm(loop, horizon: float, dt: float = 2.5e-4, every: int = 4) -> tuple[np.ndarray, np.ndarray]:
@@ -123,17 +140,20 @@ def errors(loop, qs: np.ndarray, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return np.linalg.norm(tip - ref - r, axis=-1), np.linalg.norm(e_rcm, axis=-1)
 
 
-def load(run: Path | None):
-    """The closed loop and its runtime: from ``run`` if it exists, else the nominal parameters."""
+def load(run: Path | None, target="simulator"):
+    """The closed loop and its runtime on ``target``: from ``run`` if it exists, else the nominal
+    parameters."""
     if run is not None and (run / "tuned_params.json").exists():
         loop, _ = load_system(run, "laparoscopy")
-        runtime = ControllerRuntime.from_run(run, max_energy=1.0)
+        runtime = ControllerRuntime.from_run(run, target, max_energy=1.0)
         return loop, runtime, str(run)
     loop = laparoscopy_system()
-    return loop, ControllerRuntime(loop.controller, qc0=loop.qc0), "nominal parameters"
+    return loop, ControllerRuntime(loop.controller, target, qc0=loop.qc0), "nominal parameters"
 
 
 def main(run: Path | None = DEFAULT_RUN, horizon: float = 10.0, quick: bool = False, out: Path | None = None) -> dict:
+    import dataclasses
+
     import matplotlib
 
     matplotlib.use("Agg")
@@ -141,21 +161,37 @@ def main(run: Path | None = DEFAULT_RUN, horizon: float = 10.0, quick: bool = Fa
 
     from common import save_figure
 
+    from torchvm.deploy import TARGETS
+
     torch.set_default_dtype(torch.float64)
     horizon = 1.0 if quick else horizon
-    loop, runtime, label = load(run)
+    loop, runtime, label = load(run, "simulator")
     q0 = loop.q0.reshape(-1, 7)[0].numpy()
     t_mj, q_mj = run_mujoco(runtime, q0, horizon)
+    franka = load(run, "franka")[1]
+    _, q_fr = run_mujoco(franka, q0, horizon, plant_gravity=True)
     t_tv, q_tv = run_torchvm(loop, horizon)
     tip_mj, rcm_mj = errors(loop, q_mj, t_mj)
     tip_tv, rcm_tv = errors(loop, q_tv, t_tv)
+    # the torque rate under a 1 cm step of the reference at 0.3 s, with and without the Franka's limit
+    step = (0.3, np.array([0.01, 0.0, 0.0]))
+    unlimited = load(run, dataclasses.replace(TARGETS["franka"], torque_rate_limit=None, name="franka without rate limit"))[1]
+    rates = {}
+    for name, rt in (("franka (1000 N·m/s)", franka), ("no rate limit", unlimited)):
+        _, _, _, torques = run_mujoco(rt, q0, min(horizon, 1.0), plant_gravity=True, reference_step=step, record=True)
+        rates[name] = torque_rates(torques)
     result = {"controller": label, "tip_mm": 1e3 * tip_mj, "rcm_mm": 1e3 * rcm_mj,
               "max_tip_difference_mm": 1e3 * float(np.abs(tip_mj - tip_tv).max()),
-              "max_q_difference": float(np.abs(q_mj - q_tv).max()), "clamp_events": runtime.clamp_events}
-    print(f"{label}: MuJoCo at 1 kHz vs torchvm: max |Δq| {result['max_q_difference']:.3e} rad, max |Δ tip error| "
-          f"{result['max_tip_difference_mm']:.4f} mm; tip error mean {result['tip_mm'].mean():.3f} mm, RCM error mean "
-          f"{result['rcm_mm'].mean():.4f} mm; torque clamped {runtime.clamp_events} times")
-    fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+              "max_q_difference": float(np.abs(q_mj - q_tv).max()),
+              "max_q_difference_franka": float(np.abs(q_fr - q_tv).max()), "clamp_events": runtime.clamp_events,
+              "max_torque_rate": {k: float(v.max()) for k, v in rates.items()}}
+    print(f"{label}: MuJoCo at 1 kHz vs torchvm: max |Δq| {result['max_q_difference']:.3e} rad (simulator target), "
+          f"{result['max_q_difference_franka']:.3e} rad (franka target on a plant that adds its own gravity "
+          f"compensation), max |Δ tip error| {result['max_tip_difference_mm']:.4f} mm; tip error mean "
+          f"{result['tip_mm'].mean():.3f} mm, RCM error mean {result['rcm_mm'].mean():.4f} mm; torque clamped "
+          f"{runtime.clamp_events} times; largest torque rate after a 1 cm reference step: "
+          + ", ".join(f"{k} {v:.0f} N·m/s" for k, v in result["max_torque_rate"].items()))
+    fig, axes = plt.subplots(3, 1, figsize=(7, 7.5))
     for ax, mj, tv, name in ((axes[0], tip_mj, tip_tv, "tip error"), (axes[1], rcm_mj, rcm_tv, "RCM error")):
         ax.plot(t_mj, 1e3 * mj, label="MuJoCo plant, runtime at 1 kHz")
         ax.plot(t_tv, 1e3 * tv, "--", label="torchvm closed loop")
@@ -163,6 +199,13 @@ def main(run: Path | None = DEFAULT_RUN, horizon: float = 10.0, quick: bool = Fa
     axes[0].legend(fontsize="small")
     axes[1].set_xlabel("time [s]")
     axes[0].set_title(f"Figure-8 reference, {label}")
+    for name, r in rates.items():
+        axes[2].semilogy(np.arange(len(r)) * 1e-3, np.maximum(r, 1e-3), label=name)
+    axes[2].axhline(1000.0, color="k", lw=0.8, ls=":", label="libfranka's limit")
+    axes[2].set_ylabel("max |dτ/dt| [N·m/s]")
+    axes[2].set_xlabel("time [s] (1 cm reference step at 0.3 s; the plant adds its own gravity compensation)")
+    axes[2].legend(fontsize="small")
+    fig.tight_layout()
     save_figure(fig, (out or ROOT / "outputs" / "examples") / "mujoco_deploy.png")
     plt.close(fig)
     return result

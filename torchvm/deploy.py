@@ -222,7 +222,7 @@ class ControllerRuntime:
     Attributes: ``interface``, ``rate``, ``dt``, ``effort`` (n_r,) (the smaller of the URDF's and
     the interface's), ``max_dtau`` (the largest torque change per step, ``inf`` without a limit),
     ``clamped``/``clamp_events`` (effort), ``rate_limited``/``rate_limit_events`` (rate),
-    ``steps``.
+    ``steps``, ``energy`` (the stored energy at the last measured state [J]).
     """
 
     def __init__(self, controller: Controller, target: "str | RobotInterface | None" = None, qc0=None, qcd0=None,
@@ -249,6 +249,7 @@ class ControllerRuntime:
         self.rate_limited = np.zeros(self.n_r, dtype=bool)
         self.clamp_events = self.rate_limit_events = self.steps = 0
         self._safe = np.zeros(self.n_r)
+        self.energy = math.nan
         self._qc = self._qcd = None
 
     def _initial(self, x, name: str) -> Tensor:
@@ -406,6 +407,7 @@ class ControllerRuntime:
         self._qc = self._qc0.numpy().copy() if qc is None else self._vector(qc, self.n_c, "qc").copy()
         self._qcd = self._qcd0.numpy().copy() if qcd is None else self._vector(qcd, self.n_c, "qcd").copy()
         self._safe = np.zeros(self.n_r) if tau is None else self._vector(tau, self.n_r, "tau").copy()
+        self.energy = energy
         self.clamped[:] = self.rate_limited[:] = False
         self.clamp_events = self.rate_limit_events = self.steps = 0
 
@@ -469,5 +471,6 @@ class ControllerRuntime:
             self.rate_limit_events += int(self.rate_limited.any())
         self._qc, self._qcd = qc.copy(), qcd.copy()
         self._safe = out.copy()
+        self.energy = energy
         self.steps += 1
         return out
