@@ -1,6 +1,6 @@
 """The paper's experiment in simulation, and robustness beyond it (paper Sec. VII).
 
-    python experiments/laparoscopy_robustness.py [--run RUN] [--draws 25] [--horizon 10] [--quick] [--out DIR]
+    python experiments/laparoscopy_robustness.py [--run RUN] [--draws 25] [--horizon 10] [--end-stops] [--quick] [--out DIR]
 
 The tuned laparoscopy controller (``RUN``, default the committed ``laparoscopy_7`` run) follows the
 experiment's figure-8 reference ``r = [0.02 sin t, 0.01 sin 2t, 0]`` m around its start tip for
@@ -22,6 +22,12 @@ potential), supplied only through the moving reference; friction dissipates. The
 the largest ``E(t) − E(0) − ∫P_reference`` over every draw (≤ 0 up to the zero-order-hold error
 means the closed loop stayed within the supplied energy) and the largest |q − q0|.
 
+``--end-stops`` adds passive virtual end stops (:func:`torchvm.components.end_stops`) on every
+joint to the tuned controller: 0.2 rad inside each URDF limit, a one-sided spring of 20 N·m/rad
+and a damper reaching 2 N·m·s/rad at the limit. The table gives, per pose, how close any plant's
+joint came to its limit (negative: beyond it) and how many plants left a limit; with end stops
+the energy storage includes their springs.
+
 Writes ``OUT/robustness.md`` (RCM and tip error mean ± std per pose beside the paper's real-robot
 table, the worst draw) and ``OUT/robustness.png``; returns the numbers.
 """
@@ -41,8 +47,9 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 
 from torchvm.codegen.rows import compile_rows  # noqa: E402
+from torchvm.components import end_stops  # noqa: E402
 from torchvm.coordinates import mechanism_state  # noqa: E402
-from torchvm.deploy import ControllerRuntime  # noqa: E402
+from torchvm.deploy import ControllerRuntime, RobotInterface  # noqa: E402
 from torchvm.io import load_tuned_params, write_atomic  # noqa: E402
 from torchvm.rigid import BodyInertias, forward_dynamics, kinetic_energy, link_pose  # noqa: E402
 from torchvm.systems.laparoscopy import RCM, laparoscopy_system  # noqa: E402
@@ -52,6 +59,8 @@ POSES = {"A": (0.03, 0.03, 0.0), "B": (0.03, -0.03, 0.0), "C": (-0.03, 0.03, -0.
 #: Paper Table VI (real robot): (RCM error mean, std, tip error mean, std) [mm].
 PAPER = {"A": (1.92, 1.10, 4.52, 3.77), "B": (2.34, 1.43, 5.70, 3.69), "C": (2.27, 0.79, 5.39, 3.65), "D": (2.15, 0.99, 5.30, 3.65)}
 EPS_COULOMB = 1e-3
+#: The end stops of ``--end-stops``: margin inside each limit [rad], stiffness [N·m/rad], damping at the limit [N·m·s/rad].
+END_STOPS = dict(margin=0.2, stiffness=20.0, damping=2.0)
 
 
 def figure8(t: float) -> tuple[list[float], list[float]]:
@@ -93,13 +102,21 @@ def _potential(robot, q, mass):
     return 9.81 * (mass * com[..., 2]).sum(-1)
 
 
-def simulate(loop, draws: int, horizon: float, seed: int, rate: float = 1000.0, substeps: int = 4) -> dict:
+def with_end_stops(controller):
+    """The controller with :data:`END_STOPS` on every joint of its robot."""
+    return controller.with_components(end_stops(controller.robot, **END_STOPS))
+
+
+def simulate(loop, draws: int, horizon: float, seed: int, rate: float = 1000.0, substeps: int = 4,
+             controller=None) -> dict:
+    """``controller``: the controller to run (default the loop's)."""
     g = torch.Generator().manual_seed(seed)
     robot, n = loop.robot, loop.robot.nq
     scale = 0.8 + 0.4 * torch.rand(draws, n, generator=g)
     viscous = 0.5 * torch.rand(draws, n, generator=g)
     coulomb = 0.5 * torch.rand(draws, n, generator=g)
-    runtime = ControllerRuntime(loop.controller, qc0=loop.qc0, rate=rate)
+    runtime = ControllerRuntime(controller or loop.controller, RobotInterface("controller", rate=rate, name="simulator"),
+                                qc0=loop.qc0)
     fd, energy = plant_kernels(robot)
     q = loop.q0.expand(draws, n).clone()
     qd = torch.zeros_like(q)
@@ -134,8 +151,9 @@ def simulate(loop, draws: int, horizon: float, seed: int, rate: float = 1000.0, 
 
 
 @torch.no_grad()
-def analyse(loop, sim: dict) -> dict:
-    """Tip and RCM errors [mm], and the energy balance, of a simulation."""
+def analyse(loop, sim: dict, controller=None) -> dict:
+    """Tip and RCM errors [mm], the energy balance and the joints' distance to their limits of a
+    simulation (``controller``: the one that ran, default the loop's)."""
     K, D = sim["q"].shape[:2]
     q = torch.from_numpy(sim["q"].reshape(K * D, -1))
     qd = torch.from_numpy(sim["qd"].reshape(K * D, -1))
@@ -144,7 +162,7 @@ def analyse(loop, sim: dict) -> dict:
     r, rd = torch.from_numpy(sim["r"].reshape(K * D, 3)), torch.from_numpy(sim["rd"].reshape(K * D, 3))
     nominal = loop.output_coordinates["tip_error"].b.nominal
     tip = link_pose(loop.robot, q, "tip")[1]
-    c = loop.controller
+    c = controller or loop.controller
     s = mechanism_state(loop.robot, q, qd, c.structure, qc, qcd, r, rd, structure_origin=c.structure_origin,
                         structure_inertias=c.structure_inertias())
     rcm = loop.output_coordinates["rcm_error"].evaluate(s).z
@@ -157,12 +175,16 @@ def analyse(loop, sim: dict) -> dict:
     P = c.reference_power(s).reshape(K, D)
     supplied = torch.cat([torch.zeros(1, D), torch.cumsum(0.5 * (P[1:] + P[:-1]) * (sim["t"][1] - sim["t"][0]), 0)])
     excess = (E - E[0] - supplied)[1:].max().item()  # after the start (at t = 0 it is 0)
+    lower, upper = loop.robot.lower.numpy(), loop.robot.upper.numpy()
+    room = np.minimum(sim["q"] - lower, upper - sim["q"])  # (K, D, n): distance to the nearer limit, < 0 beyond it
+    per_plant = room.min(axis=(0, 2))
     return dict(tip=tip_err.numpy(), rcm=rcm_err.numpy(), excess_energy=excess, supplied=float(supplied[-1].max()),
-                max_dq=float(np.abs(sim["q"] - sim["q"][0]).max()))
+                max_dq=float(np.abs(sim["q"] - sim["q"][0]).max()), limit_room=float(per_plant.min()),
+                outside=int((per_plant < 0).sum()), q_min=sim["q"].min(axis=(0, 1)), q_max=sim["q"].max(axis=(0, 1)))
 
 
 def main(run: Path | None = DEFAULT_RUN, draws: int = 25, horizon: float = 10.0, quick: bool = False,
-         out: Path | None = None) -> dict:
+         out: Path | None = None, stops: bool = False) -> dict:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -179,37 +201,44 @@ def main(run: Path | None = DEFAULT_RUN, draws: int = 25, horizon: float = 10.0,
     fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
     for i, (name, pose) in enumerate(POSES.items()):
         loop = controller_at(pose, run)
-        sim = simulate(loop, draws, horizon, seed=i)
-        res = analyse(loop, sim)
+        controller = with_end_stops(loop.controller) if stops else None
+        sim = simulate(loop, draws, horizon, seed=i, controller=controller)
+        res = analyse(loop, sim, controller)
         res["clamps"] = sim["clamps"]
         results[name] = res
         axes[0].plot(sim["t"], res["tip"].mean(1), label=f"RCM-{name}")
         axes[1].plot(sim["t"], res["rcm"].mean(1), label=f"RCM-{name}")
         print(f"pose {name}: tip {res['tip'].mean():.3f} ± {res['tip'].std():.3f} mm, RCM {res['rcm'].mean():.3f} ± "
-              f"{res['rcm'].std():.3f} mm, energy excess {res['excess_energy']:.3e} J, max |Δq| {res['max_dq']:.3f} rad",
+              f"{res['rcm'].std():.3f} mm, energy excess {res['excess_energy']:.3e} J, max |Δq| {res['max_dq']:.3f} rad, "
+              f"closest to a joint limit {res['limit_room']:+.3f} rad ({res['outside']} plants beyond one)",
               flush=True)
     axes[0].set_ylabel("tip error [mm]")
     axes[1].set_ylabel("RCM error [mm]")
     axes[1].set_xlabel("time [s]")
     axes[0].legend(fontsize="small", ncol=4)
     axes[0].set_title(f"Figure-8 reference, mean over {draws} perturbed plants per pose")
-    save_figure(fig, out / "robustness.png")
+    save_figure(fig, out / ("robustness_end_stops.png" if stops else "robustness.png"))
     plt.close(fig)
+    stop_text = (f" With virtual end stops on every joint ({END_STOPS['margin']} rad inside each limit, "
+                 f"{END_STOPS['stiffness']} N·m/rad, {END_STOPS['damping']} N·m·s/rad at the limit)." if stops else "")
     lines = [f"Figure-8 reference for {horizon:g} s at four RCM poses, {draws} perturbed plants each (masses and "
              "inertias ×U[0.8, 1.2], viscous friction U[0, 0.5] N·m·s/rad, Coulomb friction U[0, 0.5] N·m, torques held "
-             "1 ms). Mean ± std over time and plants; paper: real robot (Table VI).", "",
+             f"1 ms).{stop_text} Mean ± std over time and plants; paper: real robot (Table VI).", "",
              "| pose | RCM offset [cm] | RCM error [mm] | tip error [mm] | worst plant: RCM / tip mean [mm] | "
-             "paper RCM [mm] | paper tip [mm] | max E(t)−E(0)−∫P_ref [J] | max abs(q − q0) [rad] | clamped steps |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "paper RCM [mm] | paper tip [mm] | max E(t)−E(0)−∫P_ref [J] | max abs(q − q0) [rad] | "
+             "closest to a joint limit [rad] | plants beyond a limit | clamped steps |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for name, res in results.items():
         worst = int(np.argmax(res["tip"].mean(0)))
         p = PAPER[name]
         lines.append(f"| RCM-{name} | {', '.join(f'{100 * d:+.0f}' for d in POSES[name])} | {res['rcm'].mean():.3f} ± "
                      f"{res['rcm'].std():.3f} | {res['tip'].mean():.3f} ± {res['tip'].std():.3f} | "
                      f"{res['rcm'][:, worst].mean():.3f} / {res['tip'][:, worst].mean():.3f} | {p[0]} ± {p[1]} | "
-                     f"{p[2]} ± {p[3]} | {res['excess_energy']:.2e} | {res['max_dq']:.2f} | {res['clamps']} |")
+                     f"{p[2]} ± {p[3]} | {res['excess_energy']:.2e} | {res['max_dq']:.2f} | {res['limit_room']:+.3f} | "
+                     f"{res['outside']} | {res['clamps']} |")
     text = "\n".join(lines) + "\n"
-    write_atomic(out / "robustness.md", text.encode())
+    name = "robustness_end_stops" if stops else "robustness"
+    write_atomic(out / f"{name}.md", text.encode())
     print(text)
     return results
 
@@ -219,7 +248,8 @@ if __name__ == "__main__":
     ap.add_argument("--run", type=Path, default=DEFAULT_RUN)
     ap.add_argument("--draws", type=int, default=25)
     ap.add_argument("--horizon", type=float, default=10.0)
+    ap.add_argument("--end-stops", action="store_true", help="add virtual end stops on every joint (END_STOPS)")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args()
-    main(a.run, a.draws, a.horizon, a.quick, a.out)
+    main(a.run, a.draws, a.horizon, a.quick, a.out, a.end_stops)
