@@ -1,6 +1,8 @@
 """The deployment runtime: the compiled step equals the eager one; on MuJoCo's independent Panda at
-1 kHz it reproduces the torchvm closed loop within the zero-order-hold error (and a wrong torque
-sign or a missing gravity compensation does not); bad runs and bad states are refused by name."""
+1 kHz it reproduces the torchvm closed loop within the zero-order-hold error, with the gravity
+compensated by the controller or (the Franka's way) by the plant — and a wrong torque sign, or
+gravity="robot" on a plant that adds none, does not; the Franka's torque-rate limit holds and its
+absence shows; bad runs, missing targets and bad states are refused by name."""
 
 import json
 import sys
@@ -10,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchvm.deploy import ControllerRuntime, load_system
+from torchvm.deploy import TARGETS, ControllerFault, ControllerRuntime, RobotInterface, load_system
 from torchvm.io import save_tuned_params
 from torchvm.systems.laparoscopy import laparoscopy_system
 
@@ -30,8 +32,9 @@ def run(tmp_path, loop):
     return tmp_path
 
 
-def test_compiled_step_equals_eager_step(loop):
-    compiled, eager = (ControllerRuntime(loop.controller, qc0=loop.qc0, compiled=c) for c in (True, False))
+@pytest.mark.parametrize("target", ["simulator", "franka"])
+def test_compiled_step_equals_eager_step(loop, target):
+    compiled, eager = (ControllerRuntime(loop.controller, target, qc0=loop.qc0, compiled=c) for c in (True, False))
     q0 = loop.q0.numpy()
     for rt in (compiled, eager):
         rt.reset(q0, np.zeros(7))
@@ -41,6 +44,19 @@ def test_compiled_step_equals_eager_step(loop):
         np.testing.assert_allclose(compiled.step(q, qd, r), eager.step(q, qd, r), rtol=1e-10, atol=1e-10)
         for a, b in zip(compiled.structure_state, eager.structure_state):
             np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14)
+        assert abs(compiled.energy - eager.energy) <= 1e-12
+
+
+def test_gravity_setting_leaves_out_exactly_the_gravity_torque(loop):
+    from torchvm.rigid import gravity_torque
+
+    sim, robot = (ControllerRuntime(loop.controller, t, qc0=loop.qc0) for t in ("simulator", RobotInterface("robot")))
+    q0 = loop.q0.numpy()
+    for rt in (sim, robot):
+        rt.reset(q0, np.zeros(7))
+    q, qd = q0 + 0.002, np.full(7, 0.01)
+    g = gravity_torque(loop.robot, torch.from_numpy(q)).numpy()
+    np.testing.assert_allclose(sim.step(q, qd) - robot.step(q, qd), g, rtol=1e-12, atol=1e-12)
 
 
 def test_mujoco_plant_reproduces_the_closed_loop_within_the_zero_order_hold_error(run, loop):
@@ -50,8 +66,9 @@ def test_mujoco_plant_reproduces_the_closed_loop_within_the_zero_order_hold_erro
     horizon, q0 = 0.5, loop.q0.numpy()
     _, q_tv = md.run_torchvm(loop, horizon)  # sampled every millisecond
 
-    def deviation(rate=1000.0, **kw):
-        runtime = ControllerRuntime.from_run(run, robot="panda+instrument", rate=rate)
+    def deviation(rate=1000.0, gravity="controller", max_energy=1.0, **kw):
+        runtime = ControllerRuntime.from_run(run, RobotInterface(gravity, rate=rate), robot="panda+instrument",
+                                             max_energy=max_energy)
         ts, q = md.run_mujoco(runtime, q0, horizon, rate=rate, **kw)
         return float(np.abs(q[:: round(rate / 1000)] - q_tv).max())
 
@@ -63,37 +80,90 @@ def test_mujoco_plant_reproduces_the_closed_loop_within_the_zero_order_hold_erro
     zoh = (at_1khz - at_4khz) / 0.75
     assert at_1khz <= 1.5 * zoh + 1e-9
     assert at_1khz < 1e-3  # rad, over 0.5 s of figure-8
-    # negative controls: the same comparison fails for a wrong sign or without gravity compensation
-    assert deviation(torque_sign=-1.0) > 100 * zoh
-    assert deviation(gravity_compensation=False) > 100 * zoh
+    # the Franka's semantics: gravity left to a plant that compensates it itself (MuJoCo's own model)
+    assert deviation(gravity="robot", plant_gravity=True) <= 1.5 * zoh + 1e-9
+    # negative controls: a wrong sign; gravity="robot" on a plant that adds none falls; the
+    # controller's gravity on a plant that adds its own too (gravity twice) rises (a large energy
+    # bound, else the runtime stops them: the stored energy passes 1 J within 0.1 s)
+    assert deviation(torque_sign=-1.0, max_energy=1e6) > 100 * zoh
+    assert deviation(gravity="robot", max_energy=1e6) > 100 * zoh
+    assert deviation(plant_gravity=True, max_energy=1e6) > 100 * zoh
+
+
+def test_the_franka_rate_limit_holds_and_its_absence_shows(run, loop):
+    pytest.importorskip("mujoco")
+    import dataclasses
+
+    import mujoco_deploy as md
+
+    step = (0.1, np.array([0.01, 0.0, 0.0]))  # a 1 cm step of the reference
+    peaks = {}
+    for limit in (1000.0, None):
+        target = dataclasses.replace(TARGETS["franka"], torque_rate_limit=limit)
+        runtime = ControllerRuntime.from_run(run, target)
+        _, _, _, torques = md.run_mujoco(runtime, loop.q0.numpy(), 0.2, plant_gravity=True, reference_step=step, record=True)
+        peaks[limit] = md.torque_rates(torques).max()
+    assert peaks[1000.0] <= 1000.0 * (1 + 1e-9)
+    assert peaks[None] > 2000.0  # without the limit, the step commands more than libfranka accepts
 
 
 def test_runtime_limits_clamps_and_never_emits_non_finite_torques(loop):
-    rt = ControllerRuntime(loop.controller, qc0=loop.qc0)
+    rt = ControllerRuntime(loop.controller, "simulator", qc0=loop.qc0, max_energy=1.0)
     q0 = loop.q0.numpy()
     with pytest.raises(ValueError, match="refusing to start: the initial stored energy .* exceeds max_energy"):
         rt.reset(q0 + 0.2, np.zeros(7))  # far from the start pose: springs stretched
     rt.reset(q0, np.zeros(7))
     with pytest.warns(RuntimeWarning, match="clamped to the effort limits"):
-        tau = rt.step(q0 + 0.05, 50.0 * np.ones(7))  # violent motion: large damper torques
+        tau = rt.step(q0, 50.0 * np.ones(7))  # violent motion: large damper torques
     assert rt.clamped.any() and rt.clamp_events == 1
     assert np.all(np.abs(tau) <= loop.robot.effort.numpy())
     safe, state = rt.hold(), rt.structure_state
-    with pytest.raises(FloatingPointError, match="non-finite control torque"):
-        rt.step(np.full(7, np.nan), np.zeros(7))
-    np.testing.assert_array_equal(rt.hold(), safe)
-    for a, b in zip(rt.structure_state, state):
-        np.testing.assert_array_equal(a, b)
+    for bad, name in ((dict(q=np.full(7, np.nan), qd=np.zeros(7)), "nonfinite_input"),
+                      (dict(q=q0, qd=np.full(7, 1e308)), "nonfinite_output"), (dict(q=q0 + 0.2, qd=np.zeros(7)), "energy")):
+        with pytest.raises(ControllerFault, match=f"^{name}: ") as fault:
+            rt.step(**bad)
+        assert fault.value.name == name
+        np.testing.assert_array_equal(rt.hold(), safe)
+        for a, b in zip(rt.structure_state, state):
+            np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="qd: expected 7 values, got shape \\(8,\\)"):
+        rt.step(q0, np.zeros(8))
     with pytest.raises(RuntimeError, match="call reset"):
-        ControllerRuntime(loop.controller, compiled=False).step(q0, np.zeros(7))
+        ControllerRuntime(loop.controller, "simulator", compiled=False).step(q0, np.zeros(7))
+    # the rate limit: no torque change beyond limit · dt, from the torque given at reset
+    limited = ControllerRuntime(loop.controller, RobotInterface("controller", 200.0), qc0=loop.qc0, compiled=False)
+    limited.reset(q0, np.zeros(7), tau=np.full(7, 0.5))
+    out = limited.step(q0 + 0.01, np.ones(7))
+    assert np.abs(out - 0.5).max() <= 0.2 + 1e-15 and limited.rate_limited.any() and limited.rate_limit_events == 1
+
+
+def test_the_target_is_explicit_and_checked(run, loop, tmp_path):
+    with pytest.raises(ValueError, match="target: required — name the robot interface"):
+        ControllerRuntime.from_run(run)
+    with pytest.raises(ValueError, match="target: required"):
+        ControllerRuntime(loop.controller)
+    with pytest.raises(ValueError, match="unknown target 'ros'"):
+        ControllerRuntime(loop.controller, "ros")
+    with pytest.raises(ValueError, match="gravity: must be 'controller'"):
+        RobotInterface("none")
+    with pytest.raises(ValueError, match="torque_rate_limit: must be a finite number > 0"):
+        RobotInterface("robot", -1.0)
+    franka = ControllerRuntime.from_run(run, "franka")
+    np.testing.assert_array_equal(franka.effort, [87.0] * 4 + [12.0] * 3)
+    assert franka.interface.gravity == "robot" and franka.max_dtau == 1.0
+    from mechanisms import random_closed_loop
+
+    other = random_closed_loop(tmp_path, 0)  # a random 6-joint robot
+    with pytest.raises(ValueError, match="target 'franka' drives 7 joints"):
+        ControllerRuntime(other.controller, "franka")
 
 
 def test_bad_runs_are_refused_by_name(run, tmp_path):
     doc = json.loads((run / "tuned_params.json").read_text())
     with pytest.raises(ValueError, match="'config.system.name' is 'laparoscopy', expected a run of 'pd_cart'"):
-        ControllerRuntime.from_run(run, system="pd_cart")
+        ControllerRuntime.from_run(run, "simulator", system="pd_cart")
     with pytest.raises(ValueError, match="robot: the run's controller is for 'panda\\+instrument', not 'panda'"):
-        ControllerRuntime.from_run(run, robot="panda")
+        ControllerRuntime.from_run(run, "simulator", robot="panda")
 
     def broken(edit, name):
         d = json.loads(json.dumps(doc))
