@@ -339,7 +339,8 @@ class ControllerRuntime:
         kernel can be built here: the eager step then runs, with the same torques."""
         try:
             with torch.no_grad():
-                kernel = compile_rows(self.control_step, self.sizes, "the control step")
+                # scalar libm as in the exported C step (torchvm.export): the same bits
+                kernel = compile_rows(self.control_step, self.sizes, "the control step", vector_math=False)
         except (BuildError, Unsupported) as exc:
             notice(f"the control step runs eagerly ({exc})")
             self.compiled = False

@@ -69,7 +69,7 @@ def main(argv=None) -> str:
     for name, (controller, qc0, q0, energy) in controllers().items():
         q0 = q0.numpy()
         for compiled, steps in ((True, args.steps), (False, args.eager_steps)):
-            runtime = ControllerRuntime(controller, qc0=qc0, compiled=compiled, max_energy=energy)
+            runtime = ControllerRuntime(controller, "simulator", qc0=qc0, compiled=compiled, max_energy=energy)
             t = latencies(runtime, q0, steps)
             lines.append(f"| {name} | {'compiled' if compiled else 'eager'} | {steps} | {np.median(t):.1f} | "
                          f"{np.percentile(t, 99):.1f} | {t.max():.1f} |")

@@ -114,13 +114,16 @@ def trace_rows(fn: Callable[..., Tensor | tuple[Tensor, ...]], sizes: Sequence[i
     return RowTrace(program, [list(a.ravel()) for a in arrays], list(sizes), [tuple(a.shape[1:]) for a in arrays])
 
 
-def compile_rows(fn: Callable[..., Tensor | tuple[Tensor, ...]], sizes: Sequence[int], what: str = "a function") -> RowKernel:
-    """Trace ``fn`` on rows of ``sizes`` (one ``(1, n)`` float64 input each) and compile it."""
+def compile_rows(fn: Callable[..., Tensor | tuple[Tensor, ...]], sizes: Sequence[int], what: str = "a function",
+                 vector_math: bool = True) -> RowKernel:
+    """Trace ``fn`` on rows of ``sizes`` (one ``(1, n)`` float64 input each) and compile it.
+    ``vector_math=False``: libm's scalar functions in every lane instead of libmvec's (the exported
+    C99 step's, so that both give the same bits)."""
     tgt = target()
     trace = trace_rows(fn, sizes)
     program, shapes = trace.program, trace.shapes_out
     outputs = trace.writes()
-    src = head(tgt.lanes, tgt.mvec_prefix)
+    src = head(tgt.lanes, tgt.mvec_prefix if vector_math else None)
     sizes_out = [math.prod(s) for s in shapes]
     src.line(f"constexpr int NIN = {len(sizes)}, NOUT = {len(shapes)};")
     src.line(f"static const int NI[NIN] = {{ {', '.join(map(str, sizes))} }};")
