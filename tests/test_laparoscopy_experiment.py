@@ -80,3 +80,26 @@ def test_bad_laparoscopy_config_fails_in_train_before_simulating(tmp_path):
                        capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert p.returncode == 2 and "laparoscopy.weights.n_q: must be a finite number >= 0" in p.stderr
     assert not list(tmp_path.iterdir())
+
+
+def test_robustness_quick_with_end_stops(tmp_path):
+    import laparoscopy_robustness as rob
+    from torchvm.coordinates import mechanism_state
+
+    res = rob.main(run=None, quick=True, out=tmp_path, stops=True)
+    assert all(r["outside"] == 0 and r["excess_energy"] <= 1e-3 * max(r["supplied"], 1e-3) for r in res.values())
+    assert "With virtual end stops" in (tmp_path / "robustness_end_stops.md").read_text()
+    # the stops act only beyond the safe range, and push back: joint 5 moved 0.1 rad into its stop
+    loop = rob.controller_at(rob.POSES["B"], None)
+    plain, stopped = loop.controller, rob.with_end_stops(loop.controller)
+    q = loop.q0.reshape(1, 7).clone()
+    upper = float(loop.robot.upper[4])
+    torques = {}
+    for where, q5 in (("inside", 0.0), ("beyond", upper - 0.1)):
+        q[0, 4] = q5
+        s = mechanism_state(loop.robot, q, torch.zeros_like(q), plain.structure, loop.qc0, torch.zeros_like(loop.qc0),
+                            structure_origin=plain.structure_origin, structure_inertias=plain.structure_inertias())
+        torques[where] = (stopped.forces(s)[0] - plain.forces(s)[0])[0]
+    assert (torques["inside"] == 0).all()
+    torch.testing.assert_close(torques["beyond"][4], torch.tensor(-rob.END_STOPS["stiffness"] * 0.1, dtype=torch.float64))
+    assert (torques["beyond"][[0, 1, 2, 3, 5, 6]] == 0).all()

@@ -413,6 +413,11 @@ class ControllerRuntime:
         self.clamp_events = self.rate_limit_events = self.steps = 0
 
     @property
+    def initial_structure_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """The virtual structure's ``(q_c, q̇_c)`` that :meth:`reset` starts from by default."""
+        return self._qc0.numpy().copy(), self._qcd0.numpy().copy()
+
+    @property
     def structure_state(self) -> tuple[np.ndarray, np.ndarray]:
         """The virtual structure's ``(q_c, q̇_c)``."""
         return self._qc.copy(), self._qcd.copy()

@@ -24,7 +24,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from .dampers import Damper, _check_pair
+from .dampers import Damper
 from .positive import DAMPING_SCALE, STIFFNESS_SCALE, PositiveParameter, ValueLike, as_positive_parameter
 from .springs import Spring
 
@@ -99,7 +99,8 @@ class EndStopDamper(Damper):
         return torch.minimum(depth / self.ramp.to(z), torch.ones_like(depth))
 
     def force(self, z: Tensor, zd: Tensor) -> Tensor:
-        _check_pair(z, zd, "EndStopDamper")
+        if zd.shape[-1:] != self.lower.shape:
+            raise ValueError(f"EndStopDamper: zd must have shape (..., {self.lower.shape[0]}), got {tuple(zd.shape)}")
         return self.damping.value_for(zd) * self.weight(z).to(zd) * zd
 
 

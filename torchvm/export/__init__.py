@@ -131,8 +131,8 @@ def export(runtime: ControllerRuntime, out: str | Path, info: dict | None = None
         "TVM_TORQUE_RATE_LIMIT": _c(interface.torque_rate_limit if interface.torque_rate_limit is not None else math.inf),
         "TVM_MAX_DTAU": _c(runtime.max_dtau),
         "TVM_EFFORT": _array(runtime.effort),
-        "TVM_QC0": _array(runtime._qc0.numpy()),
-        "TVM_QCD0": _array(runtime._qcd0.numpy()),
+        "TVM_QC0": _array(runtime.initial_structure_state[0]),
+        "TVM_QCD0": _array(runtime.initial_structure_state[1]),
         "TVM_MAGIC": f"0x{digest[:8]}u",
     }
     q0 = getattr(runtime, "q0", None)
