@@ -57,6 +57,7 @@ from .rigid import (
     read_urdf,
     rnea,
 )
+from .errors import CheckpointError
 from .rollout import DivergenceError, Integrator, rollout_costs
 from .signals import Sines
 from .structures import Body, rigid_tree
@@ -66,8 +67,8 @@ __version__ = "0.2.0"
 
 __all__ = [
     "AxisPointNearest", "Body", "BodyInertias", "BodyKinematics", "Channel", "ClosedLoop", "ClosedLoopSystem",
-    "ContactSpring", "Controller", "DEFAULT_GRAVITY", "Difference", "DivergenceError", "EndStopDamper",
-    "EndStopSpring", "Inertial", "Integrator",
+    "CheckpointError", "ContactSpring", "Controller", "DEFAULT_GRAVITY", "Difference", "DivergenceError",
+    "EndStopDamper", "EndStopSpring", "Inertial", "Integrator",
     "Joint", "LinearDamper", "LinearInerter", "LinearSpring", "LocalisedDamper", "Metric", "Output",
     "PositiveParameter", "PowerSpring", "Projection", "RCMError", "Reference", "RigidBodyModel", "RobotJoints",
     "RobotPoint", "Sines", "StructureJoints", "StructurePoint", "TanhDamper", "TanhSpring", "UrdfError",

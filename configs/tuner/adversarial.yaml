@@ -11,7 +11,7 @@ checkpoint_every: 10
 tolerance: 1.0e-6
 starts: 1            # sqp: first round only; later rounds continue from the best start
 start_decades: 2.0
-halve_every: 0        # sqp: every this many iterations the worse half of the running starts stops (0: never)
+halve_every: 0        # sqp: every this many iterations the worse half of the running starts stops, and all stop once the best is certified (0: never)
 radius: 0.5
 active_radius: null
 lr: 0.05             # adam: step size
@@ -26,3 +26,5 @@ adversary:
   frequency_max: 500.0
   tol: 0.0           # a search grows the worst case if it finds > (1 + tol) * current worst case
   patience: 1        # stop after this many consecutive searches without growth
+  phases: false      # true: w = eta sin(Omega t) + zeta cos(Omega t), every channel its own phase (the paper: eta sin(Omega t))
+robust: null         # sampled sqp: {pool: 400, rounds: 3, add: 5, tol: 0.0}: add the worst of a fresh candidate pool, re-solve warm
