@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from torchvm.deploy import FAULTS, TARGETS, ControllerFault, ControllerRuntime, RobotInterface
 from torchvm.export import ExportedStep, build_shared, export, export_run
@@ -200,3 +201,43 @@ def test_franka_export_carries_the_instrument_as_the_robots_load(exported):
     header = (exported["franka"][1] / "tvm_controller.h").read_text()
     assert "#define TVM_GRAVITY_BY_ROBOT 1" in header and "#define TVM_MAX_DTAU 1.0" in header
     assert "#define TVM_GRAVITY_BY_ROBOT 0" in (exported["simulator"][1] / "tvm_controller.h").read_text()
+
+
+class MlpDamper(torch.nn.Module):
+    """A learned component: damping ``c(z) = softplus(MLP(z)) ≥ 0`` (passive), its tensor weights
+    baked into the exported source as constants."""
+
+    def __init__(self, d: int, hidden: int = 16):
+        super().__init__()
+        g = torch.Generator().manual_seed(0)
+        self.net = torch.nn.Sequential(torch.nn.Linear(d, hidden), torch.nn.Tanh(), torch.nn.Linear(hidden, d)).double()
+        with torch.no_grad():
+            for p in self.net.parameters():
+                p.copy_(torch.randn(p.shape, generator=g, dtype=torch.float64))
+
+    def parameters_physical(self):
+        return {}
+
+    def force(self, z, zd):
+        return torch.nn.functional.softplus(self.net(z)) * zd
+
+
+def test_a_learned_component_with_tensor_weights_exports(tmp_path):
+    from torchvm.components import Damper
+    from torchvm.coordinates import RobotJoints
+
+    Learned = type("Learned", (MlpDamper, Damper), {})
+    loop = pd_cart_closed_loop(k=40.0, b=3.0)
+    controller = loop.controller.with_components({"learned": (RobotJoints([0]), Learned(1))})
+    runtime = ControllerRuntime(controller, RobotInterface("controller"), compiled=False)
+    export(runtime, tmp_path)
+    source = (tmp_path / "tvm_controller.c").read_text()
+    weights = controller.components["learned"].net[2].weight.detach().reshape(-1).tolist()
+    assert all(repr(w) in source for w in weights)  # the weights are constants of the source
+    step = ExportedStep(tmp_path)
+    runtime.reset([0.05], [0.0])
+    step.reset([0.05], [0.0])
+    g = np.random.default_rng(1)
+    for _ in range(50):
+        q, qd = g.normal(0, 0.05, 1), g.normal(0, 0.5, 1)
+        np.testing.assert_allclose(step.step(q, qd), runtime.step(q, qd), rtol=0, atol=1e-12)
