@@ -13,7 +13,8 @@ Runs ``train.py experiment=laparoscopy_7`` (the seven scenarios of Table III) an
   chart of initial and final costs (paper Fig. 12 and its extended twin);
 - ``OUT/errors_laparoscopy_7.png``: tip and RCM error over time for scenarios 2 and 4 before and
   after tuning (paper Fig. 13);
-- the robustness experiment of ``experiments/laparoscopy_robustness.py`` (``OUT/robustness.md``).
+- the robustness experiment of ``experiments/laparoscopy_robustness.py`` (``OUT/robustness.md``),
+  and again with virtual end stops (``OUT/robustness_end_stops.md``).
 """
 
 from __future__ import annotations
@@ -385,6 +386,7 @@ def main(argv=None) -> str:
         import laparoscopy_robustness
 
         laparoscopy_robustness.main(dirs["laparoscopy_7"], quick=args.quick, out=args.out)
+        laparoscopy_robustness.main(dirs["laparoscopy_7"], quick=args.quick, out=args.out, stops=True)
     return text
 
 
