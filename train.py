@@ -147,8 +147,9 @@ def hinf_comparison(config: Config, system) -> dict | None:
     from torchvm.baselines import pd_cart_hinf, pd_cart_hinf_optimum
 
     mass = float(config.system.params.get("mass", 1.0))
-    best, k_opt, b_opt = pd_cart_hinf_optimum(mass)
     k, b = (float(system.tunable[n].value.detach()) for n in ("spring.stiffness", "damper.damping"))
+    # two starts: the paper's optimum and the tuned point (so the optimum reported is never above it)
+    best, k_opt, b_opt = pd_cart_hinf_optimum(mass, starts=((237.68, 50.0), (k, b)))
     hinf = pd_cart_hinf(k, b, mass)
     return {"k": k, "b": b, "hinf": hinf, "optimum": best, "optimum_k": k_opt, "optimum_b": b_opt, "gap": hinf / best - 1}
 

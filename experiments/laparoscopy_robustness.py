@@ -1,6 +1,6 @@
 """The paper's experiment in simulation, and robustness beyond it (paper Sec. VII).
 
-    python experiments/laparoscopy_robustness.py [--run RUN] [--draws 25] [--horizon 10] [--end-stops] [--quick] [--out DIR]
+    python -m experiments.laparoscopy_robustness [--run RUN] [--draws 25] [--horizon 10] [--end-stops] [--quick] [--out DIR]
 
 The tuned laparoscopy controller (``RUN``, default the committed ``laparoscopy_7`` run) follows the
 experiment's figure-8 reference ``r = [0.02 sin t, 0.01 sin 2t, 0]`` m around its start tip for
@@ -36,23 +36,20 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "experiments"))
 
-from torchvm.codegen.rows import compile_rows  # noqa: E402
-from torchvm.components import end_stops  # noqa: E402
-from torchvm.coordinates import mechanism_state  # noqa: E402
-from torchvm.deploy import ControllerRuntime, RobotInterface  # noqa: E402
-from torchvm.io import load_tuned_params, write_atomic  # noqa: E402
-from torchvm.rigid import BodyInertias, forward_dynamics, kinetic_energy, link_pose  # noqa: E402
-from torchvm.systems.laparoscopy import RCM, laparoscopy_system  # noqa: E402
+from torchvm.codegen.rows import compile_rows
+from torchvm.components import end_stops
+from torchvm.coordinates import mechanism_state
+from torchvm.deploy import ControllerRuntime, RobotInterface
+from torchvm.io import load_tuned_params, write_atomic
+from torchvm.rigid import BodyInertias, forward_dynamics, kinetic_energy, link_pose
+from torchvm.systems.laparoscopy import RCM, laparoscopy_system
 
 DEFAULT_RUN = ROOT / "experiments" / "results" / "laparoscopy" / "runs" / "laparoscopy_7"
 POSES = {"A": (0.03, 0.03, 0.0), "B": (0.03, -0.03, 0.0), "C": (-0.03, 0.03, -0.02), "D": (-0.03, -0.03, 0.02)}
@@ -190,7 +187,7 @@ def main(run: Path | None = DEFAULT_RUN, draws: int = 25, horizon: float = 10.0,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from common import save_figure
+    from experiments.common import save_figure
 
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)

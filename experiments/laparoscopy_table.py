@@ -368,10 +368,11 @@ def main(argv=None) -> str:
     ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results" / "laparoscopy")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--skip-robustness", action="store_true")
+    ap.add_argument("--runs", nargs="+", choices=list(RUNS), help="only these runs (default: all)")
     args = ap.parse_args(argv)
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)
-    dirs = run_all(args.out, args.quick, args.jobs)
+    dirs = run_all(args.out, args.quick, args.jobs, args.runs)
     sections, rows = [], []
     for name, d in dirs.items():
         section, row = report(name, d, args.out)

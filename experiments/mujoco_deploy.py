@@ -1,6 +1,6 @@
 """The tuned laparoscopy controller deployed on a Panda simulated by MuJoCo, at 1 kHz.
 
-    python experiments/mujoco_deploy.py [--run RUN] [--horizon 10] [--quick] [--out DIR]
+    python -m experiments.mujoco_deploy [--run RUN] [--horizon 10] [--quick] [--out DIR]
 
 The plant is MuJoCo's own model of the bundled URDF (its importer, its dynamics), with the
 instrument payload added to link8 and the joint damping, armature, friction and limits zeroed so
@@ -17,22 +17,19 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "experiments"))
 
-from torchvm import Integrator, link_pose  # noqa: E402
-from torchvm.deploy import ControllerRuntime, load_system  # noqa: E402
-from torchvm.rigid import bundled_urdf  # noqa: E402
-from torchvm.rollout import trajectory  # noqa: E402
-from torchvm.signals import Sines  # noqa: E402
-from torchvm.systems.laparoscopy import laparoscopy_system  # noqa: E402
+from torchvm import Integrator, link_pose
+from torchvm.deploy import ControllerRuntime, load_system
+from torchvm.rigid import bundled_urdf
+from torchvm.rollout import trajectory
+from torchvm.signals import Sines
+from torchvm.systems.laparoscopy import laparoscopy_system
 
 DEFAULT_RUN = ROOT / "experiments" / "results" / "laparoscopy" / "runs" / "laparoscopy_7"
 PAYLOAD = dict(mass=0.3, com=(0.1095, 0.0, 0.042), inertia=(0.01, 0.01, 0.01))
@@ -159,7 +156,7 @@ def main(run: Path | None = DEFAULT_RUN, horizon: float = 10.0, quick: bool = Fa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from common import save_figure
+    from experiments.common import save_figure
 
     from torchvm.deploy import TARGETS
 

@@ -1,7 +1,7 @@
 """PD cart experiments of the paper (Sec. VI.A): Table I and the cost landscapes (Figs. 9-11).
 
     python -m experiments.pd_cart_table            # full runs, reuses finished runs
-    python -m experiments.pd_cart_table --quick    # tiny settings and the seed-0 runs only, for the tests
+    python -m experiments.pd_cart_table --quick    # tiny settings and five runs (QUICK_RUNS), for the tests
 
 Every run tunes the framework-built cart (``system=pd_cart``, on the fast path): the sampled banks of
 24, 40, 80 and 400 sinusoids with five seeds each (the seed draws the directions of the sinusoids),
@@ -104,6 +104,10 @@ MAIN = [r for r in RUNS if "_seed" not in r.name and "paper_step" not in r.name]
 QUICK = ("integrator.horizon=0.3", "tuner.steps=2", "tuner.lr=0.2", "tuner.heldout=0")
 QUICK_ADVERSARY = ("tuner.adversary.rounds=1", "tuner.adversary.iterations=2", "tuner.adversary.candidates=4",
                    "tuner.adversary.restarts=1")
+
+
+#: The runs of ``--quick``: the smallest and the largest bank, both adversarial costs, and one Adam run.
+QUICK_RUNS = ("l2_sampled_24", "l2_sampled_400", "l2_adversarial", "linf_adversarial", "l2_sampled_24_adam")
 
 
 def _commands(out: Path, runs: list[Run], quick: bool) -> list[tuple[str, list[str]]]:
@@ -352,7 +356,7 @@ def main(argv: list[str] | None = None) -> str:
     ap.add_argument("--runs", nargs="*", default=None, help="subset of run names")
     args = ap.parse_args(argv)
 
-    names = args.runs or ([r.name for r in MAIN if not is_adam(r)] + ["l2_sampled_24_adam"] if args.quick else None)
+    names = args.runs or (list(QUICK_RUNS) if args.quick else None)
     dirs = run_all(args.out, args.quick, args.jobs, names)
     results = [load_run(r, dirs[r.name]) for r in RUNS if r.name in dirs]
     optimum = pd_cart_hinf_optimum(starts=((237.68, 50.0),) if args.quick else ((237.68, 50.0), (100.0, 20.0)))

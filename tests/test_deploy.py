@@ -5,8 +5,6 @@ gravity="robot" on a plant that adds none, does not; the Franka's torque-rate li
 absence shows; bad runs, missing targets and bad states are refused by name."""
 
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +14,6 @@ from torchvm.deploy import TARGETS, ControllerFault, ControllerRuntime, RobotInt
 from torchvm.io import save_tuned_params
 from torchvm.systems.laparoscopy import laparoscopy_system
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
 CONFIG = {"name": "lap", "seed": 0, "system": {"name": "laparoscopy"}, "scenarios": {"kind": "laparoscopy_table3", "count": 7}}
 
@@ -61,7 +58,7 @@ def test_gravity_setting_leaves_out_exactly_the_gravity_torque(loop):
 
 def test_mujoco_plant_reproduces_the_closed_loop_within_the_zero_order_hold_error(run, loop):
     pytest.importorskip("mujoco")
-    import mujoco_deploy as md
+    from experiments import mujoco_deploy as md
 
     horizon, q0 = 0.5, loop.q0.numpy()
     _, q_tv = md.run_torchvm(loop, horizon)  # sampled every millisecond
@@ -94,7 +91,7 @@ def test_the_franka_rate_limit_holds_and_its_absence_shows(run, loop):
     pytest.importorskip("mujoco")
     import dataclasses
 
-    import mujoco_deploy as md
+    from experiments import mujoco_deploy as md
 
     step = (0.1, np.array([0.01, 0.0, 0.0]))  # a 1 cm step of the reference
     peaks = {}

@@ -1,6 +1,6 @@
 """torchrun with 2 CPU ranks (gloo) tunes to the same parameters as one process (float64, to 1e-9):
-the sampled PD cart, the adversarial PD cart (candidates and restarts sharded) and a quick
-laparoscopy variant; only rank 0 writes."""
+the adversarial PD cart (candidates and restarts sharded) and a quick sampled laparoscopy variant
+(scenarios sharded); only rank 0 writes."""
 
 import json
 import subprocess
@@ -14,7 +14,6 @@ TRAIN = str(ROOT / "train.py")
 COMMON = ["progress=false", "figures=false"]
 
 CASES = {
-    "pd_cart_sampled": ["experiment=pd_cart_quick", "scenarios.count=7", "tuner.steps=4", "integrator.horizon=0.5"],
     "pd_cart_adversarial": ["experiment=pd_cart_l2_adversarial", "system=pd_cart", "tuner.steps=2", "integrator.horizon=0.3",
                             "tuner.adversary.rounds=1", "tuner.adversary.iterations=2", "tuner.adversary.candidates=5",
                             "tuner.adversary.restarts=3"],

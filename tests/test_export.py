@@ -6,8 +6,6 @@ codes."""
 import json
 import shutil
 import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,7 +18,6 @@ from torchvm.io import save_tuned_params
 from torchvm.systems.cart import pd_cart_closed_loop
 from torchvm.systems.laparoscopy import laparoscopy_system
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
 CONFIG = {"name": "lap", "seed": 0, "system": {"name": "laparoscopy"}, "scenarios": {"kind": "laparoscopy_table3", "count": 7}}
 CC = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
@@ -53,7 +50,7 @@ def recorded(exported):
     target on a plant without gravity compensation, the franka target (gravity by the robot, rate
     limit) on a plant with its own, with a reference step at 5 s."""
     pytest.importorskip("mujoco")
-    import mujoco_deploy as md
+    from experiments import mujoco_deploy as md
 
     out = {}
     for name, plant_gravity in (("simulator", False), ("franka", True)):
@@ -88,7 +85,7 @@ def test_golden_vectors_replayed_by_the_c_main_equal_the_python_runtime(exported
 @pytest.mark.parametrize("target", ["simulator", "franka"])
 def test_mujoco_driven_by_the_c_step_reproduces_the_python_runtime_run(exported, target):
     pytest.importorskip("mujoco")
-    import mujoco_deploy as md
+    from experiments import mujoco_deploy as md
 
     runtime, _, step = exported[target]
     q0 = runtime.q0.numpy()

@@ -7,7 +7,6 @@ provides: it is not built by the tests."""
 import ctypes
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +17,6 @@ from torchvm.export import ExportedStep, export
 from torchvm.systems.laparoscopy import laparoscopy_system
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "experiments"))
 CC = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
 
 
@@ -46,7 +44,7 @@ class Tick(ExportedStep):
 @pytest.mark.skipif(CC is None, reason="no C compiler")
 def test_the_callbacks_period_logic_moves_the_plant_as_the_python_runtime(tmp_path):
     pytest.importorskip("mujoco")
-    import mujoco_deploy as md
+    from experiments import mujoco_deploy as md
 
     loop = laparoscopy_system()
     runtime = ControllerRuntime(loop.controller, "franka", qc0=loop.qc0)

@@ -2,6 +2,7 @@
 tuned_params.json reproduce the final cost when their scenarios are re-simulated, the worst case
 drops, the energy audit passes; bad configurations fail before any simulation, naming the field."""
 
+import csv
 import json
 import subprocess
 import sys
@@ -17,18 +18,20 @@ from torchvm.rollout import rollout_costs
 from torchvm.signals import Sines
 
 ROOT = Path(__file__).resolve().parents[1]
+RUNS = ("laparoscopy_7", "laparoscopy_50")  # both experiments (the default method)
 
 
 @pytest.fixture(scope="module")
 def quick_runs(tmp_path_factory):
     out = tmp_path_factory.mktemp("laparoscopy")
     p = subprocess.run([sys.executable, "-m", "experiments.laparoscopy_table", "--quick", "--skip-robustness", "--jobs", "2",
+                        "--runs", *RUNS,
                         "--out", str(out)], capture_output=True, text=True, timeout=900, cwd=ROOT)
     assert p.returncode == 0, p.stderr[-3000:]
     return out
 
 
-@pytest.mark.parametrize("name", ["laparoscopy_7", "laparoscopy_50"])
+@pytest.mark.parametrize("name", RUNS)
 def test_tuned_parameters_reproduce_the_final_cost(quick_runs, name):
     run = quick_runs / "runs" / name
     doc = json.loads((run / "tuned_params.json").read_text())
@@ -38,14 +41,14 @@ def test_tuned_parameters_reproduce_the_final_cost(quick_runs, name):
     with torch.no_grad():
         costs = rollout_costs(system, signals, Metric(), Integrator(**cfg))
     assert float(costs.max()) == pytest.approx(doc["cost"], rel=1e-12)
-    rows = [line for line in (run / "history.csv").read_text().splitlines()[1:]]
-    assert float(rows[-1].split(",")[4]) < float(rows[0].split(",")[4])  # the worst case dropped
+    rows = list(csv.DictReader((run / "history.csv").open()))
+    assert doc["cost"] < float(rows[0]["worst_cost"])  # the worst case dropped below the initial point's
 
 
 def test_report_and_figures(quick_runs):
     table = (quick_runs / "table.md").read_text()
     assert "paper Table II" in table and "paper Table V" in table
-    assert table.count("E(T) − E(0) ≤ ∫P_supplied in every scenario: yes") == 2
+    assert table.count("E(T) − E(0) ≤ ∫P_supplied in every scenario: yes") == len(RUNS)
     assert "RCM draws rejected" in table
     for f in ("cost_laparoscopy_7.png", "cost_laparoscopy_50.png", "errors_laparoscopy_7.png"):
         assert (quick_runs / f).stat().st_size > 10_000

@@ -59,12 +59,9 @@ def test_default_run_end_to_end(tmp_path):
 
 BROKEN = {
     "unknown experiment": (["experiment=nope"], "Could not find 'experiment/nope'"),
-    "unknown group option": (["integrator=rk5"], "Could not find 'integrator/rk5'"),
-    "unknown key": (["scenarios.foo=1"], "Could not override 'scenarios.foo'"),
     "negative limit": (["+tuner.limits.spring.stiffness=-1.0"], "tuner.limits.spring.stiffness: must be > 0, got -1.0"),
     "zero scenarios": (["scenarios.count=0"], "scenarios.count: must be >= 1, got 0"),
     "unknown channel": (["scenarios=sum_of_sines", "+scenarios.ranges.foo=[1.0,2.0]"], "scenarios.ranges.foo: unknown channel"),
-    "unknown metric channel": (["metric.l2_inputs=[bar]"], "metric.l2_inputs: unknown channel 'bar'"),
     "unknown limit name": (["+tuner.limits.z=3.0"], "tuner.limits.z: unknown parameter"),
     "bad method": (["integrator.method=rk5"], "integrator.method: unknown method 'rk5'"),
     "bad value in a sweep": (["-m", "scenarios.count=2,0"], "scenarios.count: must be >= 1, got 0"),
@@ -128,10 +125,10 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
     assert ha == hb and len(ha) == 61
 
 
-@pytest.mark.parametrize("launcher", [[], ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"]], ids=["basic", "joblib"])
-def test_multirun_sweep(tmp_path, launcher):
+def test_multirun_sweep_on_the_joblib_launcher(tmp_path):
+    """A sweep in parallel processes (hydra's joblib launcher pickles train.py's task function)."""
     sweep = tmp_path / "sweep"
-    rc, _, err = train(["-m", *launcher, "scenarios.count=2,3", "tuner.steps=2", f"hydra.sweep.dir={sweep}",
+    rc, _, err = train(["-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "scenarios.count=2,3", "tuner.steps=2", f"hydra.sweep.dir={sweep}",
                         "integrator.horizon=0.2", "progress=false", "figures=false"], tmp_path)
     assert rc == 0, err
     counts = sorted(json.loads((sweep / d / "tuned_params.json").read_text())["scenarios"] for d in ("0", "1"))

@@ -8,7 +8,7 @@ defaults:
   - override /tuner: sampled
 
 name: pd_cart_quick
-note: "the SQP min-max solver on 400 sinusoids (10 s, RK4 4 ms): it prints its stationarity certificate and the true H-inf norm at the tuned (k, b) beside the optimum (python-control)"
+note: "the SQP min-max solver on a bank of sampled sinusoids: it prints its stationarity certificate and the true H-inf norm at the tuned (k, b) beside the optimum (python-control)"
 scenarios:
   count: 400
 tuner:

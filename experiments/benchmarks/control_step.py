@@ -1,6 +1,6 @@
 """Benchmark (not a test): latency of one control step of a deployed controller.
 
-    python experiments/benchmarks/control_step.py [--steps 100000] [--eager-steps 2000] [--out FILE]
+    python -m experiments.benchmarks.control_step [--steps 100000] [--eager-steps 2000] [--out FILE]
 
 :class:`torchvm.deploy.ControllerRuntime.step` on a single measured state, for the laparoscopy
 controller (virtual instrument, 3-DOF virtual structure) and the reaching controller of paper
@@ -12,7 +12,6 @@ sees a new input. Prints median and 99th-percentile latency in µs (goal: p99 < 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
@@ -20,18 +19,14 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from report import emit  # noqa: E402
+from experiments.benchmarks.report import emit
 
-sys.path.insert(0, str(ROOT / "experiments"))
-from common import machine  # noqa: E402
-sys.path.insert(0, str(ROOT / "experiments"))
+from experiments.common import machine
 
 
 def controllers():
-    from reaching_obstacle import reaching_loop
+    from experiments.reaching_obstacle import reaching_loop
 
     from torchvm.systems.laparoscopy import laparoscopy_system
 

@@ -1,6 +1,6 @@
 """Benchmark (not a test): latency of the exported C99 control step beside the Python runtime's.
 
-    python experiments/benchmarks/exported_step.py [--run RUN] [--steps 1000000] [--quick] [--out FILE]
+    python -m experiments.benchmarks.exported_step [--run RUN] [--steps 1000000] [--quick] [--out FILE]
 
 The tuned laparoscopy controller (``RUN``, default the committed ``laparoscopy_7`` run, else the
 nominal parameters) exported for the Franka target (:mod:`torchvm.export`), compiled by the system
@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import shutil
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -26,12 +25,9 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(ROOT / "experiments"))
 
-from common import machine  # noqa: E402
-from report import emit  # noqa: E402
+from experiments.common import machine
+from experiments.benchmarks.report import emit
 
 DEFAULT_RUN = ROOT / "experiments" / "results" / "laparoscopy" / "runs" / "laparoscopy_7"
 
