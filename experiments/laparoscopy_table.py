@@ -13,7 +13,8 @@ Runs ``train.py experiment=laparoscopy_7`` (the seven scenarios of Table III) an
   chart of initial and final costs (paper Fig. 12 and its extended twin);
 - ``OUT/errors_laparoscopy_7.png``: tip and RCM error over time for scenarios 2 and 4 before and
   after tuning (paper Fig. 13);
-- the robustness experiment of ``experiments/laparoscopy_robustness.py`` (``OUT/robustness.md``).
+- the robustness experiment of ``experiments/laparoscopy_robustness.py`` (``OUT/robustness.md``),
+  and again with virtual end stops (``OUT/robustness_end_stops.md``).
 """
 
 from __future__ import annotations
@@ -367,10 +368,11 @@ def main(argv=None) -> str:
     ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results" / "laparoscopy")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--skip-robustness", action="store_true")
+    ap.add_argument("--runs", nargs="+", choices=list(RUNS), help="only these runs (default: all)")
     args = ap.parse_args(argv)
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)
-    dirs = run_all(args.out, args.quick, args.jobs)
+    dirs = run_all(args.out, args.quick, args.jobs, args.runs)
     sections, rows = [], []
     for name, d in dirs.items():
         section, row = report(name, d, args.out)
@@ -384,6 +386,7 @@ def main(argv=None) -> str:
         from experiments import laparoscopy_robustness
 
         laparoscopy_robustness.main(dirs["laparoscopy_7"], quick=args.quick, out=args.out)
+        laparoscopy_robustness.main(dirs["laparoscopy_7"], quick=args.quick, out=args.out, stops=True)
     return text
 
 

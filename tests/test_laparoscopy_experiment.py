@@ -2,6 +2,7 @@
 tuned_params.json reproduce the final cost when their scenarios are re-simulated, the worst case
 drops, the energy audit passes; bad configurations fail before any simulation, naming the field."""
 
+import csv
 import json
 import subprocess
 import sys
@@ -17,18 +18,20 @@ from torchvm.rollout import rollout_costs
 from torchvm.signals import Sines
 
 ROOT = Path(__file__).resolve().parents[1]
+RUNS = ("laparoscopy_7", "laparoscopy_50")  # both experiments (the default method)
 
 
 @pytest.fixture(scope="module")
 def quick_runs(tmp_path_factory):
     out = tmp_path_factory.mktemp("laparoscopy")
     p = subprocess.run([sys.executable, "-m", "experiments.laparoscopy_table", "--quick", "--skip-robustness", "--jobs", "2",
+                        "--runs", *RUNS,
                         "--out", str(out)], capture_output=True, text=True, timeout=900, cwd=ROOT)
     assert p.returncode == 0, p.stderr[-3000:]
     return out
 
 
-@pytest.mark.parametrize("name", ["laparoscopy_7", "laparoscopy_50"])
+@pytest.mark.parametrize("name", RUNS)
 def test_tuned_parameters_reproduce_the_final_cost(quick_runs, name):
     run = quick_runs / "runs" / name
     doc = json.loads((run / "tuned_params.json").read_text())
@@ -38,14 +41,14 @@ def test_tuned_parameters_reproduce_the_final_cost(quick_runs, name):
     with torch.no_grad():
         costs = rollout_costs(system, signals, Metric(), Integrator(**cfg))
     assert float(costs.max()) == pytest.approx(doc["cost"], rel=1e-12)
-    rows = [line for line in (run / "history.csv").read_text().splitlines()[1:]]
-    assert float(rows[-1].split(",")[4]) < float(rows[0].split(",")[4])  # the worst case dropped
+    rows = list(csv.DictReader((run / "history.csv").open()))
+    assert doc["cost"] < float(rows[0]["worst_cost"])  # the worst case dropped below the initial point's
 
 
 def test_report_and_figures(quick_runs):
     table = (quick_runs / "table.md").read_text()
     assert "paper Table II" in table and "paper Table V" in table
-    assert table.count("E(T) − E(0) ≤ ∫P_supplied in every scenario: yes") == 2
+    assert table.count("E(T) − E(0) ≤ ∫P_supplied in every scenario: yes") == len(RUNS)
     assert "RCM draws rejected" in table
     for f in ("cost_laparoscopy_7.png", "cost_laparoscopy_50.png", "errors_laparoscopy_7.png"):
         assert (quick_runs / f).stat().st_size > 10_000
@@ -79,3 +82,26 @@ def test_bad_laparoscopy_config_fails_in_train_before_simulating(tmp_path):
                        capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert p.returncode == 2 and "laparoscopy.weights.n_q: must be a finite number >= 0" in p.stderr
     assert not list(tmp_path.iterdir())
+
+
+def test_robustness_quick_with_end_stops(tmp_path):
+    import laparoscopy_robustness as rob
+    from torchvm.coordinates import mechanism_state
+
+    res = rob.main(run=None, quick=True, out=tmp_path, stops=True)
+    assert all(r["outside"] == 0 and r["excess_energy"] <= 1e-3 * max(r["supplied"], 1e-3) for r in res.values())
+    assert "With virtual end stops" in (tmp_path / "robustness_end_stops.md").read_text()
+    # the stops act only beyond the safe range, and push back: joint 5 moved 0.1 rad into its stop
+    loop = rob.controller_at(rob.POSES["B"], None)
+    plain, stopped = loop.controller, rob.with_end_stops(loop.controller)
+    q = loop.q0.reshape(1, 7).clone()
+    upper = float(loop.robot.upper[4])
+    torques = {}
+    for where, q5 in (("inside", 0.0), ("beyond", upper - 0.1)):
+        q[0, 4] = q5
+        s = mechanism_state(loop.robot, q, torch.zeros_like(q), plain.structure, loop.qc0, torch.zeros_like(loop.qc0),
+                            structure_origin=plain.structure_origin, structure_inertias=plain.structure_inertias())
+        torques[where] = (stopped.forces(s)[0] - plain.forces(s)[0])[0]
+    assert (torques["inside"] == 0).all()
+    torch.testing.assert_close(torques["beyond"][4], torch.tensor(-rob.END_STOPS["stiffness"] * 0.1, dtype=torch.float64))
+    assert (torques["beyond"][[0, 1, 2, 3, 5, 6]] == 0).all()

@@ -320,8 +320,8 @@ def test_the_runtime_takes_a_learned_run_and_refuses_a_changed_weights_file(tmp_
     from torchvm.io import weights_path
 
     system = learned_run(tmp_path)
-    runtime = ControllerRuntime.from_run(tmp_path)
-    eager = ControllerRuntime.from_run(tmp_path, compiled=False)
+    runtime = ControllerRuntime.from_run(tmp_path, "simulator")
+    eager = ControllerRuntime.from_run(tmp_path, "simulator", compiled=False)
     assert runtime.compiled
     for name, p in system.tunable.items():  # the runtime's controller carries the run's weights
         assert torch.equal(runtime.controller.parameters_by_name()[name].theta, p.theta)
@@ -338,8 +338,22 @@ def test_the_runtime_takes_a_learned_run_and_refuses_a_changed_weights_file(tmp_
             expected = system.controller.forces(s)[0][0].numpy()
         np.testing.assert_allclose(tau, expected, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(tau_eager, expected, rtol=1e-12, atol=1e-12)
+    # the C export of the learned run: its weights are constants of the source, its step the runtime's
+    from torchvm.export import ExportedStep, export_run
+
+    export_run(tmp_path, "simulator", tmp_path / "export")
+    source = (tmp_path / "export" / "tvm_controller.c").read_text()
+    assert all(repr(w) in source for w in system.tunable["damper.network"].theta.detach().tolist()[:20])
+    step = ExportedStep(tmp_path / "export")
+    step.reset(np.zeros(1), np.zeros(1))
+    eager.reset(np.zeros(1), np.zeros(1))
+    for _ in range(20):
+        q, qd = g.normal(0, 0.02, 1), g.normal(0, 0.2, 1)
+        np.testing.assert_allclose(step.step(q, qd), eager.step(q, qd), rtol=0, atol=1e-12)
     blob = bytearray(weights_path(tmp_path / "tuned_params.json").read_bytes())
     blob[len(blob) // 2] ^= 1
     weights_path(tmp_path / "tuned_params.json").write_bytes(bytes(blob))
-    with pytest.raises(WeightFileError, match="does not match the digest"):
-        ControllerRuntime.from_run(tmp_path)
+    for load in (lambda: ControllerRuntime.from_run(tmp_path, "simulator"),
+                 lambda: export_run(tmp_path, "simulator", tmp_path / "export2")):
+        with pytest.raises(WeightFileError, match=r"tuned_params\.weights\.npz: SHA-256 .* does not match the digest"):
+            load()

@@ -26,7 +26,7 @@ def test_quick_mode_runs_and_audits(tmp_path):
         doc = json.loads((tmp_path / "runs" / run / "tuned_params.json").read_text())
         assert (tmp_path / "runs" / run / doc["weights"]["file"]).exists()
     run = tmp_path / "runs" / "learned_cart"
-    runtime = ControllerRuntime.from_run(run, compiled=False)  # the deploy path takes the learned run
+    runtime = ControllerRuntime.from_run(run, "simulator", compiled=False)  # the deploy path takes the learned run
     _, system = learned_components.tuned_system(json.loads((run / "tuned_params.json").read_text())["config"], run)
     for name, p in system.tunable.items():
         assert torch.equal(runtime.controller.parameters_by_name()[name].theta, p.theta), name

@@ -1,6 +1,6 @@
 """Benchmark (not a test): latency of one control step of a deployed controller.
 
-    python experiments/benchmarks/control_step.py [--steps 100000] [--eager-steps 2000] [--out FILE]
+    python -m experiments.benchmarks.control_step [--steps 100000] [--eager-steps 2000] [--out FILE]
 
 :class:`torchvm.deploy.ControllerRuntime.step` on a single measured state, for the laparoscopy
 controller (virtual instrument, 3-DOF virtual structure) and the reaching controller of paper
@@ -12,7 +12,6 @@ sees a new input. Prints median and 99th-percentile latency in µs (goal: p99 < 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
@@ -20,18 +19,14 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from report import emit  # noqa: E402
+from experiments.benchmarks.report import emit
 
-sys.path.insert(0, str(ROOT / "experiments"))
-from common import machine  # noqa: E402
-sys.path.insert(0, str(ROOT / "experiments"))
+from experiments.common import machine
 
 
 def controllers():
-    from reaching_obstacle import reaching_loop
+    from experiments.reaching_obstacle import reaching_loop
 
     from torchvm.systems.laparoscopy import laparoscopy_system
 
@@ -69,7 +64,7 @@ def main(argv=None) -> str:
     for name, (controller, qc0, q0, energy) in controllers().items():
         q0 = q0.numpy()
         for compiled, steps in ((True, args.steps), (False, args.eager_steps)):
-            runtime = ControllerRuntime(controller, qc0=qc0, compiled=compiled, max_energy=energy)
+            runtime = ControllerRuntime(controller, "simulator", qc0=qc0, compiled=compiled, max_energy=energy)
             t = latencies(runtime, q0, steps)
             lines.append(f"| {name} | {'compiled' if compiled else 'eager'} | {steps} | {np.median(t):.1f} | "
                          f"{np.percentile(t, 99):.1f} | {t.max():.1f} |")

@@ -8,6 +8,7 @@ generalized force it applies to the mechanism along ``z`` is ``-F``, realised on
 """
 
 from .dampers import Damper, LinearDamper, LocalisedDamper, TanhDamper
+from .end_stops import EndStopDamper, EndStopSpring, end_stops
 from .inerters import Inerter, LinearInerter
 from .learned import (
     LearnedDamper,
@@ -61,6 +62,9 @@ __all__ = [
     "LinearDamper",
     "TanhDamper",
     "LocalisedDamper",
+    "EndStopSpring",
+    "EndStopDamper",
+    "end_stops",
     "Inerter",
     "LinearInerter",
     "tanh_ratio",
