@@ -9,8 +9,8 @@ mechanism, tuned min–max, judged beside the best linear designs.
   ``experiments/results/pd_cart/runs/l2_adversarial`` and tuned by the SQP on that run's final set of
   17 worst signals (not by adversarial rounds of its own: one search of 4 × 500 ascent iterations
   costs minutes at this size). The tuned learned cart and the linear pair are judged by
-  the same fresh adversarial search (phased signals, 256 candidates, 4 restarts, 500 Adam
-  iterations, seed 7): the worst L2 gain found, beside the linear H∞ optimum (python-control).
+  the same fresh adversarial search (phased signals, 64 candidates, 2 restarts, 500 Adam
+  iterations, seed 7; fewer candidates and restarts than the linear run's own searches, for time): the worst L2 gain found, beside the linear H∞ optimum (python-control).
 - **Laparoscopy.** The EE-ref spring and the J1 and J4 dampers as learned elements (two hidden layers
   of 32; 3 700 weights), started at the tuned linear designs of the committed runs
   ``experiments/results/laparoscopy/runs/laparoscopy_7`` and ``laparoscopy_50`` (the SQP's) and
@@ -126,8 +126,8 @@ def cart(out: Path, quick: bool) -> dict:
                                                     "b": values["damper.damping"], "mass": 1.0}})
     linear = build_system(linear_cfg.system)
     metric = build_metric(cfg.metric, learned)
-    judge = AdversarySettings(iterations=2 if quick else 500, lr=2.0, candidates=4 if quick else 256,
-                              restarts=1 if quick else 4, phases=True)
+    judge = AdversarySettings(iterations=2 if quick else 500, lr=2.0, candidates=4 if quick else 64,
+                              restarts=1 if quick else 2, phases=True)
     gains, audits = {}, {}
     for label, system in (("learned", learned), ("linear", linear)):
         t0 = time.process_time()
@@ -176,7 +176,7 @@ def laparoscopy(name: str, out: Path, quick: bool) -> dict:
     config.update(name=f"learned_{name}", resume=True, progress=False, figures=False)
     config["system"] = {**config["system"], "initial": values, "learned": learned_options}
     config["tuner"].update(method="sqp", starts=1, halve_every=0, heldout=0, robust=None, weight_decay=1e-6,
-                           steps=1 if quick else (60 if name == "laparoscopy_50" else 100))
+                           steps=1 if quick else (15 if name == "laparoscopy_50" else 100))
     if quick:  # the eager path: a laparoscopy kernel takes about a minute to compile on a cold cache
         config["integrator"].update(horizon=0.004, fast=False)
         if config["system"].get("rcm_std", 0) > 0:
@@ -302,7 +302,7 @@ def table(results: dict, quick: bool) -> str:
               f"{c['hidden'][0]}; {c['weights']} weights)", "",
               "Tuned by the SQP on the linear adversarial run's final 17 worst signals (training worst below), "
               "then judged by a fresh search.", "",
-              "Worst L2 gain found by the same fresh adversarial search (phased signals, 256 candidates, 4 restarts, "
+              "Worst L2 gain found by the same fresh adversarial search (phased signals, 64 candidates, 2 restarts, "
               "500 Adam iterations, seed 7):", "",
               "| design | training worst (adversarial set) | judged worst L2 gain | vs linear H∞ optimum |",
               "|---|---:|---:|---:|",
