@@ -286,6 +286,20 @@ class Start:
         return cls(**{k: v for k, v in d.items() if k != "certificate"}, certificate=Certificate(**d["certificate"]))
 
 
+def powell_damped(d, y, Bd):
+    """Powell's damping of a BFGS pair: ``(y', sᵀy', sᵀBs)`` with ``y' = θy + (1 − θ)Bs`` where
+    ``sᵀy < 0.2 sᵀBs`` (so ``sᵀy' = 0.2 sᵀBs > 0`` and the update stays positive definite), else ``y``;
+    ``None`` when ``sᵀBs`` is negligible (no update). ``d``, ``y``, ``Bd`` (P,): tensors or arrays."""
+    dBd, sy = float(d @ Bd), float(d @ y)
+    if dBd <= 1e-300 * max(1.0, float(d @ d)):
+        return None
+    if sy < 0.2 * dBd:
+        theta = 0.8 * dBd / (dBd - sy)
+        y = theta * y + (1 - theta) * Bd
+        sy = float(d @ y)
+    return y, sy, dBd
+
+
 class MinimaxSQP:
     """The solver over ``N`` starts in lockstep.
 
@@ -424,13 +438,10 @@ class MinimaxSQP:
             s.H = torch.eye(len(d), dtype=torch.float64) * (sy / float(d @ d))
             s.scaled = True
         Hd = s.H @ d
-        dHd = float(d @ Hd)
-        if dHd <= 1e-300 * max(1.0, float(d @ d)):
+        damped = powell_damped(d, y, Hd)
+        if damped is None:
             return
-        if sy < 0.2 * dHd:
-            theta = 0.8 * dHd / (dHd - sy)
-            y = theta * y + (1 - theta) * Hd
-            sy = float(d @ y)
+        y, sy, dHd = damped
         s.H = s.H - torch.outer(Hd, Hd) / dHd + torch.outer(y, y) / sy
         s.H = 0.5 * (s.H + s.H.T)
 
@@ -686,14 +697,10 @@ class LimitedMemorySQP(MinimaxSQP):
         pair (as the first pair sets the dense mode's scale), the oldest pair dropped past
         ``memory``."""
         dn, yn = d.numpy(), y.numpy()
-        Bd = self._apply(s.memory, dn)
-        dBd, sy = float(dn @ Bd), float(dn @ yn)
-        if dBd <= 1e-300 * max(1.0, float(dn @ dn)):
+        damped = powell_damped(dn, yn, self._apply(s.memory, dn))
+        if damped is None:
             return
-        if sy < 0.2 * dBd:
-            theta = 0.8 * dBd / (dBd - sy)
-            yn = theta * yn + (1 - theta) * Bd
-            sy = float(dn @ yn)
+        yn, sy, _ = damped
         memory = s.memory
         S = torch.cat([memory["S"], d[None]])[-self.settings.memory :]
         Y = torch.cat([memory["Y"], torch.from_numpy(yn)[None]])[-self.settings.memory :]
