@@ -229,7 +229,25 @@ def figure(out: Path, quick: bool, names: list[str]) -> Path:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(2, 3, figsize=(14, 7.5))
-    # cart
+    if (out / "runs" / "learned_cart" / "tuned_params.json").exists():
+        _cart_panels(out, ax)
+    else:  # the cart part not run
+        ax[0, 0].axis("off")
+        ax[0, 1].axis("off")
+    _laparoscopy_panels(out, ax, names[-1])
+    for a in ax.flat:
+        if a.get_legend_handles_labels()[0]:
+            a.legend(fontsize=7)
+        a.grid(alpha=0.3)
+    fig.suptitle("Learned passive components beside the linear ones they replace" + (" (quick mode)" if quick else ""))
+    fig.tight_layout()
+    path = out / "components.png"
+    save_figure(fig, path)
+    plt.close(fig)
+    return path
+
+
+def _cart_panels(out: Path, ax) -> None:
     cart_config = json.loads((out / "runs" / "learned_cart" / "tuned_params.json").read_text())["config"]
     _, cart_sys = tuned_system(cart_config, out / "runs" / "learned_cart")
     comps = cart_sys.controller.components
@@ -247,8 +265,9 @@ def figure(out: Path, quick: bool, names: list[str]) -> Path:
         ax[0, 1].plot(v[:, 0], bl * v[:, 0], ":", label=f"tuned linear {bl:.1f}·q̇")
     ax[0, 0].set(title="PD cart: spring potential", xlabel="q [m]", ylabel="V [J]")
     ax[0, 1].set(title="PD cart: damper force", xlabel="q̇ [m/s]", ylabel="F [N]")
-    # laparoscopy
-    name = names[-1]
+
+
+def _laparoscopy_panels(out: Path, ax, name: str) -> None:
     run = out / "runs" / f"learned_{name}"
     config = json.loads((run / "tuned_params.json").read_text())["config"]
     _, lap = tuned_system(config, run)
@@ -281,24 +300,15 @@ def figure(out: Path, quick: bool, names: list[str]) -> Path:
         ax[1, 2].axhline(kl, color="k", ls=":", label=f"linear {kl:.0f}")
     ax[0, 2].set(title=f"laparoscopy ({name}): EE-ref potential", xlabel="tip error [mm]", ylabel="V [J]")
     ax[1, 2].set(title="EE-ref stiffness along x", xlabel="tip error x [mm]", ylabel="N/m")
-    for a in ax.flat:
-        a.legend(fontsize=7)
-        a.grid(alpha=0.3)
-    fig.suptitle("Learned passive components beside the linear ones they replace" + (" (quick mode)" if quick else ""))
-    fig.tight_layout()
-    path = out / "components.png"
-    save_figure(fig, path)
-    plt.close(fig)
-    return path
 
 
 # ------------------------------------------------------------------------------------------- table
 def table(results: dict, quick: bool) -> str:
     lines = ["## Learned passive components" + (" (quick mode: tiny settings, not results)" if quick else ""), "",
              f"Machine: {machine()}, 1 torch thread.", ""]
-    c = results["cart"]
-    j = c["judged"]
-    lines += ["### PD cart (learned spring and damper on q, two hidden layers of "
+    c = results.get("cart")
+    j = c["judged"] if c else None
+    lines += [] if c is None else ["### PD cart (learned spring and damper on q, two hidden layers of "
               f"{c['hidden'][0]}; {c['weights']} weights)", "",
               "Tuned by the SQP on the linear adversarial run's final 17 worst signals (training worst below), "
               "then judged by a fresh search.", "",
@@ -349,6 +359,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results" / "learned")
     ap.add_argument("--only", choices=("cart", "laparoscopy_7", "laparoscopy_50"), action="append",
                     help="run only these parts (repeatable; the table and figure use what is in OUT)")
+    ap.add_argument("--report-only", action="store_true", help="run nothing: the table and figure of OUT/results.json")
     args = ap.parse_args(argv)
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)
@@ -359,11 +370,13 @@ def main(argv=None) -> dict:
     parts = args.only or ["cart", "laparoscopy_7", "laparoscopy_50"]
     if args.quick:
         parts = ["cart", "laparoscopy_7"]
+    if args.report_only:
+        parts = []
     for part in parts:
         results[part] = cart(out, args.quick) if part == "cart" else laparoscopy(part, out, args.quick)
         write_atomic(path, (json.dumps(results, indent=2, allow_nan=False) + "\n").encode())
     names = [n for n in ("laparoscopy_7", "laparoscopy_50") if n in results]
-    if "cart" in results and names:
+    if names:
         figure(out, args.quick, names)
     text = table(results, args.quick)
     write_atomic(out / "table.md", text.encode())
