@@ -221,6 +221,21 @@ def laparoscopy(name: str, out: Path, quick: bool) -> dict:
     return row
 
 
+def best_linear(out: Path, quick: bool) -> dict:
+    """The best linear min–max design (the committed laparoscopy_50 SQP run) on the same held-out
+    scenarios as the learned designs."""
+    run = LINEAR_LAPAROSCOPY / "laparoscopy_50"
+    doc = json.loads((run / "tuned_params.json").read_text())
+    config = json.loads(json.dumps(doc["config"]))
+    cfg = parse_config(config)
+    system = build_system(cfg.system, cfg.scenarios.count, cfg.seed)
+    load_tuned_params(run / "tuned_params.json", system)
+    held, fresh, signals, held_cfg = _costs_on(_heldout_config(config, None, quick), system, 2 if quick else HELDOUT)
+    return {"heldout_worst": float(held.max()), "heldout_mean": float(held.mean()),
+            "train_worst": doc["cost"], "train_mean": doc.get("mean_cost"),
+            "audit_heldout": _audit(fresh, signals, held_cfg.integrator)}
+
+
 # ------------------------------------------------------------------------------------------ figure
 def figure(out: Path, quick: bool, names: list[str]) -> Path:
     import matplotlib
@@ -339,6 +354,11 @@ def table(results: dict, quick: bool) -> str:
             ok = "yes" if x["audit_train"]["holds"] else "NO", "yes" if x["audit_heldout"]["holds"] else "NO"
             lines.append(f"| {label} | {x['train_worst']:.5f} | {x['train_mean']:.5f} | {x['heldout_worst']:.5f} | "
                          f"{x['heldout_mean']:.5f} | {ok[0]} / {ok[1]} |")
+        if "best_linear" in results:
+            x = results["best_linear"]
+            lines.append(f"| best linear (laparoscopy_50 SQP run) | {x['train_worst']:.5f} (its 50) | "
+                         f"{x['train_mean']:.5f} (its 50) | {x['heldout_worst']:.5f} | {x['heldout_mean']:.5f} | "
+                         f"- / {'yes' if x['audit_heldout']['holds'] else 'NO'} |")
         change = 100 * r["change_heldout_worst"]
         goal = "met" if change <= -10 else f"NOT met (short by {change + 10:.1f} points)"
         lines += ["", f"Held-out worst case: {change:+.1f} % against the linear design; the goal (≤ −10 %) is {goal}. "
@@ -357,7 +377,7 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="tiny settings (tests)")
     ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results" / "learned")
-    ap.add_argument("--only", choices=("cart", "laparoscopy_7", "laparoscopy_50"), action="append",
+    ap.add_argument("--only", choices=("cart", "laparoscopy_7", "laparoscopy_50", "best_linear"), action="append",
                     help="run only these parts (repeatable; the table and figure use what is in OUT)")
     ap.add_argument("--report-only", action="store_true", help="run nothing: the table and figure of OUT/results.json")
     args = ap.parse_args(argv)
@@ -367,13 +387,14 @@ def main(argv=None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     path = out / "results.json"
     results = json.loads(path.read_text()) if path.exists() and not args.quick else {}
-    parts = args.only or ["cart", "laparoscopy_7", "laparoscopy_50"]
+    parts = args.only or ["cart", "laparoscopy_7", "laparoscopy_50", "best_linear"]
     if args.quick:
         parts = ["cart", "laparoscopy_7"]
     if args.report_only:
         parts = []
     for part in parts:
-        results[part] = cart(out, args.quick) if part == "cart" else laparoscopy(part, out, args.quick)
+        results[part] = (cart(out, args.quick) if part == "cart" else best_linear(out, args.quick)
+                         if part == "best_linear" else laparoscopy(part, out, args.quick))
         write_atomic(path, (json.dumps(results, indent=2, allow_nan=False) + "\n").encode())
     names = [n for n in ("laparoscopy_7", "laparoscopy_50") if n in results]
     if names:
