@@ -1,6 +1,6 @@
 """torchrun with 2 CPU ranks (gloo) tunes to the same parameters as one process (float64, to 1e-9):
-the adversarial PD cart (candidates and restarts sharded) and a quick sampled laparoscopy variant
-(scenarios sharded); only rank 0 writes."""
+the adversarial PD cart (the controller phase's scenarios, the adversary's candidates and restarts
+sharded); only rank 0 writes."""
 
 import json
 import subprocess
@@ -17,7 +17,6 @@ CASES = {
     "pd_cart_adversarial": ["experiment=pd_cart_l2_adversarial", "system=pd_cart", "tuner.steps=2", "integrator.horizon=0.3",
                             "tuner.adversary.rounds=1", "tuner.adversary.iterations=2", "tuner.adversary.candidates=5",
                             "tuner.adversary.restarts=3"],
-    "laparoscopy": ["experiment=laparoscopy_7", "tuner.steps=2", "integrator.horizon=0.05"],
 }
 
 
