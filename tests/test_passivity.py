@@ -72,7 +72,7 @@ def test_laparoscopy_with_inputs_is_passive(lap):
     assert dissipated[-1] > 0 and supplied.abs().max() > 1e-4
 
 
-@pytest.mark.parametrize("seed", [0])  # one mechanism here (dopri5 at rtol 1e-9 through the end stops' kinks is slow); tests/test_fast.py draws more
+@pytest.mark.parametrize("seed", [0])  # one mechanism (dopri5 at rtol 1e-9 through the end stops' kinks is slow)
 def test_random_mechanism_energy_balance(tmp_path, seed):
     cl = random_closed_loop(tmp_path, seed)
     # no dampers, no inputs: conserved
