@@ -1,7 +1,7 @@
 """Benchmark (not a test): what each tuning method reaches, and how fast — Adam (the paper's method)
 against the SQP min–max solver (the default), in one process on the same problems.
 
-    python -m experiments.benchmarks.tuner_quality [--quick] [--out FILE] [--figure FILE]
+    python -m experiments.benchmarks.tuner_quality [--quick] [--problems P ...] [--out FILE] [--figure FILE]
 
 Problems: the PD cart on the sampled bank of 400 sinusoids (Sec. VI.A), laparoscopy_7 (the seven
 scenarios of Table III) and laparoscopy_50 (fifty random scenarios with one RCM each), each with
@@ -104,11 +104,13 @@ def main(argv=None) -> str:
     ap.add_argument("--quick", action="store_true", help="tiny settings (a smoke test)")
     ap.add_argument("--out", type=Path, default=None, help="write the table here")
     ap.add_argument("--figure", type=Path, default=None, help="write the worst case against wall time here")
+    ap.add_argument("--problems", nargs="+", choices=list(CASES), default=list(CASES), help="a subset of the problems")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float64)
     results = {}
-    for label, (experiment, common, adam) in CASES.items():
+    for label in args.problems:
+        experiment, common, adam = CASES[label]
         wrap = (lambda o: quick(experiment, o)) if args.quick else tuple  # noqa: E731
         sqp = run(experiment, wrap(common))
         paper = run(experiment, wrap((*common, *adam)))
