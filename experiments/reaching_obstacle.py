@@ -100,6 +100,6 @@ def main(quick: bool = False, out: Path = Path("outputs/examples")) -> dict:
 
 
 if __name__ == "__main__":
-    from common import run_example
+    from experiments.common import run_example
 
     run_example(main, __doc__)

@@ -55,7 +55,7 @@ def cart_loop(mass: float, friction: float, k: float = 800.0, c: float = 40.0) -
 def run(mass: float, friction: float, horizon: float, n: int = 121) -> dict:
     cl = cart_loop(mass, friction)
     ts = torch.linspace(0.0, horizon, n, dtype=torch.float64)
-    from common import trajectory
+    from experiments.common import trajectory
 
     xs, _ = trajectory(cl, ts, lambda t: torch.ones(1, 1, dtype=torch.float64))
     q, qd = xs[:, 0, : cl.n_r], xs[:, 0, cl.n_r + cl.n_c : 2 * cl.n_r + cl.n_c]
@@ -83,7 +83,7 @@ def main(quick: bool = False, out: Path = Path("outputs/examples")) -> list[dict
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        from common import save_figure
+        from experiments.common import save_figure
 
         fig, axes = plt.subplots(1, 2, figsize=(10, 3.5), sharey=True)
         for r in runs[: len(masses)]:
@@ -103,6 +103,6 @@ def main(quick: bool = False, out: Path = Path("outputs/examples")) -> list[dict
 
 
 if __name__ == "__main__":
-    from common import run_example
+    from experiments.common import run_example
 
     run_example(main, __doc__)

@@ -51,7 +51,7 @@ def random_structure(g: torch.Generator):
     return rigid_tree(bodies, name="random structure")
 
 
-def random_closed_loop(tmp_path, seed: int, dampers: bool = True, inputs: bool = True) -> ClosedLoop:
+def random_closed_loop(tmp_path, seed: int, dampers: bool = True, inputs: bool = True, end_stops: bool = True) -> ClosedLoop:
     g = torch.Generator().manual_seed(seed)
     robot = load_robot(write_random_urdf(tmp_path, seed, 6))
     structure = random_structure(g)
@@ -73,13 +73,15 @@ def random_closed_loop(tmp_path, seed: int, dampers: bool = True, inputs: bool =
         "s_vs_joint": (StructureJoints(["v2"]), LinearSpring(3.0)),
         "inerter": (StructurePoint("v1", pt()), LinearInerter(0.7)),
     }
+    if not end_stops:
+        del comps["s_stop"]
     if dampers:
         comps |= {
             "d_robot_vs": (Difference(rp1, sp1), LinearDamper(2.0)),
             "d_robot_ref": (Difference(rp2, ref), TanhDamper(1.5, 2.0)),
             "d_local": (Difference(sp2, WorldPoint(pt())), LocalisedDamper(1.0, lambda z: torch.exp(-(z * z).sum(-1)))),
             "d_joints": (RobotJoints(list(range(robot.nq))), LinearDamper(0.3)),
-            "d_stop": (stops, EndStopDamper([-0.1, -0.05], [0.1, 0.05], 0.1, 1.5)),
+            **({"d_stop": (stops, EndStopDamper([-0.1, -0.05], [0.1, 0.05], 0.1, 1.5))} if end_stops else {}),
         }
     controller = Controller(robot, comps, structure=structure)
     channels = None

@@ -56,6 +56,7 @@ def test_gravity_setting_leaves_out_exactly_the_gravity_torque(loop):
     np.testing.assert_allclose(sim.step(q, qd) - robot.step(q, qd), g, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_mujoco_plant_reproduces_the_closed_loop_within_the_zero_order_hold_error(run, loop):
     pytest.importorskip("mujoco")
     from experiments import mujoco_deploy as md

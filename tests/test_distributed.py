@@ -28,6 +28,7 @@ def train(args, run: Path, ranks: int):
     return json.loads((run / "tuned_params.json").read_text())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", list(CASES))
 def test_two_ranks_tune_like_one_process(case, tmp_path):
     one = train(CASES[case], tmp_path / "one", 1)

@@ -19,6 +19,7 @@ def test_virtual_cart_trends(tmp_path):
     assert rough["peak"] < 0.6 * light["peak"]
 
 
+@pytest.mark.slow
 def test_reaching_static_force_is_bounded_by_sigma(tmp_path):
     from experiments import reaching_obstacle as ro
 
@@ -28,6 +29,7 @@ def test_reaching_static_force_is_bounded_by_sigma(tmp_path):
     assert out["linear"]["final"] > 5 * ro.SIGMA_SPRING
 
 
+@pytest.mark.slow
 def test_laparoscopy_null_space_and_rcm_force(tmp_path):
     from experiments import laparoscopy_examples as lap
 

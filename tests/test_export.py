@@ -62,6 +62,7 @@ def recorded(exported):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("target", ["simulator", "franka"])
 def test_golden_vectors_replayed_by_the_c_main_equal_the_python_runtime(exported, recorded, target, tmp_path):
     _, folder, _ = exported[target]

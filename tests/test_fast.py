@@ -54,6 +54,7 @@ def laparoscopy():
     return laparoscopy_closed_loop()
 
 
+@pytest.mark.slow
 def test_laparoscopy_fast_equals_eager(laparoscopy):
     assert_fast_equals_eager(laparoscopy, lap_signals(laparoscopy), L2, Integrator(dt=2e-3, horizon=0.06))
 
@@ -66,6 +67,7 @@ def test_framework_cart_fast_equals_eager(method, metric):
                              wrt_signals=True)
 
 
+@pytest.mark.slow
 def test_random_mechanism_fast_equals_eager(tmp_path):
     loop = random_closed_loop(tmp_path, seed=3)
     sig = sum_of_sines(4, loop.n_w, loop.channels, {c: (1.0, 8.0) for c in loop.channels},
@@ -193,6 +195,7 @@ def test_parameter_sweep_on_the_fast_path_equals_the_loop():
                                parameter_sweep(system, sig, L2, replace(integ, fast=False), thetas_), rtol=1e-9, atol=0)
 
 
+@pytest.mark.slow
 def test_per_scenario_buffers(laparoscopy):
     """A closed loop whose reference differs per scenario: row b of the fast rollout sees row b."""
     from torchvm.systems.laparoscopy import REFERENCE

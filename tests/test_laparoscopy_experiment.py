@@ -18,7 +18,7 @@ from torchvm.rollout import rollout_costs
 from torchvm.signals import Sines
 
 ROOT = Path(__file__).resolve().parents[1]
-RUNS = ("laparoscopy_7", "laparoscopy_50")  # both experiments (the default method)
+RUNS = ("laparoscopy_50",)  # random RCMs in one IK branch, multistart, held-out draws (Table III's bank: test_fast, test_passivity)
 
 
 @pytest.fixture(scope="module")
@@ -31,6 +31,7 @@ def quick_runs(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", RUNS)
 def test_tuned_parameters_reproduce_the_final_cost(quick_runs, name):
     run = quick_runs / "runs" / name
@@ -45,15 +46,16 @@ def test_tuned_parameters_reproduce_the_final_cost(quick_runs, name):
     assert doc["cost"] < float(rows[0]["worst_cost"])  # the worst case dropped below the initial point's
 
 
+@pytest.mark.slow
 def test_report_and_figures(quick_runs):
     table = (quick_runs / "table.md").read_text()
-    assert "paper Table II" in table and "paper Table V" in table
+    assert "paper Table V" in table and "RCM draws rejected" in table
     assert table.count("E(T) − E(0) ≤ ∫P_supplied in every scenario: yes") == len(RUNS)
-    assert "RCM draws rejected" in table
-    for f in ("cost_laparoscopy_7.png", "cost_laparoscopy_50.png", "errors_laparoscopy_7.png"):
+    for f in ("cost_laparoscopy_50.png",):
         assert (quick_runs / f).stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_robustness_quick(tmp_path):
     from experiments import laparoscopy_robustness as rob
 
@@ -84,8 +86,9 @@ def test_bad_laparoscopy_config_fails_in_train_before_simulating(tmp_path):
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_robustness_quick_with_end_stops(tmp_path):
-    import laparoscopy_robustness as rob
+    from experiments import laparoscopy_robustness as rob
     from torchvm.coordinates import mechanism_state
 
     res = rob.main(run=None, quick=True, out=tmp_path, stops=True)

@@ -2,6 +2,7 @@
 --quick``): every part runs, writes its tuned run (weights beside ``tuned_params.json``), its table,
 results and figure, and the energy audit holds on every final rollout."""
 
+import pytest
 import json
 
 import torch
@@ -10,6 +11,7 @@ from experiments import learned_components
 from torchvm.deploy import ControllerRuntime
 
 
+@pytest.mark.slow
 def test_quick_mode_runs_and_audits(tmp_path):
     results = learned_components.main(["--quick", "--out", str(tmp_path)])
     assert set(results) == {"cart", "laparoscopy_7"}

@@ -27,6 +27,7 @@ def images(outputs) -> int:
     return sum("image/png" in o.get("data", {}) for o in outputs)
 
 
+@pytest.mark.slow
 def test_pd_cart_notebook(monkeypatch):
     outputs = run("pd_cart_landscapes.ipynb", monkeypatch)
     assert "True gain (H-inf optimum" in markdown(outputs) and "Adversarial" in markdown(outputs)

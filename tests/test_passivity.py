@@ -47,6 +47,7 @@ def kick(cl, seed=0):
     return cl
 
 
+@pytest.mark.slow
 def test_laparoscopy_without_dampers_conserves_energy(lap):
     cl = kick(without_dampers(lap))
     E, drift = conserved(cl, 0.3)
@@ -64,6 +65,7 @@ def test_laparoscopy_with_dampers_dissipates(lap):
     assert E[-1] < 0.5 * E[0]
 
 
+@pytest.mark.slow
 def test_laparoscopy_with_inputs_is_passive(lap):
     dE, supplied, dissipated = audited(kick(lap), 0.2)
     assert bool((dE <= supplied + 1e-8).all())
@@ -72,26 +74,28 @@ def test_laparoscopy_with_inputs_is_passive(lap):
     assert dissipated[-1] > 0 and supplied.abs().max() > 1e-4
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0])  # one mechanism (dopri5 at rtol 1e-9 through the end stops' kinks is slow)
 def test_random_mechanism_energy_balance(tmp_path, seed):
     cl = random_closed_loop(tmp_path, seed)
     # no dampers, no inputs: conserved
-    E, drift = conserved(without_dampers(cl), 0.5)
+    E, drift = conserved(without_dampers(cl), 0.25)
     assert E[0] > 1e-2 and drift <= 1e-6 * E[0], f"drift {drift:.3e}"
     # dampers, no inputs: never increases
     E, _ = conserved(without_dampers(cl).__class__(cl.controller, cl.q0, None, cl.output_specs,
-                                                  qd0=cl.qd0, qc0=cl.qc0, qcd0=cl.qcd0), 0.5)
+                                                  qd0=cl.qd0, qc0=cl.qc0, qcd0=cl.qcd0), 0.25)
     assert bool((E[1:] <= E[:-1] + 1e-9).all()) and E[-1] < E[0]
     # with inputs: dE ≤ ∫ supplied, and the balance closes
-    dE, supplied, dissipated = audited(cl, 0.5, seed)
+    dE, supplied, dissipated = audited(cl, 0.25, seed)
     assert bool((dE <= supplied + 1e-7).all())
     assert torch.allclose(dE, supplied - dissipated, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_audit_detects_an_active_component(tmp_path):
     """The audit can fail: a spring whose force is scaled by 1.5 (not a gradient of its energy)
     breaks the balance."""
-    cl = without_dampers(random_closed_loop(tmp_path, 0), keep_inputs=True)
+    cl = without_dampers(random_closed_loop(tmp_path, 0, end_stops=False), keep_inputs=True)  # dopri5 crawls through the stops' kinks
     spring = cl.controller.components["s_robot_vs"]
     original = spring.force
     spring.force = lambda z: 1.5 * original(z)

@@ -1,3 +1,4 @@
+import pytest
 import subprocess
 import sys
 from pathlib import Path
@@ -5,6 +6,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_pd_cart_table_quick(tmp_path):
     p = subprocess.run([sys.executable, "-m", "experiments.pd_cart_table", "--quick", "--out", str(tmp_path)],
                        capture_output=True, text=True, timeout=600, cwd=ROOT)

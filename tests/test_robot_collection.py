@@ -153,6 +153,7 @@ def tiago_closed_loop():
 
 
 @needs_collection
+@pytest.mark.slow
 def test_closed_loop_on_the_tiago_arm_fast_equals_eager(capsys):
     from test_fast import L2, assert_fast_equals_eager
 
