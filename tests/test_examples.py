@@ -4,6 +4,7 @@ import pytest
 import torch
 
 
+@pytest.mark.slow
 def test_virtual_cart_trends(tmp_path):
     from experiments import virtual_cart
 

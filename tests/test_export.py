@@ -83,6 +83,7 @@ def test_golden_vectors_replayed_by_the_c_main_equal_the_python_runtime(exported
         assert np.abs(np.diff(torques, axis=0)).max() > 1.0  # no limit: the step shows
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("target", ["simulator", "franka"])
 def test_mujoco_driven_by_the_c_step_reproduces_the_python_runtime_run(exported, target):
     pytest.importorskip("mujoco")
@@ -96,6 +97,7 @@ def test_mujoco_driven_by_the_c_step_reproduces_the_python_runtime_run(exported,
     assert np.abs(q_py - q0).max() > 1e-3  # it moved
 
 
+@pytest.mark.slow
 def test_the_cmake_project_builds_and_replays(exported, recorded, tmp_path):
     if shutil.which("cmake") is None:
         pytest.skip("no cmake")

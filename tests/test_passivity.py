@@ -55,6 +55,7 @@ def test_laparoscopy_without_dampers_conserves_energy(lap):
     assert drift <= 1e-6 * E[0], f"drift {drift:.3e} of E0 {E[0].item():.3e}"
 
 
+@pytest.mark.slow
 def test_laparoscopy_with_dampers_dissipates(lap):
     cl = kick(without_dampers(lap))  # same kick, then the dampers back in
     cl_d = laparoscopy_closed_loop()

@@ -64,6 +64,7 @@ def test_gravity_torque_is_gradient_of_potential(all_models, name):
     assert torch.allclose(torchvm.gravity_torque(model, q), grad, rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["panda", "tree1"])
 def test_unactuated_rollout_conserves_energy(all_models, name):
     model = all_models[name]

@@ -99,6 +99,7 @@ def read_step(ck):
         return -1
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
     args = [*FAST, "system=pd_cart_closed_form", "tuner.method=adam", "tuner.lr=0.05", "tuner.steps=60",
             "tuner.checkpoint_every=5", "seed=3"]
@@ -125,6 +126,7 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
     assert ha == hb and len(ha) == 61
 
 
+@pytest.mark.slow
 def test_multirun_sweep_on_the_joblib_launcher(tmp_path):
     """A sweep in parallel processes (hydra's joblib launcher pickles train.py's task function)."""
     sweep = tmp_path / "sweep"
