@@ -151,18 +151,23 @@ def test_bad_states_give_the_runtimes_fault_codes(exported):
     assert step.fault_name(99) == "unknown" and all(step.fault_name(c) == n for n, c in FAULTS.items())
 
 
+def assert_one_dof_step_follows(step, runtime, q0: float, seed: int, atol: float) -> None:
+    """The exported step of a 1-DOF controller gives the runtime's torques over 50 random states."""
+    runtime.reset([q0], [0.0])
+    step.reset([q0], [0.0])
+    g = np.random.default_rng(seed)
+    for _ in range(50):
+        q, qd = g.normal(0, 0.05, 1), g.normal(0, 0.5, 1)
+        np.testing.assert_allclose(step.step(q, qd), runtime.step(q, qd), rtol=0, atol=atol)
+
+
 def test_any_traced_controller_exports_a_one_dof_cart_without_structure(tmp_path):
     loop = pd_cart_closed_loop(k=40.0, b=3.0)
     runtime = ControllerRuntime(loop.controller, RobotInterface("controller", 500.0, rate=2000.0))
     export(runtime, tmp_path)
     step = ExportedStep(tmp_path)
     assert step.manifest["nq"] == 1 and step.manifest["nc"] == 0
-    runtime.reset([0.1], [0.0])
-    step.reset([0.1], [0.0])
-    g = np.random.default_rng(0)
-    for _ in range(50):
-        q, qd = g.normal(0, 0.05, 1), g.normal(0, 0.5, 1)
-        np.testing.assert_allclose(step.step(q, qd), runtime.step(q, qd), rtol=0, atol=1e-13)
+    assert_one_dof_step_follows(step, runtime, q0=0.1, seed=0, atol=1e-13)
 
 
 def test_runs_the_target_cannot_drive_are_refused_at_export_time(run, tmp_path):
@@ -235,9 +240,4 @@ def test_a_learned_component_with_tensor_weights_exports(tmp_path):
     weights = controller.components["learned"].net[2].weight.detach().reshape(-1).tolist()
     assert all(repr(w) in source for w in weights)  # the weights are constants of the source
     step = ExportedStep(tmp_path)
-    runtime.reset([0.05], [0.0])
-    step.reset([0.05], [0.0])
-    g = np.random.default_rng(1)
-    for _ in range(50):
-        q, qd = g.normal(0, 0.05, 1), g.normal(0, 0.5, 1)
-        np.testing.assert_allclose(step.step(q, qd), runtime.step(q, qd), rtol=0, atol=1e-12)
+    assert_one_dof_step_follows(step, runtime, q0=0.05, seed=1, atol=1e-12)

@@ -132,6 +132,18 @@ def _hidden(hidden: Sequence[int], owner: str) -> tuple[int, ...]:
     return sizes
 
 
+def _dim(dim, owner: str) -> int:
+    if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
+        raise ValueError(f"{owner}: dim must be an integer >= 1, got {dim!r}")
+    return dim
+
+
+def _scalar(parameter: PositiveParameter, owner: str, what: str) -> PositiveParameter:
+    if parameter.per_axis:
+        raise ValueError(f"{owner}: the linear {what} must be a scalar")
+    return parameter
+
+
 def _positive_float(value, what: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
         raise ValueError(f"{what}: must be a finite number > 0, got {value!r}")
@@ -175,12 +187,9 @@ class LearnedSpring(Spring):
                  length_scale: float = 1.0, reference_stiffness: float | None = None, init_scale: float = 1e-2,
                  seed: int = 0, name: str = ""):
         super().__init__()
-        if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
-            raise ValueError(f"LearnedSpring: dim must be an integer >= 1, got {dim!r}")
-        self.stiffness = as_positive_parameter(stiffness, STIFFNESS_SCALE, "N/m", "stiffness")
-        if self.stiffness.per_axis:
-            raise ValueError("LearnedSpring: the linear stiffness must be a scalar")
-        self.dim, self.hidden = dim, _hidden(hidden, "LearnedSpring")
+        self.stiffness = _scalar(as_positive_parameter(stiffness, STIFFNESS_SCALE, "N/m", "stiffness"),
+                                 "LearnedSpring", "stiffness")
+        self.dim, self.hidden = _dim(dim, "LearnedSpring"), _hidden(hidden, "LearnedSpring")
         self.length_scale = _positive_float(length_scale, "LearnedSpring.length_scale")
         k0 = float(self.stiffness.value.detach()) if reference_stiffness is None else reference_stiffness
         self.reference_stiffness = _positive_float(k0, "LearnedSpring.reference_stiffness")
@@ -291,12 +300,9 @@ class LearnedDamper(Damper):
                  length_scale: float = 1.0, velocity_scale: float = 1.0, floor: float = 0.01, seed: int = 0,
                  name: str = ""):
         super().__init__()
-        if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
-            raise ValueError(f"LearnedDamper: dim must be an integer >= 1, got {dim!r}")
-        self.damping = as_positive_parameter(damping, DAMPING_SCALE, "N s/m", "damping")
-        if self.damping.per_axis:
-            raise ValueError("LearnedDamper: the linear damping must be a scalar")
-        self.dim, self.hidden = dim, _hidden(hidden, "LearnedDamper")
+        self.damping = _scalar(as_positive_parameter(damping, DAMPING_SCALE, "N s/m", "damping"),
+                               "LearnedDamper", "damping")
+        self.dim, self.hidden = _dim(dim, "LearnedDamper"), _hidden(hidden, "LearnedDamper")
         self.length_scale = _positive_float(length_scale, "LearnedDamper.length_scale")
         self.velocity_scale = _positive_float(velocity_scale, "LearnedDamper.velocity_scale")
         if isinstance(floor, bool) or not isinstance(floor, (int, float)) or not 0 < floor < 1:
