@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from torchvm import Integrator, Metric
@@ -93,6 +93,9 @@ def test_gradcheck_of_the_potential_fails_for_a_wrong_force():
 
 @settings(max_examples=40, deadline=None)
 @given(a=st.floats(-800, 800), delta=st.one_of(st.floats(-1e6, 1e6), st.floats(-1e-3, 1e-3), st.floats(-40, 40)))
+@example(a=-710.0, delta=20.0)  # σ(a) underflows to 0 while D ≈ e^{a+δ} ≈ 2e-300 (found by CI)
+@example(a=719.1, delta=-28.4)  # the mirror image, σ(−a) underflowing
+@example(a=-80.0, delta=-3e5)  # the log-sum-exp form with a tiny σ(a): D ≈ σ(a)(|δ| − 1)
 def test_softplus_bregman_is_nonnegative_and_matches_its_definition(a, delta):
     at, dt = torch.tensor([a], dtype=torch.float64), torch.tensor([delta], dtype=torch.float64)
     D = float(softplus_bregman(at, dt))

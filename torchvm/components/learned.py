@@ -75,6 +75,8 @@ __all__ = ["LearnedSpring", "LearnedDamper", "LearnedOptions", "softplus", "soft
 _SERIES = 1e-3
 #: ``|δ|`` above which :func:`softplus_bregman` uses the log-sum-exp form (``expm1`` would overflow).
 _LARGE = 30.0
+#: ``−|a|`` below which :func:`softplus_bregman` works with ``log σ(−|a|)`` (``σ`` below ``2·10⁻²²``).
+_TAIL = 50.0
 
 
 def softplus(x: Tensor) -> Tensor:
@@ -86,20 +88,31 @@ def softplus_bregman(a: Tensor, delta: Tensor) -> Tensor:
     """``D(a, δ) = s(a + δ) − s(a) − σ(a) δ ≥ 0`` (element-wise), the Bregman divergence of softplus,
     ``≥ 0`` and ``= 0`` at ``δ = 0`` exactly in floating point.
 
-    With ``p = σ(a)``, ``q = σ(−a)``: ``D = log(q e^{−pδ} + p e^{qδ})`` (≥ 0 by the weighted AM–GM
-    inequality), evaluated as ``log1p(q·expm1(−pδ) + p·expm1(qδ))`` for ``10⁻³ ≤ |δ| ≤ 30`` (both
-    terms scale with ``pq|δ|``, so the sum keeps its relative accuracy), as the log-sum-exp of
-    ``(log q − pδ, log p + qδ)`` above, and by its Taylor series ``pq δ² (½ + (q − p) δ / 6 +
-    (1 − 6pq) δ² / 24)`` below. A last ``max(·, 0)`` only removes what rounding could leave below 0."""
-    p, q = torch.sigmoid(a), torch.sigmoid(-a)
-    size = delta.abs()
-    small, large = size < _SERIES, size > _LARGE
-    ds = torch.where(small, delta, torch.zeros_like(delta))
-    series = p * q * ds * ds * (0.5 + ds * ((q - p) / 6.0 + ds * (1.0 - 6.0 * p * q) / 24.0))
-    dm = torch.where(small | large, torch.ones_like(delta), delta)
-    middle = torch.log1p(q * torch.expm1(-p * dm) + p * torch.expm1(q * dm))
-    dl = torch.where(large, delta, torch.full_like(delta, 2 * _LARGE))
-    a1, a2 = -softplus(a) - p * dl, -softplus(-a) + q * dl
+    ``D(a, δ) = D(−a, −δ)`` (as ``s(x) = x + s(−x)``), so it is evaluated at ``b = −|a| ≤ 0`` and
+    ``e = ∓δ``, where ``p = σ(b) ≤ ½``, ``q = σ(−b)`` and ``log p = −s(−b)`` is exact even where ``p``
+    underflows. ``D = log(q e^{−pe} + p e^{qe})`` (≥ 0 by the weighted AM–GM inequality), evaluated as
+    ``log1p(q·expm1(−pe) + p·expm1(qe))`` for ``10⁻³ ≤ |e| ≤ 30`` (both terms scale with ``pq|e|``, so
+    the sum keeps its relative accuracy), as the log-sum-exp of ``(log q − pe, log p + qe)`` above,
+    and by its Taylor series ``pq e² (½ + (q − p) e / 6 + (1 − 6pq) e² / 24)`` below. In the tail
+    ``b < −50`` (``p < 2·10⁻²², where it may underflow``) the middle range is
+    ``s(log p + log(expm1(e) − e))`` (``D = p (eᵉ − 1 − e)`` to relative ``~p|e|``) and the
+    log-sum-exp takes ``log q − pe = −p (1 + e)`` in log space. A last ``max(·, 0)`` only removes what
+    rounding could leave below 0."""
+    b = -a.abs()
+    e = torch.where(a > 0, -delta, delta)
+    p, q, log_p = torch.sigmoid(b), torch.sigmoid(-b), -softplus(-b)
+    size = e.abs()
+    small, large, tail = size < _SERIES, size > _LARGE, b < -_TAIL
+    es = torch.where(small, e, torch.zeros_like(e))
+    series = p * q * es * es * (0.5 + es * ((q - p) / 6.0 + es * (1.0 - 6.0 * p * q) / 24.0))
+    em = torch.where(small | large, torch.ones_like(e), e)
+    middle = torch.where(tail, softplus(log_p + torch.log(torch.expm1(em) - em)),
+                         torch.log1p(q * torch.expm1(-p * em) + p * torch.expm1(q * em)))
+    el = torch.where(large, e, torch.full_like(e, 2 * _LARGE))
+    one_plus = 1.0 + el  # |1 + e| ≥ 2 _LARGE − 1 > 0 where it is used
+    tiny = torch.exp(log_p + torch.log(one_plus.abs()))  # p |1 + e|
+    a1 = torch.where(tail, torch.where(one_plus > 0, -tiny, tiny), -softplus(b) - p * el)
+    a2 = log_p + q * el
     far = torch.maximum(a1, a2) + torch.log1p(torch.exp(-(a1 - a2).abs()))
     return torch.clamp_min(torch.where(small, series, torch.where(large, far, middle)), 0.0)
 
