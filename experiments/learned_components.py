@@ -6,11 +6,13 @@ mechanism, tuned min–max, judged beside the best linear designs.
 
 - **PD cart.** A learned spring (convex learned potential) and a learned damper (learned damping
   matrix) on q, both with two hidden layers of 8, started at the tuned linear pair of
-  ``experiments/results/pd_cart/runs/l2_adversarial`` and tuned by the SQP on that run's final set of
-  17 worst signals (not by adversarial rounds of its own: one search of 4 × 500 ascent iterations
-  costs minutes at this size). The tuned learned cart and the linear pair are judged by
-  the same fresh adversarial search (phased signals, 64 candidates, 2 restarts, 500 Adam
-  iterations, seed 7; fewer candidates and restarts than the linear run's own searches, for time): the worst L2 gain found, beside the linear H∞ optimum (python-control).
+  ``experiments/results/pd_cart/runs/l2_adversarial`` and tuned adversarially: rounds of the SQP on
+  the current set of signals, starting from that run's final 17 worst signals, each followed by one
+  adversarial search (64 candidates, 2 restarts, 500 iterations: fewer than the linear run's
+  searches, for time) that adds the worst signal it finds. The tuned learned cart and the linear
+  pair are judged by the same fresh adversarial search (phased signals, 64 candidates, 2 restarts,
+  500 Adam iterations, seed 7): the worst L2 gain found, beside the linear H∞ optimum
+  (python-control).
 - **Laparoscopy.** The EE-ref spring and the J1 and J4 dampers as learned elements (two hidden layers
   of 32; 3 700 weights), started at the tuned linear designs of the committed runs
   ``experiments/results/laparoscopy/runs/laparoscopy_7`` and ``laparoscopy_50`` (the SQP's) and
@@ -53,6 +55,8 @@ LAPAROSCOPY_LEARNED = {"ee_ref_spring": {"length_scale": 0.005},
                        "j4_damper": {"length_scale": 1.0, "velocity_scale": 0.1}}
 CART_LEARNED = {"spring": {"length_scale": 0.02}, "damper": {"length_scale": 0.02, "velocity_scale": 0.2}}
 HELDOUT = 200
+#: Adversarial rounds of the learned cart's tuning (the last one has no search).
+ADVERSARIAL_ROUNDS = 6
 
 
 def _linear_values(doc: dict) -> dict[str, float]:
@@ -113,9 +117,13 @@ def cart(out: Path, quick: bool) -> dict:
     config.update(name="learned_cart", resume=True, progress=False, figures=False)
     config["system"] = {"name": "pd_cart", "k": values["spring.stiffness"], "b": values["damper.damping"], "mass": 1.0,
                         "learned": _with_hidden(CART_LEARNED, hidden)}
-    # the SQP on the linear run's final set of worst signals (its own adversarial rounds cost about
-    # half an hour each at this size: a step of the learned cart is ~50 times the linear one's)
-    config["tuner"].update(kind="sampled", adversary=None, weight_decay=1e-4, steps=2 if quick else 40)
+    # adversarial rounds of the SQP from the linear run's final set of worst signals: each round tunes
+    # on the set, then one search (fewer candidates and restarts than the linear run's: a step of the
+    # learned cart is ~50 times the linear one's) adds the worst signal it finds
+    search = {"rounds": 2, "iterations": 2, "candidates": 4, "restarts": 1} if quick else \
+        {"rounds": ADVERSARIAL_ROUNDS, "iterations": 500, "candidates": 64, "restarts": 2}
+    config["tuner"].update(kind="adversarial", weight_decay=1e-4, steps=2 if quick else 40,
+                           adversary={**config["tuner"]["adversary"], **search})
     if quick:
         config["integrator"]["horizon"] = 0.3
     start = Sines.from_dict(torch.load(LINEAR_CART / "scenarios.pt", weights_only=True))
@@ -136,7 +144,9 @@ def cart(out: Path, quick: bool) -> dict:
         worst = Sines.cat([Sines.from_dict(torch.load(run / "scenarios.pt", weights_only=True)),
                            sines_from_parameters(omega, True)])
         audits[label] = _audit(system, worst, cfg.integrator)
-    return {"hidden": hidden, "linear_k": values["spring.stiffness"], "linear_b": values["damper.damping"],
+    return {"hidden": hidden, "rounds": config["tuner"]["adversary"]["rounds"], "initial_signals": start.batch,
+            "signals": Sines.from_dict(torch.load(run / "scenarios.pt", weights_only=True)).batch,
+            "linear_k": values["spring.stiffness"], "linear_b": values["damper.damping"],
             "linear_training_gain": linear_doc["cost"], "training_gain": doc["cost"], "judged": gains, "audit": audits,
             "hinf_optimum": pd_cart_hinf_optimum(1.0)[0], "cpu_s": doc.get("cpu_s"), "wall_s": doc.get("wall_s"),
             "stop_reason": doc.get("stop_reason"), "weights": sum(p["shape"][0] for p in doc["weights"]["parameters"].values())}
@@ -249,7 +259,7 @@ def figure(out: Path, quick: bool, names: list[str]) -> Path:
     else:  # the cart part not run
         ax[0, 0].axis("off")
         ax[0, 1].axis("off")
-    _laparoscopy_panels(out, ax, names[-1])
+    _laparoscopy_panels(out, ax, names[0])  # laparoscopy_7 where both ran
     for a in ax.flat:
         if a.get_legend_handles_labels()[0]:
             a.legend(fontsize=7)
@@ -266,7 +276,7 @@ def _cart_panels(out: Path, ax) -> None:
     cart_config = json.loads((out / "runs" / "learned_cart" / "tuned_params.json").read_text())["config"]
     _, cart_sys = tuned_system(cart_config, out / "runs" / "learned_cart")
     comps = cart_sys.controller.components
-    k = float(comps["spring"].stiffness.value)
+    k = float(comps["spring"].stiffness.value.detach())
     q = torch.linspace(-0.1, 0.1, 201, dtype=torch.float64)[:, None]
     with torch.no_grad():
         ax[0, 0].plot(q[:, 0], comps["spring"].energy(q), label="learned V(q)")
@@ -285,7 +295,7 @@ def _cart_panels(out: Path, ax) -> None:
 def _laparoscopy_panels(out: Path, ax, name: str) -> None:
     run = out / "runs" / f"learned_{name}"
     config = json.loads((run / "tuned_params.json").read_text())["config"]
-    _, lap = tuned_system(config, run)
+    cfg, lap = tuned_system(config, run)
     comps = lap.controller.components
     linear_values = _linear_values(json.loads((LINEAR_LAPAROSCOPY / name / "tuned_params.json").read_text()))
     e = torch.linspace(-0.02, 0.02, 201, dtype=torch.float64)
@@ -297,7 +307,7 @@ def _laparoscopy_panels(out: Path, ax, name: str) -> None:
             ax[0, 2].plot(e * 1e3, spring.energy(z), label=f"learned, along {label}")
         kl = linear_values["ee_ref_spring.stiffness"]
         ax[0, 2].plot(e * 1e3, 0.5 * kl * e**2, "k:", label=f"linear ½·{kl:.0f}·e²")
-        q0 = lap.initial_state(1)[0, : lap.n_r]
+        q0 = lap.initial_state(cfg.scenarios.count)[0, : lap.n_r]  # the first scenario's start (one RCM each in laparoscopy_50)
         w = torch.linspace(-0.5, 0.5, 201, dtype=torch.float64)[:, None]
         for col, (element, joint) in enumerate((("j1_damper", 0), ("j4_damper", 3))):
             damper = comps[element]
@@ -325,8 +335,10 @@ def table(results: dict, quick: bool) -> str:
     j = c["judged"] if c else None
     lines += [] if c is None else ["### PD cart (learned spring and damper on q, two hidden layers of "
               f"{c['hidden'][0]}; {c['weights']} weights)", "",
-              "Tuned by the SQP on the linear adversarial run's final 17 worst signals (training worst below), "
-              "then judged by a fresh search.", "",
+              f"Tuned adversarially: {c['rounds']} rounds of the SQP, each but the last followed by a search (64 candidates, "
+              f"2 restarts, 500 iterations) adding the worst signal found, from the linear adversarial run's final "
+              f"{c['initial_signals']} worst signals; training worst on the final set ({c['signals']} signals; the linear "
+              "design's on its own run's set). Then both are judged by a fresh search.", "",
               "Worst L2 gain found by the same fresh adversarial search (phased signals, 64 candidates, 2 restarts, "
               "500 Adam iterations, seed 7):", "",
               "| design | training worst (adversarial set) | judged worst L2 gain | vs linear H∞ optimum |",
