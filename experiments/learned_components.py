@@ -186,7 +186,7 @@ def laparoscopy(name: str, out: Path, quick: bool) -> dict:
     config.update(name=f"learned_{name}", resume=True, progress=False, figures=False)
     config["system"] = {**config["system"], "initial": values, "learned": learned_options}
     config["tuner"].update(method="sqp", starts=1, halve_every=0, heldout=0, robust=None, weight_decay=1e-6,
-                           steps=1 if quick else (15 if name == "laparoscopy_50" else 100))
+                           steps=1 if quick else (45 if name == "laparoscopy_50" else 100))
     if quick:  # the eager path: a laparoscopy kernel takes about a minute to compile on a cold cache
         config["integrator"].update(horizon=0.004, fast=False)
         if config["system"].get("rcm_std", 0) > 0:
