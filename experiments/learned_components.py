@@ -1,7 +1,7 @@
 """Learned passive components (the paper's future work): networks at chosen points of the virtual
 mechanism, tuned min–max, judged beside the best linear designs.
 
-    python -m experiments.learned_components            # full runs (each <= ~15 min of CPU), reuses finished ones
+    python -m experiments.learned_components            # full runs (each <= ~21 min of CPU), reuses finished ones
     python -m experiments.learned_components --quick    # tiny settings, for the tests
 
 - **PD cart.** A learned spring (convex learned potential) and a learned damper (learned damping

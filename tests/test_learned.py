@@ -230,10 +230,10 @@ def test_limits_and_bounds_on_weights_are_refused_by_name():
 
     system = learned_cart()
     signals = sine_bank(2, 3, generator=torch.Generator().manual_seed(0))
-    for settings, field in ((TunerSettings(limits={"spring.network": 3.0}), "tuner.limits.spring.network"),
-                            (TunerSettings(bounds={"damper.network": (0.0, 1.0)}), "tuner.bounds.damper.network")):
+    for tuner, field in ((TunerSettings(limits={"spring.network": 3.0}), "tuner.limits.spring.network"),
+                         (TunerSettings(bounds={"damper.network": (0.0, 1.0)}), "tuner.bounds.damper.network")):
         with pytest.raises(ValueError, match=rf"{field}: a learned element's weight tensor"):
-            tune(system, signals, Metric(), Integrator(dt=0.01, horizon=0.1), settings, progress=False)
+            tune(system, signals, Metric(), Integrator(dt=0.01, horizon=0.1), tuner, progress=False)
 
 
 def test_weight_decay_is_the_regulariser_towards_the_start():
