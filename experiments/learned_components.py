@@ -1,5 +1,5 @@
 """Learned passive components (the paper's future work): networks at chosen points of the virtual
-mechanism, tuned min–max, judged beside the best linear designs.
+mechanism, tuned min–max, judged beside the linear min–max designs.
 
     python -m experiments.learned_components            # full runs (each <= ~21 min of CPU), reuses finished ones
     python -m experiments.learned_components --quick    # tiny settings, for the tests
@@ -136,16 +136,16 @@ def cart(out: Path, quick: bool) -> dict:
     metric = build_metric(cfg.metric, learned)
     judge = AdversarySettings(iterations=2 if quick else 500, lr=2.0, candidates=4 if quick else 64,
                               restarts=1 if quick else 2, phases=True)
+    final = Sines.from_dict(torch.load(run / "scenarios.pt", weights_only=True))  # the tuner's last signal set
     gains, audits = {}, {}
     for label, system in (("learned", learned), ("linear", linear)):
         t0 = time.process_time()
         omega, gain = find_worst_signal(system, metric, cfg.integrator, judge, torch.Generator().manual_seed(7))
         gains[label] = {"gain": gain, "cpu_s": time.process_time() - t0}
-        worst = Sines.cat([Sines.from_dict(torch.load(run / "scenarios.pt", weights_only=True)),
-                           sines_from_parameters(omega, True)])
+        worst = Sines.cat([final, sines_from_parameters(omega, True)])
         audits[label] = _audit(system, worst, cfg.integrator)
     return {"hidden": hidden, "rounds": config["tuner"]["adversary"]["rounds"], "initial_signals": start.batch,
-            "signals": Sines.from_dict(torch.load(run / "scenarios.pt", weights_only=True)).batch,
+            "signals": final.batch,
             "linear_k": values["spring.stiffness"], "linear_b": values["damper.damping"],
             "linear_training_gain": linear_doc["cost"], "training_gain": doc["cost"], "judged": gains, "audit": audits,
             "hinf_optimum": pd_cart_hinf_optimum(1.0)[0], "cpu_s": doc.get("cpu_s"), "wall_s": doc.get("wall_s"),
@@ -229,21 +229,6 @@ def laparoscopy(name: str, out: Path, quick: bool) -> dict:
     row["linear_network_at"] = ablation
     row["change_heldout_worst"] = row["learned"]["heldout_worst"] / row["linear"]["heldout_worst"] - 1
     return row
-
-
-def best_linear(out: Path, quick: bool) -> dict:
-    """The best linear min–max design (the committed laparoscopy_50 SQP run) on the same held-out
-    scenarios as the learned designs."""
-    run = LINEAR_LAPAROSCOPY / "laparoscopy_50"
-    doc = json.loads((run / "tuned_params.json").read_text())
-    config = json.loads(json.dumps(doc["config"]))
-    cfg = parse_config(config)
-    system = build_system(cfg.system, cfg.scenarios.count, cfg.seed)
-    load_tuned_params(run / "tuned_params.json", system)
-    held, fresh, signals, held_cfg = _costs_on(_heldout_config(config, None, quick), system, 2 if quick else HELDOUT)
-    return {"heldout_worst": float(held.max()), "heldout_mean": float(held.mean()),
-            "train_worst": doc["cost"], "train_mean": doc.get("mean_cost"),
-            "audit_heldout": _audit(fresh, signals, held_cfg.integrator)}
 
 
 # ------------------------------------------------------------------------------------------ figure
@@ -366,9 +351,9 @@ def table(results: dict, quick: bool) -> str:
             ok = "yes" if x["audit_train"]["holds"] else "NO", "yes" if x["audit_heldout"]["holds"] else "NO"
             lines.append(f"| {label} | {x['train_worst']:.5f} | {x['train_mean']:.5f} | {x['heldout_worst']:.5f} | "
                          f"{x['heldout_mean']:.5f} | {ok[0]} / {ok[1]} |")
-        if "best_linear" in results:
-            x = results["best_linear"]
-            lines.append(f"| best linear (laparoscopy_50 SQP run) | {x['train_worst']:.5f} (its 50) | "
+        if name != "laparoscopy_50" and "laparoscopy_50" in results:  # the other linear min–max design, same held-out
+            x = results["laparoscopy_50"]["linear"]
+            lines.append(f"| linear (laparoscopy_50 SQP run) | {x['train_worst']:.5f} (its 50) | "
                          f"{x['train_mean']:.5f} (its 50) | {x['heldout_worst']:.5f} | {x['heldout_mean']:.5f} | "
                          f"- / {'yes' if x['audit_heldout']['holds'] else 'NO'} |")
         change = 100 * r["change_heldout_worst"]
@@ -389,7 +374,7 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="tiny settings (tests)")
     ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results" / "learned")
-    ap.add_argument("--only", choices=("cart", "laparoscopy_7", "laparoscopy_50", "best_linear"), action="append",
+    ap.add_argument("--only", choices=("cart", "laparoscopy_7", "laparoscopy_50"), action="append",
                     help="run only these parts (repeatable; the table and figure use what is in OUT)")
     ap.add_argument("--report-only", action="store_true", help="run nothing: the table and figure of OUT/results.json")
     args = ap.parse_args(argv)
@@ -399,14 +384,13 @@ def main(argv=None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     path = out / "results.json"
     results = json.loads(path.read_text()) if path.exists() and not args.quick else {}
-    parts = args.only or ["cart", "laparoscopy_7", "laparoscopy_50", "best_linear"]
+    parts = args.only or ["cart", "laparoscopy_7", "laparoscopy_50"]
     if args.quick:
         parts = ["cart", "laparoscopy_7"]
     if args.report_only:
         parts = []
     for part in parts:
-        results[part] = (cart(out, args.quick) if part == "cart" else best_linear(out, args.quick)
-                         if part == "best_linear" else laparoscopy(part, out, args.quick))
+        results[part] = cart(out, args.quick) if part == "cart" else laparoscopy(part, out, args.quick)
         write_atomic(path, (json.dumps(results, indent=2, allow_nan=False) + "\n").encode())
     names = [n for n in ("laparoscopy_7", "laparoscopy_50") if n in results]
     if names:
