@@ -17,6 +17,12 @@ file and why (exit status 4).
 Your own system: ``python train.py system=custom system.factory=my_pkg.my_module:factory
 system.params.k=30`` (the factory gets ``system.params`` as keyword arguments; see README).
 Systems are built in float64, the framework's dtype.
+
+Code named by a dotted path runs only where the person at the command line named it: a factory
+typed on the command line (``system.factory=…``, ``system.name=…``, ``scenarios.kind=…``) is
+imported; one that reaches the composed configuration from a file (an experiment yaml, a
+``--config-dir`` of another run) needs ``trust_code=true`` typed on the command line, and is
+otherwise refused with a config error naming that opt-in (:mod:`torchvm.registry`).
 """
 
 from __future__ import annotations
@@ -40,17 +46,15 @@ from omegaconf.errors import OmegaConfBaseException
 
 from torchvm import distributed
 from torchvm.config import (
-    POOL_SEED,
     Config,
     ConfigError,
-    build_fresh,
     build_metric,
     build_scenarios,
     build_system,
     check_against_system,
-    evaluate_heldout,
     parse_config,
 )
+from torchvm.evaluation import POOL_SEED, build_fresh, evaluate_heldout
 from torchvm.io import save_figure, save_tuned_params
 from torchvm.errors import CheckpointError, DivergenceError
 from torchvm.tuning import TuningResult, tune, write_history_csv
@@ -58,7 +62,9 @@ from torchvm.tuning import TuningResult, tune, write_history_csv
 log = logging.getLogger("train")
 
 #: Keys that do not change the result (not part of the checkpoint fingerprint).
-RUNTIME_KEYS = ("resume", "progress", "figures", "threads", "note")
+RUNTIME_KEYS = ("resume", "progress", "figures", "threads", "note", "trust_code")
+#: Keys whose values may name code (a dotted path ``package.module:function``).
+CODE_KEYS = ("system.name", "system.factory", "scenarios.kind")
 CONFIGS = Path(__file__).resolve().parent / "configs"
 #: Most jobs of a multirun sweep whose configs are validated before hydra starts.
 PREFLIGHT_JOBS = 64
@@ -218,6 +224,20 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
     return doc
 
 
+def trusted_code(overrides: list[str]) -> bool | set[str]:
+    """What a job's command-line ``overrides`` vouch for: every dotted path with ``trust_code=true``,
+    else the values typed for :data:`CODE_KEYS` (see the module docstring)."""
+    names: set[str] = set()
+    for o in OverridesParser.create().parse_overrides(overrides):
+        key = o.get_key_element().lstrip("+~")
+        value = o.value() if not o.is_sweep_override() else None
+        if key == "trust_code" and value is True:
+            return True
+        if key in CODE_KEYS and isinstance(value, str):
+            names.add(value)
+    return names
+
+
 def _jobs(overrides: list[str]) -> list[list[str]]:
     """The override lists of the jobs a (multi)run starts: sweeps (``a=1,2``) expanded."""
     parsed = OverridesParser.create().parse_overrides(overrides)
@@ -238,7 +258,7 @@ def preflight(argv: list[str]) -> None:
         with initialize_config_dir(config_dir=str(CONFIGS), version_base=None):
             for job in jobs:
                 config_dict = OmegaConf.to_container(compose("config", overrides=job), resolve=True, throw_on_missing=True)
-                build(parse_config(config_dict))
+                build(parse_config(config_dict, trusted=trusted_code(job)))
     except (ConfigError, HydraException, OmegaConfBaseException) as exc:
         print(f"config error: {exc}", file=sys.stderr)
         sys.exit(2)
@@ -256,7 +276,7 @@ def main(cfg: DictConfig) -> float:
     out = Path(HydraConfig.get().runtime.output_dir)
     try:
         config_dict = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
-        config = parse_config(config_dict)
+        config = parse_config(config_dict, trusted=trusted_code(list(HydraConfig.get().overrides.task)))
         doc = run(config, config_dict, out)
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)

@@ -16,6 +16,7 @@ progress: true     # tqdm progress bar
 figures: true      # write PNG figures into the run directory
 threads: 1         # torch intra-op threads (small batches run fastest on one)
 note: ""           # one line printed at the start of the run (set by experiments)
+trust_code: false  # import dotted-path factories named by config files (counts only when typed on the command line)
 
 hydra:
   run:

@@ -36,7 +36,8 @@ from experiments.common import machine
 from torchvm import Integrator, Metric
 from torchvm.closed_loop import EnergyAudit
 from torchvm.components import positive
-from torchvm.config import parse_config, training_system
+from torchvm.config import parse_config
+from torchvm.evaluation import training_system
 from torchvm.deploy import load_system
 from torchvm.io import load_tuned_params, write_atomic
 from torchvm.rollout import final_state, rollout_costs, trajectory
@@ -272,7 +273,7 @@ def branch_stats(system) -> tuple[float, float, float]:
 @torch.no_grad()
 def heldout_lines(name: str, system, doc: dict) -> list[str]:
     """The tuned point and the paper's parameters on the run's held-out draws, and the start poses."""
-    from torchvm.config import build_heldout
+    from torchvm.evaluation import build_heldout
 
     info = doc.get("heldout")
     if not info:

@@ -39,7 +39,8 @@ import torch
 from experiments.common import machine
 from experiments.laparoscopy_table import audit
 from torchvm.baselines import pd_cart_hinf_optimum
-from torchvm.config import build_heldout, build_metric, build_scenarios, build_system, parse_config
+from torchvm.config import build_metric, build_scenarios, build_system, parse_config
+from torchvm.evaluation import build_heldout
 from torchvm.io import load_tuned_params, save_figure, save_tuned_params, write_atomic
 from torchvm.rollout import rollout_costs
 from torchvm.signals import Sines, sines_from_parameters

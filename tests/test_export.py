@@ -241,3 +241,53 @@ def test_a_learned_component_with_tensor_weights_exports(tmp_path):
     assert all(repr(w) in source for w in weights)  # the weights are constants of the source
     step = ExportedStep(tmp_path)
     assert_one_dof_step_follows(step, runtime, q0=0.05, seed=1, atol=1e-12)
+
+
+def test_export_json_is_strict_json_with_null_for_a_joint_without_an_effort_limit(tmp_path):
+    loop = pd_cart_closed_loop(k=40.0, b=3.0)
+    runtime = ControllerRuntime(loop.controller, "simulator")
+    runtime.effort = np.array([np.inf])  # a URDF joint without an effort limit
+    export(runtime, tmp_path)
+    manifest = json.loads((tmp_path / "export.json").read_text(),
+                          parse_constant=lambda token: pytest.fail(f"export.json holds the non-JSON token {token}"))
+    assert manifest["effort"] == [None] and manifest["torque_rate_limit"] is None and manifest["max_dtau"] is None
+
+
+def test_a_failed_export_leaves_the_previous_folder_whole(tmp_path, monkeypatch):
+    """Every file is written to a staging folder first: a failure while writing leaves the old
+    export as it was; a folder mixed behind the exporter's back is refused by its record."""
+    import os
+
+    first = ControllerRuntime(pd_cart_closed_loop(k=40.0, b=3.0).controller, "simulator")
+    export(first, tmp_path / "out")
+    before = {p.name: p.read_bytes() for p in (tmp_path / "out").iterdir()}
+    real, calls = os.fsync, []
+
+    def failing(fd):
+        calls.append(fd)
+        if len(calls) == 3:
+            raise OSError(28, "No space left on device")
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", failing)
+    second = ControllerRuntime(pd_cart_closed_loop(k=80.0, b=6.0).controller, "simulator")
+    with pytest.raises(OSError, match="No space left"):
+        export(second, tmp_path / "out")
+    monkeypatch.undo()
+    assert {p.name: p.read_bytes() for p in (tmp_path / "out").iterdir()} == before
+    assert not [p for p in tmp_path.iterdir() if p.name != "out"]  # no staging folder left behind
+    ExportedStep(tmp_path / "out")  # still whole
+    export(second, tmp_path / "other")
+    (tmp_path / "out" / "tvm_controller.c").write_bytes((tmp_path / "other" / "tvm_controller.c").read_bytes())
+    with pytest.raises(ValueError, match="does not match the SHA-256 that .*export.json records"):
+        ExportedStep(tmp_path / "out")
+
+
+def test_a_controller_with_an_overflowed_parameter_is_not_printed_into_c(tmp_path):
+    loop = pd_cart_closed_loop(k=40.0, b=3.0)
+    with torch.no_grad():
+        loop.tunable["spring.stiffness"].theta.fill_(800.0)  # exp(800) = inf
+    runtime = ControllerRuntime(loop.controller, "simulator", compiled=False)
+    with pytest.raises(ValueError, match=r"not finite \(parameter spring.stiffness = inf"):
+        export(runtime, tmp_path / "out")
+    assert not (tmp_path / "out").exists()

@@ -230,3 +230,27 @@ def test_untraceable_system_falls_back_to_eager(capsys):
     c = rollout_costs(system, sig, L2, Integrator(horizon=0.2))
     assert "fast path does not apply" in capsys.readouterr().err
     torch.testing.assert_close(c, rollout_costs(system, sig, L2, Integrator(horizon=0.2, fast=False)))
+
+
+def test_empty_batches_match_the_eager_path():
+    """No scenarios (or no parameter points): the shapes the eager path gives, on every route."""
+    from torchvm.deploy import ControllerRuntime
+    from torchvm.rollout import scenario_gradients, trajectory, tunable_vector
+
+    system = pd_cart_closed_loop()
+    empty = sine_bank(3, system.n_w)[[]]
+    integrator = Integrator(horizon=0.05, dt=0.01)
+    X = tunable_vector(system)[None]
+    for fast_ in (True, False):
+        it = replace(integrator, fast=fast_)
+        assert rollout_costs(system, empty, L2, it).shape == (0,)
+        assert trajectory(system, empty, it)[1].shape == (6, 0, 2)
+        J, G = scenario_gradients(system, empty, L2, it, X)
+        assert J.shape == (1, 0) and G.shape == (1, 0, 2)
+        J, G = scenario_gradients(system, sine_bank(3, system.n_w), L2, it, X[:0])
+        assert J.shape == (0, 3) and G.shape == (0, 3, 2)
+    none = torch.zeros(0, 1, dtype=torch.float64)
+    for compiled in (True, False):
+        runtime = ControllerRuntime(system.controller, "simulator", compiled=compiled)
+        tau, qc, qcd, clamped = runtime.step_batch(none, none, none[:, :0], none[:, :0])
+        assert tau.shape == (0, 1) and qc.shape == (0, 0) and clamped.shape == (0, 1)

@@ -3,6 +3,7 @@ no compiler, a compiler without OpenMP or libmvec, an unwritable or unloadable c
 created private, a cache others can write or another user owns refused; one compile for two
 processes; tensors off the CPU never reaching a kernel."""
 
+import hashlib
 import json
 import os
 import stat
@@ -138,14 +139,57 @@ def test_a_library_another_user_owns_is_refused(cache):
         build(source)
 
 
-def test_a_library_that_cannot_be_loaded_gives_a_build_error(cache, monkeypatch):
-    """A noexec mount: dlopen fails; the error names the file and says what to do."""
+def test_a_library_that_cannot_be_loaded_gives_a_build_error(cache, monkeypatch, capfd):
+    """A noexec mount: dlopen fails even on a library built just now (and again after a rebuild);
+    the error names the file and says what to do."""
+    calls = []
+
     def refuse(path, *args, **kwargs):
+        calls.append(path)
         raise OSError(f"{path}: failed to map segment from shared object")
 
     monkeypatch.setattr(build_module.ctypes, "CDLL", refuse)
     with pytest.raises(BuildError, match="cannot load the compiled kernel .*noexec"):
         build(SOURCE.format(5))
+    source = SOURCE.format(5)  # a cached library this process did not build: rebuilt once, then refused
+    with pytest.raises(BuildError, match="cannot load the compiled kernel .*noexec"):
+        build(source)
+    assert len(calls) == 3 and "building it again" in capfd.readouterr().err
+
+
+def test_a_truncated_cached_library_is_rebuilt(cache, capfd):
+    """A crash or a full disk left half a library in the cache: the next process builds it again
+    (with one line) instead of running eagerly for ever."""
+    other = build_module.library_path(SOURCE.format(9), target())
+    assert build(SOURCE.format(9)).tvm_answer() == 9
+    source = SOURCE.format(7)
+    library = build_module.library_path(source, target())  # never loaded here: as another process left it
+    whole = other.read_bytes()
+    library.write_bytes(whole[:1000])  # a library cut short after its build recorded its digest
+    library.chmod(0o700)
+    library.with_name(library.name + ".sha256").write_text(hashlib.sha256(whole).hexdigest())
+    capfd.readouterr()
+    assert build(source).tvm_answer() == 7
+    err = capfd.readouterr().err
+    assert err.count("torchvm:") == 1 and "does not match the SHA-256" in err and "building it again" in err, err
+
+
+def test_processes_creating_the_cache_together_all_get_it(cache, monkeypatch):
+    """Another process creates the first missing folder between this one's check and its mkdir: the
+    FileExistsError must not skip the folders below it."""
+    real = Path.mkdir
+    raced = []
+
+    def racing(self, *args, **kwargs):
+        if self == cache and not raced:
+            raced.append(self)
+            real(self, mode=0o700)  # the other process wins the race
+            raise FileExistsError(str(self))
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "mkdir", racing)
+    assert build(SOURCE.format(8)).tvm_answer() == 8
+    assert raced and (cache / "kernels").is_dir()
 
 
 def test_two_processes_compile_one_kernel_once(tmp_path):

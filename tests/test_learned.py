@@ -282,7 +282,8 @@ def test_weights_round_trip_through_tuned_params_and_a_changed_file_is_refused(t
     system = learned_cart(seed=1)
     doc = save_tuned_params(tmp_path / "tuned_params.json", system, 1.0, 3)
     assert set(doc["parameters"]) == {"spring.stiffness", "damper.damping"}  # the scalars stay readable
-    assert doc["weights"]["file"] == "tuned_params.weights.npz" and len(doc["weights"]["sha256"]) == 64
+    sha = doc["weights"]["sha256"]
+    assert len(sha) == 64 and doc["weights"]["file"] == f"tuned_params.weights.{sha[:16]}.npz"  # named by its content
     assert doc["weights"]["parameters"]["spring.network"]["shape"] == [system.tunable["spring.network"].theta.numel()]
     other = learned_cart(seed=2)
     load_tuned_params(tmp_path / "tuned_params.json", other)
@@ -292,7 +293,7 @@ def test_weights_round_trip_through_tuned_params_and_a_changed_file_is_refused(t
     arrays = dict(np.load(file))
     arrays["spring.network"] = arrays["spring.network"] + 1e-12  # a valid file with other weights
     np.savez(file, **arrays)
-    with pytest.raises(WeightFileError, match=r"tuned_params\.weights\.npz: SHA-256 [0-9a-f]{64} does not match the digest"):
+    with pytest.raises(WeightFileError, match=r"tuned_params\.weights\.[0-9a-f]{16}\.npz: SHA-256 [0-9a-f]{64} does not match the digest"):
         load_tuned_params(tmp_path / "tuned_params.json", other)
     file.unlink()
     with pytest.raises(WeightFileError, match="no such file"):
@@ -358,5 +359,5 @@ def test_the_runtime_takes_a_learned_run_and_refuses_a_changed_weights_file(tmp_
     weights_path(tmp_path / "tuned_params.json").write_bytes(bytes(blob))
     for load in (lambda: ControllerRuntime.from_run(tmp_path, "simulator"),
                  lambda: export_run(tmp_path, "simulator", tmp_path / "export2")):
-        with pytest.raises(WeightFileError, match=r"tuned_params\.weights\.npz: SHA-256 .* does not match the digest"):
+        with pytest.raises(WeightFileError, match=r"tuned_params\.weights\.[0-9a-f]{16}\.npz: SHA-256 .* does not match the digest"):
             load()

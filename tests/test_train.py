@@ -153,7 +153,9 @@ def test_a_users_own_system_through_the_custom_group(tmp_path):
     from torchvm.deploy import load_system
     from user_systems import Oscillator
 
-    system, _ = load_system(tmp_path / "run")  # the recorded custom group rebuilds the system
+    with pytest.raises(ValueError, match="'config.system.name': 'user_systems:oscillator' is a dotted path.*trust_code=True"):
+        load_system(tmp_path / "run")  # a run file names code: refused without the caller's opt-in
+    system, _ = load_system(tmp_path / "run", trust_code=True)  # the recorded custom group rebuilds the system
     assert isinstance(system, Oscillator) and system.tunable["spring.stiffness"].value.dtype == torch.float64
 
 

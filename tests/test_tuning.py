@@ -1,3 +1,4 @@
+import json
 import math
 
 import pytest
@@ -381,12 +382,26 @@ def test_sqp_start_that_diverges_raises_and_saves(tmp_path):
     assert ck.exists()
 
 
-def test_sqp_random_start_that_diverges_is_dropped():
+def test_sqp_random_start_that_diverges_is_dropped(tmp_path):
     integ = Integrator(dt=0.1, horizon=5.0, bound=1e3)
     settings = TunerSettings(steps=20, starts=8, start_decades=2.0)  # draws up to 100 × 20 / 10: many diverge
-    res = tune(Stiff(20.0), one_sine(), Metric(), integ, settings, progress=False)
+    system = Stiff(20.0)
+    res = tune(system, one_sine(), Metric(), integ, settings, progress=False)
     status = [s["status"] for s in res.starts]
     assert "diverged" in status and math.isfinite(res.cost)
+    best = res.certificate["start"]
+    assert res.starts[best]["status"] != "diverged" and math.isfinite(res.starts[best]["objective"])
+    assert res.starts[best]["objective"] == min(s["objective"] for s in res.starts if math.isfinite(s["objective"]))
+    # saved as train.py saves it (every start, the diverged ones with φ = inf): strict JSON, loadable
+    from torchvm.io import load_tuned_params, save_tuned_params
+
+    path = tmp_path / "tuned_params.json"
+    save_tuned_params(path, system, res.cost, res.signals.batch, {"name": "x"},
+                      extra={"certificate": res.certificate, "starts": res.starts})
+    doc = json.loads(path.read_text(), parse_constant=lambda token: pytest.fail(f"non-standard JSON token {token}"))
+    diverged = [s for s in doc["starts"] if s["status"] == "diverged"]
+    assert diverged and all(s["objective"] is None and s["stationarity"] is None for s in diverged)
+    load_tuned_params(path, Stiff(20.0))
 
 
 def test_sqp_with_the_smooth_max_reports_the_hard_max():
@@ -431,8 +446,12 @@ def interrupting_gradients(after):
     return fake
 
 
-@pytest.mark.parametrize(("settings", "after"), [(SQP_SAMPLED, 3), (SQP_ADV, 4), (SQP_ADV, 9)],
-                         ids=["sampled", "first-round", "second-round"])
+SQP_SMOOTH = TunerSettings(steps=8, checkpoint_every=1, starts=4, halve_every=2, tolerance=1e-12, max="logsumexp",
+                           temperature=0.05)  # the pruned starts are not evaluated again after the resume
+
+
+@pytest.mark.parametrize(("settings", "after"), [(SQP_SAMPLED, 3), (SQP_ADV, 4), (SQP_ADV, 9), (SQP_SMOOTH, 4)],
+                         ids=["sampled", "first-round", "second-round", "logsumexp"])
 def test_interrupted_sqp_run_resumes_to_identical_result(tmp_path, monkeypatch, settings, after):
     ref_system = PDCart(50.0, 5.0)
     ref = tune(ref_system, bank(3), Metric(), TINY, settings, seed=1, progress=False)

@@ -60,7 +60,7 @@ from .rigid import (
     read_urdf,
     rnea,
 )
-from .errors import CheckpointError, WeightFileError
+from .errors import CheckpointError, RunFileError, WeightFileError
 from .rollout import DivergenceError, Integrator, rollout_costs
 from .signals import Sines
 from .structures import Body, rigid_tree
@@ -74,7 +74,7 @@ __all__ = [
     "EndStopDamper", "EndStopSpring", "Inertial", "Integrator",
     "Joint", "LearnedDamper", "LearnedSpring", "LinearDamper", "LinearInerter", "LinearSpring", "LocalisedDamper", "Metric",
     "Output", "PositiveParameter", "PowerSpring", "Projection", "RCMError", "Reference", "RigidBodyModel", "RobotJoints",
-    "RobotPoint", "Sines", "StructureJoints", "StructurePoint", "TanhDamper", "TanhSpring", "UrdfError",
+    "RobotPoint", "RunFileError", "Sines", "StructureJoints", "StructurePoint", "TanhDamper", "TanhSpring", "UrdfError",
     "UrdfWarning", "WeightFileError", "WeightParameter", "WorldPoint", "body_kinematics", "build_model", "check_system",
     "crba", "end_stops", "forward_dynamics",
     "forward_kinematics", "gravity_torque", "kinetic_energy", "link_pose", "load_robot", "point_jacobian",

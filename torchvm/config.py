@@ -10,7 +10,7 @@ system (channels, parameter names) before anything is simulated.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator, Mapping
+from collections.abc import Collection, Iterator, Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -21,7 +21,7 @@ from torchvm import registry
 from torchvm.metrics import Metric
 from torchvm.rollout import Integrator
 from torchvm.signals import Sines
-from torchvm.system import check_system, join_scenarios, scenario_buffers
+from torchvm.system import check_system, scenario_buffers
 from torchvm.tuning import AdversarySettings, RobustSettings, TunerSettings, check_parameter_names
 
 __all__ = [
@@ -31,22 +31,12 @@ __all__ = [
     "MetricConfig",
     "Config",
     "parse_config",
+    "recorded_system",
     "build_system",
     "build_scenarios",
     "build_metric",
     "check_against_system",
-    "HELDOUT_SEED",
-    "POOL_SEED",
-    "build_fresh",
-    "build_heldout",
-    "training_system",
-    "evaluate_heldout",
 ]
-
-#: Held-out scenarios are drawn with ``seed + HELDOUT_SEED + i`` and the robust loop's candidate pool
-#: with ``seed + POOL_SEED + i`` (never the training draws, never each other's).
-HELDOUT_SEED = 1_000_003
-POOL_SEED = 2_000_003
 
 #: Scenario kinds whose parameters are the typed fields of :class:`ScenarioConfig`.
 GENERIC_KINDS = {"sine_bank": ("f_min", "f_max"), "sum_of_sines": ("ranges", "terms", "amplitude_max"),
@@ -55,6 +45,25 @@ GENERIC_KINDS = {"sine_bank": ("f_min", "f_max"), "sum_of_sines": ("ranges", "te
 
 class ConfigError(ValueError):
     """An invalid configuration; the message starts with the field at fault."""
+
+
+#: The most scenarios a configuration may ask for (a bank's draws are held in memory at once).
+MAX_SCENARIOS = 1_000_000
+#: Seeds are integers in ``[0, MAX_SEED]`` (offsets such as the held-out seeds are added to them).
+MAX_SEED = 2**62
+
+def _check_count(count: int) -> int:
+    if count < 1:
+        raise ConfigError(f"scenarios.count: must be >= 1, got {count}")
+    if count > MAX_SCENARIOS:
+        raise ConfigError(f"scenarios.count: must be <= {MAX_SCENARIOS}, got {count}")
+    return count
+
+
+def _check_seed(seed: int) -> int:
+    if not 0 <= seed <= MAX_SEED:
+        raise ConfigError(f"seed: must be in [0, {MAX_SEED}], got {seed}")
+    return seed
 
 
 #: The ``system`` group option for a user's own factory: ``system=custom system.factory=pkg.mod:fn``.
@@ -68,12 +77,21 @@ class SystemConfig:
     ``params`` are its keyword arguments.
 
     ``name = "custom"`` (the group option ``system=custom``) takes ``params = {"factory":
-    "package.module:function", "params": {...}}`` and becomes that factory with those arguments."""
+    "package.module:function", "params": {...}}`` and becomes that factory with those arguments.
+
+    ``trust_code``: whether a dotted-path ``name`` may be imported (:mod:`torchvm.registry`: a
+    configuration read from a run file is data, and names code only with the caller's opt-in)."""
 
     name: str
     params: Mapping[str, Any] = field(default_factory=dict)
+    trust_code: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.params, Mapping):
+            raise ConfigError(f"system: must be a mapping of the factory's arguments, got {self.params!r}")
+        for key in self.params:
+            if not isinstance(key, str):
+                raise ConfigError(f"system: parameter names must be strings, got {key!r}")
         if self.name == CUSTOM:
             unknown = sorted(set(self.params) - {"factory", "params"})
             if unknown:
@@ -86,7 +104,7 @@ class SystemConfig:
             object.__setattr__(self, "name", factory)
             object.__setattr__(self, "params", dict(params))
         try:
-            registry.resolve("system", self.name, "system.name")
+            registry.resolve("system", self.name, "system.name", self.trust_code)
         except LookupError as exc:
             raise ConfigError(str(exc)) from None
 
@@ -101,7 +119,8 @@ class ScenarioConfig:
             ``random_sines`` (random draws of the adversary's parameterised signal, ``f_max``),
             or another scenario builder of :mod:`torchvm.registry` (e.g. ``laparoscopy_table3``,
             or ``"package.module:builder"``), which gets ``params``.
-        count: number of scenarios.
+        count: number of scenarios (at most :data:`MAX_SCENARIOS`).
+        trust_code: whether a dotted-path ``kind`` may be imported (as :class:`SystemConfig`).
     """
 
     kind: str = "sine_bank"
@@ -112,14 +131,14 @@ class ScenarioConfig:
     terms: int = 3
     amplitude_max: float = 1.0
     params: Mapping[str, Any] = field(default_factory=dict)
+    trust_code: bool = False
 
     def __post_init__(self) -> None:
         try:
-            registry.resolve("scenarios", self.kind, "scenarios.kind")
+            registry.resolve("scenarios", self.kind, "scenarios.kind", self.trust_code)
         except LookupError as exc:
             raise ConfigError(str(exc)) from None
-        if self.count < 1:
-            raise ConfigError(f"scenarios.count: must be >= 1, got {self.count}")
+        _check_count(self.count)
         if not 0 < self.f_min <= self.f_max:
             raise ConfigError(f"scenarios.f_min: need 0 < f_min <= f_max, got f_min={self.f_min}, f_max={self.f_max}")
         if self.terms < 1:
@@ -148,7 +167,11 @@ class MetricConfig:
 
 @dataclass(frozen=True)
 class Config:
-    """A whole run."""
+    """A whole run.
+
+    ``trust_code`` mirrors the top-level key of ``configs/config.yaml``; it grants nothing by
+    itself (a file cannot vouch for itself): the caller of :func:`parse_config` says what it trusts,
+    and ``train.py`` trusts what is typed on its command line."""
 
     name: str
     seed: int
@@ -162,8 +185,10 @@ class Config:
     figures: bool = True
     threads: int = 1
     note: str = ""
+    trust_code: bool = False
 
     def __post_init__(self) -> None:
+        _check_seed(self.seed)
         if self.threads < 1:
             raise ConfigError(f"threads: must be >= 1, got {self.threads}")
         uses_linf = self.metric.linf_inputs not in ((), [])
@@ -308,31 +333,80 @@ def _robust(where: str, value: Any) -> RobustSettings | None:
     return _section(where, value, RobustSettings, {"pool": int, "rounds": int, "add": int, "tol": float})
 
 
-def parse_config(d: Mapping[str, Any]) -> Config:
-    """Validate a resolved config dict (e.g. ``OmegaConf.to_container(cfg, resolve=True)``).
+def _trusts(trusted: bool | Collection[str], name: Any) -> bool:
+    return trusted is True or (not isinstance(trusted, bool) and isinstance(name, str) and name in trusted)
+
+
+def _system_section(value: Mapping, trusted: bool | Collection[str]) -> SystemConfig:
+    sys_d = dict(value)
+    if "name" not in sys_d:
+        raise ConfigError("system.name: missing")
+    name = _convert("system.name", sys_d.pop("name"), str)
+    return SystemConfig(name, sys_d, _trusts(trusted, sys_d.get("factory") if name == CUSTOM else name))
+
+
+def recorded_system(config: Any, *, trusted: bool | Collection[str] = False) -> tuple[SystemConfig, int | None, int]:
+    """What rebuilding a recorded run's system needs from its configuration (the ``config`` of a
+    ``tuned_params.json``): ``(system, scenarios.count or None, seed)``, each checked as
+    :func:`parse_config` checks it; the other groups are not read (a partial configuration will do).
+    ``trusted`` as in :func:`parse_config` (loading a run trusts nothing by default).
 
     Raises:
         ConfigError: naming the field at fault.
     """
+    if not isinstance(config, Mapping):
+        raise ConfigError(f"config: expected a mapping (the run's configuration), got {type(config).__name__}")
+    if not isinstance(config.get("system"), Mapping):
+        raise ConfigError("system.name: missing (the run's system configuration)" if "system" not in config else
+                          f"system: expected a mapping, got {type(config['system']).__name__}")
+    system = _system_section(config["system"], trusted)
+    seed = _check_seed(_convert("seed", config.get("seed", 0), int))
+    scenarios = config.get("scenarios")
+    if scenarios is None:
+        return system, None, seed
+    if not isinstance(scenarios, Mapping):
+        raise ConfigError(f"scenarios: expected a mapping (the scenarios group), got {type(scenarios).__name__}")
+    count = scenarios.get("count")
+    if count is not None:
+        count = _check_count(_convert("scenarios.count", count, int))
+    return system, count, seed
+
+
+def parse_config(d: Mapping[str, Any], *, trusted: bool | Collection[str] = False) -> Config:
+    """Validate a resolved config dict (e.g. ``OmegaConf.to_container(cfg, resolve=True)``).
+
+    ``trusted``: the dotted-path factories (``system.name``/``system.factory``, ``scenarios.kind``)
+    the caller vouches for: ``True`` (all), ``False`` (none: registered names only) or a collection
+    of names (``train.py``: those typed on its command line). The dict's own ``trust_code`` key
+    grants nothing.
+
+    Raises:
+        ConfigError: naming the field at fault.
+    """
+    if not isinstance(d, Mapping):
+        raise ConfigError(f"config: expected a mapping of the config groups, got {type(d).__name__}")
     d = dict(d)
     sections = ("system", "scenarios", "metric", "integrator", "tuner")
-    top = {"name": str, "seed": int, "resume": bool, "progress": bool, "figures": bool, "threads": int, "note": str}
+    top = {"name": str, "seed": int, "resume": bool, "progress": bool, "figures": bool, "threads": int, "note": str,
+           "trust_code": bool}
     for key in d:
         if key not in top and key not in sections:
             raise ConfigError(f"{key}: unknown top-level key (known: {', '.join(list(top) + list(sections))})")
     for key in sections:
-        if not isinstance(d.get(key), Mapping):
+        if key not in d:
             raise ConfigError(f"{key}: missing config group")
+        if not isinstance(d[key], Mapping):
+            raise ConfigError(f"{key}: expected a mapping (the {key} group), got {type(d[key]).__name__} {d[key]!r:.80}")
 
-    sys_d = dict(d["system"])
-    if "name" not in sys_d:
-        raise ConfigError("system.name: missing")
-    system = SystemConfig(_convert("system.name", sys_d.pop("name"), str), sys_d)
+    system = _system_section(d["system"], trusted)
 
+    scenario_d = d["scenarios"]
+    if isinstance(scenario_d, Mapping) and "trust_code" in scenario_d:
+        raise ConfigError("scenarios.trust_code: unknown key (trust is the caller's to give, not the file's)")
     scenarios = _section(
-        "scenarios", d["scenarios"], ScenarioConfig,
+        "scenarios", {**scenario_d, "trust_code": _trusts(trusted, scenario_d.get("kind"))}, ScenarioConfig,
         {"kind": str, "count": int, "f_min": float, "f_max": float, "ranges": _ranges, "terms": int,
-         "amplitude_max": float, "params": _mapping},
+         "amplitude_max": float, "params": _mapping, "trust_code": bool},
     )
     metric = _section(
         "metric", d["metric"], MetricConfig,
@@ -381,7 +455,7 @@ def build_system(cfg: SystemConfig, scenario_count: int | None = None, seed: int
     ``scenario_count`` and ``seed`` if it takes them);
     bad arguments raise ``ConfigError`` naming ``system.<arg>``; the result is checked against
     the closed-loop system protocol."""
-    factory = registry.resolve("system", cfg.name, "system.name")
+    factory = registry.resolve("system", cfg.name, "system.name", cfg.trust_code)
     try:
         with _default_dtype(torch.float64):  # the framework's dtype, whatever the caller's default
             system = registry.call_factory(factory, dict(cfg.params), scenario_count=scenario_count, seed=seed)
@@ -402,7 +476,7 @@ def build_scenarios(cfg: ScenarioConfig, system: nn.Module, seed: int) -> Sines:
     for name in cfg.ranges:
         if name not in system.channels:
             raise ConfigError(f"scenarios.ranges.{name}: unknown channel (channels: {', '.join(system.channels)})")
-    builder = registry.resolve("scenarios", cfg.kind, "scenarios.kind")
+    builder = registry.resolve("scenarios", cfg.kind, "scenarios.kind", cfg.trust_code)
     params = {k: getattr(cfg, k) for k in GENERIC_KINDS[cfg.kind]} if cfg.kind in GENERIC_KINDS else dict(cfg.params)
     try:
         signals = builder(system, cfg.count, seed, **params)
@@ -445,69 +519,3 @@ def check_against_system(cfg: Config, system: nn.Module) -> None:
         count = next(iter(rows.values())).shape[0]
         if count != cfg.scenarios.count:
             raise ConfigError(f"scenarios.count: the system holds data for {count} scenarios, got {cfg.scenarios.count}")
-
-
-def build_fresh(cfg: Config, count: int, offset: int = HELDOUT_SEED) -> tuple[nn.Module, Sines]:
-    """At least ``count`` fresh scenarios of the run's own distribution: whole banks of
-    ``scenarios.count`` drawn as the training bank is, with the seeds ``cfg.seed + offset + i``
-    (:data:`HELDOUT_SEED` for held-out draws, :data:`POOL_SEED` for the robust loop's pool; never the
-    training draws), and the system built for them (a system with per-scenario data, e.g. one RCM per
-    scenario, is built for each bank and joined). A builder that ignores its seed (a fixed bank)
-    gives the training scenarios again."""
-    banks = -(-count // cfg.scenarios.count)
-    systems, signals = [], []
-    for i in range(banks):
-        seed = cfg.seed + offset + i
-        system = build_system(cfg.system, cfg.scenarios.count, seed)
-        systems.append(system)
-        signals.append(build_scenarios(cfg.scenarios, system, seed))
-    joined = join_scenarios(systems)
-    infos = [getattr(s, "build_info", None) or {} for s in systems]
-    if banks > 1 and infos[0]:  # counts add up, per-scenario lists are joined
-        joined.build_info = {k: sum(i[k] for i in infos) if isinstance(v, int) else
-                             [x for i in infos for x in i[k]] if isinstance(v, list) else v for k, v in infos[0].items()}
-    return joined, Sines.cat(signals)
-
-
-def build_heldout(cfg: Config, count: int) -> tuple[nn.Module, Sines]:
-    """:func:`build_fresh` with the held-out seeds."""
-    return build_fresh(cfg, count, HELDOUT_SEED)
-
-
-def evaluate_heldout(cfg: Config, system: nn.Module, count: int) -> dict:
-    """``system``'s tuned parameters judged on at least ``count`` fresh scenarios
-    (:func:`build_heldout`): ``{"count", "seed", "worst_cost", "mean_cost"}`` (plus
-    ``rcm_draws_rejected`` where the system draws RCMs); with a process group each rank simulates
-    its shard."""
-    import torch
-
-    from torchvm import distributed
-    from torchvm.system import select_scenarios
-    from torchvm.tuning import all_costs
-
-    fresh, signals = build_heldout(cfg, count)
-    with torch.no_grad():
-        for name, p in fresh.tunable.items():
-            p.theta.copy_(system.tunable[name].theta)
-        local = select_scenarios(fresh, distributed.shard(signals.batch)) if distributed.world()[1] > 1 else None
-        costs = all_costs(fresh, signals, build_metric(cfg.metric, fresh), cfg.integrator, local)
-    info = {"count": signals.batch, "seed": cfg.seed + HELDOUT_SEED, "worst_cost": float(costs.max()),
-            "mean_cost": float(costs.mean())}
-    rejected = (getattr(fresh, "build_info", None) or {}).get("rcm_draws_rejected")
-    if rejected is not None:
-        info["rcm_draws_rejected"] = rejected
-    return info
-
-
-def training_system(cfg: Config, doc: Mapping) -> tuple[nn.Module, int]:
-    """The system a run was tuned on, rebuilt from its configuration and its ``tuned_params.json``
-    document: with the robust loop's added pool scenarios (``doc["robust"]["added"]``) joined to the
-    training ones. Returns ``(system, scenario count)``."""
-    system = build_system(cfg.system, cfg.scenarios.count, cfg.seed)
-    added = ((doc.get("robust") or {}).get("added")) or []
-    if not added or not scenario_buffers(system):
-        return system, cfg.scenarios.count + len(added)
-    pool, _ = build_fresh(cfg, cfg.tuner.robust.pool, POOL_SEED)
-    from torchvm.system import select_scenarios
-
-    return join_scenarios([system, select_scenarios(pool, added)]), cfg.scenarios.count + len(added)

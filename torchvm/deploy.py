@@ -65,6 +65,7 @@ from .codegen.expr import Unsupported
 from .codegen.rows import RowTrace, compile_rows, trace_rows
 from .controller import Controller
 from .coordinates import mechanism_state
+from .errors import RunFileError
 from .rigid.dynamics import forward_dynamics, kinetic_energy
 from .system import scenario_buffers, select_scenarios
 
@@ -174,36 +175,48 @@ def robot_interface(target: "str | RobotInterface | None") -> RobotInterface:
     return TARGETS[target]
 
 
-def load_system(path: str | Path, system_name: str | None = None):
+def _one_line(exc: BaseException, limit: int = 400) -> str:
+    """An exception's message on one line (its first), at most ``limit`` characters."""
+    lines = str(exc).strip().splitlines() or [type(exc).__name__]
+    return lines[0][:limit] + ("…" if len(lines[0]) > limit or len(lines) > 1 else "")
+
+
+def load_system(path: str | Path, system_name: str | None = None, *, trust_code: bool = False):
     """The closed loop of a run, rebuilt from its recorded configuration, with the tuned
-    parameters loaded: ``(system, document)``. ``path`` is a run folder or a ``tuned_params.json``.
+    parameters loaded: ``(system, document)``. ``path`` is a run folder or a ``tuned_params.json``;
+    the file is read once (:func:`torchvm.io.read_run`).
 
-    Raises ``FileNotFoundError``/``ValueError`` naming the file and the field at fault (a file of
-    another system than ``system_name``, a missing or non-finite parameter, ...)."""
-    from .config import ConfigError, SystemConfig, build_system
-    from .io import load_tuned_params
+    A run file is data: its ``config.system`` may name a registered system only (a built-in or an
+    installed ``torchvm.systems`` entry point). A dotted path ``package.module:function`` there is
+    imported only with ``trust_code=True``; without it the load is refused, naming the opt-in, and
+    nothing is imported or called (:mod:`torchvm.registry`).
 
-    path = Path(path)
-    file = path / "tuned_params.json" if path.is_dir() else path
-    if not file.is_file():
-        raise FileNotFoundError(f"{file}: no such file (a run folder or its tuned_params.json)")
+    Raises ``FileNotFoundError`` or :class:`~torchvm.errors.RunFileError` (a ``ValueError``) naming
+    the file and the field at fault (a file of another system than ``system_name``, a missing or
+    non-finite parameter, an unregistered factory, ...), :class:`~torchvm.errors.WeightFileError`."""
+    from .config import ConfigError, build_system, recorded_system
+    from .io import load_parameters, read_run
+
+    def refused(exc: ConfigError) -> RunFileError:  # "field: message" -> "FILE: key 'config.field': message"
+        field, _, message = _one_line(exc).partition(": ")
+        return RunFileError(f"{file}: key '{'config' if field == 'config' else 'config.' + field}': {message}")
+
+    file, doc = read_run(path)
     try:
-        doc = json.loads(file.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{file}: not valid JSON ({exc})") from None
-    config = doc.get("config") if isinstance(doc, dict) else None
-    if not isinstance(config, dict) or not isinstance(config.get("system"), dict) or "name" not in config["system"]:
-        raise ValueError(f"{file}: missing key 'config.system.name' (the run's system configuration)")
-    params = {k: v for k, v in config["system"].items() if k != "name"}
-    name = config["system"]["name"]
-    if system_name is not None and name != system_name:
-        raise ValueError(f"{file}: key 'config.system.name' is {name!r}, expected a run of {system_name!r}")
-    count = (config.get("scenarios") or {}).get("count")
-    try:
-        system = build_system(SystemConfig(name, params), count, int(config.get("seed", 0)))
+        system_config, count, seed = recorded_system(doc.get("config"), trusted=trust_code)
     except ConfigError as exc:
-        raise ValueError(f"{file}: config: {exc}") from None
-    load_tuned_params(file, system)
+        raise refused(exc) from None
+    if system_name is not None and doc["config"]["system"]["name"] != system_name:
+        raise RunFileError(f"{file}: key 'config.system.name' is {doc['config']['system']['name']!r}, "
+                           f"expected a run of {system_name!r}")
+    try:
+        system = build_system(system_config, count, seed)
+    except ConfigError as exc:
+        raise refused(exc) from None
+    except Exception as exc:  # noqa: BLE001 - a factory failing on the file's parameters is a bad file
+        raise RunFileError(f"{file}: key 'config.system': {system_config.name!r} cannot be built from the recorded "
+                           f"parameters ({type(exc).__name__}: {_one_line(exc)})") from None
+    load_parameters(file, doc, system)
     return system, doc
 
 
@@ -263,32 +276,37 @@ class ControllerRuntime:
     # ----------------------------------------------------------------------------- building
     @classmethod
     def from_run(cls, path: str | Path, target: "str | RobotInterface | None" = None, *, robot: str | None = None,
-                 system: str | None = None, scenario: int = 0, **options) -> "ControllerRuntime":
+                 system: str | None = None, scenario: int = 0, trust_code: bool = False,
+                 **options) -> "ControllerRuntime":
         """The runtime of a tuned run (folder or ``tuned_params.json``) on ``target`` (required: a
         name in :data:`TARGETS` or a :class:`RobotInterface`).
 
         ``robot``: the name of the robot being controlled; it must be the system's robot model
         (``runtime.robot.name``). ``system``: the expected system name. ``scenario``: for a system
-        with per-scenario data (e.g. one RCM per scenario), which scenario's setup to deploy.
-        ``options`` go to the constructor (max_energy, compiled)."""
+        with per-scenario data (e.g. one RCM per scenario), which scenario's setup to deploy (0 for
+        a system without per-scenario data). ``trust_code``: see :func:`load_system` (a run naming
+        an unregistered factory is refused without it). ``options`` go to the constructor
+        (max_energy, compiled)."""
         interface = robot_interface(target)
-        loop, doc = load_system(path, system)
+        if isinstance(scenario, bool) or not isinstance(scenario, int):
+            raise ValueError(f"scenario: must be an integer, got {scenario!r}")
+        loop, doc = load_system(path, system, trust_code=trust_code)
         if not isinstance(loop, ClosedLoop):
             raise ValueError(f"{path}: the system {type(loop).__name__} is not a ClosedLoop (no controller to deploy)")
         rows = scenario_buffers(loop)
+        count = next(iter(rows.values())).shape[0] if rows else 1
+        if not 0 <= scenario < count:
+            raise ValueError(f"scenario: must be in [0, {count}) for this system"
+                             f"{'' if rows else ' (it holds no per-scenario data)'}, got {scenario}")
         if rows:
-            count = next(iter(rows.values())).shape[0]
-            if not 0 <= scenario < count:
-                raise ValueError(f"scenario: must be in [0, {count}) for this system, got {scenario}")
             loop = select_scenarios(loop, [scenario])
         if robot is not None and robot != loop.robot.name:
             raise ValueError(f"robot: the run's controller is for {loop.robot.name!r}, not {robot!r}")
+        qc0 = loop.qc0.reshape(-1, loop.n_c)[0] if loop.n_c else None
         try:
-            interface.check(loop.robot)
+            runtime = cls(loop.controller, interface, qc0=qc0, **options)
         except ValueError as exc:
             raise ValueError(f"{path}: {exc}") from None
-        qc0 = loop.qc0.reshape(-1, loop.n_c)[0] if loop.n_c else None
-        runtime = cls(loop.controller, interface, qc0=qc0, **options)
         runtime.q0 = loop.q0.reshape(-1, loop.n_r)[0].clone()
         runtime.run = {"path": str(path), "system": doc["config"]["system"]["name"], "scenario": scenario}
         return runtime

@@ -1,10 +1,10 @@
 """Errors shared across layers: the rollouts' divergence (below both the eager and the fast rollout, so
-neither imports the other for it), an unusable checkpoint and a weights file that does not match its
-digest."""
+neither imports the other for it), an unusable checkpoint, a weights file that does not match its
+digest and a run file that cannot be loaded."""
 
 from __future__ import annotations
 
-__all__ = ["DivergenceError", "CheckpointError", "WeightFileError"]
+__all__ = ["DivergenceError", "CheckpointError", "WeightFileError", "RunFileError"]
 
 
 class DivergenceError(RuntimeError):
@@ -38,3 +38,8 @@ class WeightFileError(ValueError):
     """The weights file of a tuned run (network weights of learned elements, beside its
     ``tuned_params.json``) is missing, unreadable, or does not match the SHA-256 digest the JSON
     records: it is refused. The message names the file and the digests."""
+
+
+class RunFileError(ValueError):
+    """A run file (``tuned_params.json``) that cannot be loaded: not UTF-8, not JSON, or a key of
+    the wrong type, shape or value. The message starts with the file and names the key."""

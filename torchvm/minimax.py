@@ -214,6 +214,8 @@ def certificate(J: Tensor, G: Tensor, gp: Tensor, x: Tensor, lo: Tensor, hi: Ten
     """The stationarity certificate at one point (module docstring): ``J`` (B,), ``G`` (B, P),
     penalty gradient ``gp`` (P,), the point ``x`` (P,) and its hard bounds ``lo``, ``hi`` (P,)."""
     Jn, Gn, g0 = J.double().cpu().numpy(), G.double().cpu().numpy(), gp.double().cpu().numpy()
+    if not (np.isfinite(Jn).all() and np.isfinite(Gn).all() and np.isfinite(g0).all()) or not len(Jn):
+        return Certificate(math.inf, [], [])  # no certificate at a point with non-finite costs or gradients
     at_lo, at_hi = _bound_mask(x.double().cpu().numpy(), lo.double().cpu().numpy(), hi.double().cpu().numpy())
     i_top = int(Jn.argmax())
     norms = np.linalg.norm(Gn, axis=1)
@@ -286,6 +288,28 @@ class Start:
         return cls(**{k: v for k, v in d.items() if k != "certificate"}, certificate=Certificate(**d["certificate"]))
 
 
+def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``A⁻¹ b``; ``ArithmeticError`` where ``A`` is singular or the result is not finite (the
+    solver then restarts its curvature, in both modes)."""
+    try:
+        x = np.linalg.solve(A, b)
+    except np.linalg.LinAlgError as exc:
+        raise ArithmeticError(f"singular limited-memory matrix ({exc})") from None
+    if not np.all(np.isfinite(x)):
+        raise ArithmeticError("limited-memory matrix not finite")
+    return x
+
+
+def _rank(phi: float) -> float:
+    """φ for ranking starts: a non-finite φ (NaN included, which never compares lower) as +∞."""
+    return phi if math.isfinite(phi) else math.inf
+
+
+def _finite(J: Tensor, G: Tensor) -> bool:
+    """Whether a point's costs and gradients are all finite (else it counts as diverged)."""
+    return bool(torch.isfinite(J).all()) and bool(torch.isfinite(G).all())
+
+
 def powell_damped(d, y, Bd):
     """Powell's damping of a BFGS pair: ``(y', sᵀy', sᵀBs)`` with ``y' = θy + (1 − θ)Bs`` where
     ``sᵀy < 0.2 sᵀBs`` (so ``sᵀy' = 0.2 sᵀBs > 0`` and the update stays positive definite), else ``y``;
@@ -325,18 +349,22 @@ class MinimaxSQP:
         """Evaluate the starts ``X0`` (N, P) (clipped into the hard bounds is an error: they must lie
         inside) and certify them; a start that is already stationary is ``converged`` at once."""
         X0 = X0.double()
+        if X0.ndim != 2 or X0.shape[0] == 0 or X0.shape[1] != len(self.lo):
+            raise ValueError(f"starts: expected start points of shape (N >= 1, {len(self.lo)}), got {tuple(X0.shape)}")
         outside = (X0 < self.lo) | (X0 > self.hi)
         if bool(outside.any()):
             n, j = (int(v) for v in outside.nonzero()[0])
             raise ValueError(f"tuner.bounds: start {n} has θ[{j}] = {float(X0[n, j]):.6g} outside "
                              f"[{float(self.lo[j]):.6g}, {float(self.hi[j]):.6g}]")
         J, G = evaluate(X0)
+        if J.ndim != 2 or J.shape[1] == 0:
+            raise ValueError(f"scenarios: the min–max needs at least one scenario, the costs have shape {tuple(J.shape)}")
         P = X0.shape[1]
         self.starts = []
         for n in range(X0.shape[0]):
-            finite = bool(torch.isfinite(J[n]).all())
+            finite = _finite(J[n], G[n])
             cert = self._certify(X0[n], J[n], G[n]) if finite else Certificate(math.inf, [], [])
-            s = Start(X0[n].clone(), J[n].clone(), G[n].clone(), self._objective(X0[n], J[n]),
+            s = Start(X0[n].clone(), J[n].clone(), G[n].clone(), self._objective(X0[n], J[n]) if finite else math.inf,
                       self._fresh_curvature(P), self.settings.radius, cert)
             if not finite:
                 s.status = "diverged"
@@ -381,6 +409,10 @@ class MinimaxSQP:
         for n, s in enumerate(self.starts):
             if s.status in ("failed", "diverged"):
                 continue
+            if not _finite(J[n], G[n]):
+                s.J, s.G, s.phi = J[n].clone(), G[n].clone(), math.inf
+                s.certificate, s.status = Certificate(math.inf, [], []), "diverged"
+                continue
             s.J, s.G, s.phi = J[n].clone(), G[n].clone(), self._objective(s.x, J[n])
             s.certificate = self._certify(s.x, s.J, s.G)
             s.status = "converged" if s.certificate.measure <= self.settings.tolerance else "running"
@@ -421,13 +453,24 @@ class MinimaxSQP:
             rows += [np.hstack([np.zeros((L, P + 1)), -np.eye(L)]), np.hstack([pick, np.zeros((L, 1)), -np.eye(L)])]
             rhs += [np.zeros(L), self.penalty.upper.numpy()[limited] - x[limited]]
         v, z = _solve_qp(Q, q, np.vstack(rows), np.concatenate(rhs))
-        d = np.clip(v[:P], -lower, upper)
-        at_lo, at_hi = _bound_mask(x + d, self.lo.numpy(), self.hi.numpy())
-        d = np.where(at_lo, self.lo.numpy() - x, np.where(at_hi, self.hi.numpy() - x, d))
-        lam = np.maximum(z[:B], 0.0)
-        lam = lam / lam.sum() if lam.sum() > 0 else np.eye(B)[int(J.argmax())]
+        return self._finish(s, np.clip(v[:P], -lower, upper), z[:B])
+
+    def _quadratic(self, s: Start, d: np.ndarray) -> float:
+        """``½ dᵀBd`` of the start's quasi-Newton matrix."""
+        return 0.5 * d @ s.H.numpy() @ d
+
+    def _finish(self, s: Start, d: np.ndarray, lam: np.ndarray) -> tuple[Tensor, np.ndarray, float]:
+        """A QP's step ``d`` snapped onto the hard bounds it reaches, its multipliers ``lam`` made a
+        convex combination (the top scenario alone if they vanish), and the decrease the model
+        predicts for it (the linearised max, the exact penalty and ``½ dᵀBd``)."""
+        x, J, G = s.x.numpy(), s.J.numpy(), s.G.numpy()
+        lo, hi = self.lo.numpy(), self.hi.numpy()
+        at_lo, at_hi = _bound_mask(x + d, lo, hi)
+        d = np.where(at_lo, lo - x, np.where(at_hi, hi - x, d))
+        lam = np.maximum(lam, 0.0)
+        lam = lam / lam.sum() if lam.sum() > 0 else np.eye(len(J))[int(J.argmax())]
         step = torch.from_numpy(d)
-        model = (J + G @ d).max() + float(self.penalty(s.x + step)[0]) + 0.5 * d @ H @ d
+        model = (J + G @ d).max() + float(self.penalty(s.x + step)[0]) + self._quadratic(s, d)
         return step, lam, float(s.phi - model)
 
     def _bfgs(self, s: Start, d: Tensor, y: Tensor) -> None:
@@ -476,7 +519,8 @@ class MinimaxSQP:
         for k, n in enumerate(running):
             s = self.starts[n]
             d, lam, predicted = steps[n]
-            phi_t = self._objective(trial[k], Jt[k])
+            # a trial with a non-finite cost or gradient is a diverged point: rejected, no curvature
+            phi_t = self._objective(trial[k], Jt[k]) if _finite(Jt[k], Gt[k]) else math.inf
             actual = s.phi - phi_t
             ratio = actual / predicted if predicted > 0 else (1.0 if actual >= 0 else -1.0)
             if not math.isfinite(phi_t):
@@ -514,15 +558,15 @@ class MinimaxSQP:
         return records
 
     def best(self) -> int:
-        """Index of the start with the lowest objective φ."""
-        return min(range(len(self.starts)), key=lambda n: self.starts[n].phi)
+        """Index of the start with the lowest objective φ (a non-finite φ, NaN included, ranks as +∞)."""
+        return min(range(len(self.starts)), key=lambda n: _rank(self.starts[n].phi))
 
     def halve(self) -> list[int]:
         """Stop the worse half (by φ) of the running starts (status ``"pruned"``); returns them.
         A converged start with a lower φ counts as one of the kept ones."""
         running = [n for n, s in enumerate(self.starts) if s.status == "running"]
         live = sorted(running + [n for n, s in enumerate(self.starts) if s.status == "converged"],
-                      key=lambda n: self.starts[n].phi)
+                      key=lambda n: _rank(self.starts[n].phi))
         keep = set(live[: -(-len(live) // 2)])
         pruned = [n for n in running if n not in keep]
         for n in pruned:
@@ -602,7 +646,7 @@ class LimitedMemorySQP(MinimaxSQP):
         W, inner, sigma = cls._compact(memory)
         if not W.shape[1]:
             return sigma * d
-        return sigma * d - W @ np.linalg.solve(inner, W.T @ d)
+        return sigma * d - W @ _solve(inner, W.T @ d)
 
     @classmethod
     def _solver_of(cls, memory: dict, diagonal: np.ndarray):
@@ -618,7 +662,7 @@ class LimitedMemorySQP(MinimaxSQP):
 
         def solve(v):
             lv = v / (lam if v.ndim == 1 else lam[:, None])
-            return lv + LW @ np.linalg.solve(core, W.T @ lv)
+            return lv + LW @ _solve(core, W.T @ lv)
 
         return solve
 
@@ -683,21 +727,22 @@ class LimitedMemorySQP(MinimaxSQP):
                     high, d, y = mu, d_mu, y_mu
                 else:
                     low = mu
-        d = np.clip(d, lo - x, hi - x)
-        at_lo, at_hi = _bound_mask(x + d, lo, hi)
-        d = np.where(at_lo, lo - x, np.where(at_hi, hi - x, d))
-        lam = y[:B]
-        lam = lam / lam.sum() if lam.sum() > 0 else np.eye(B)[int(J.argmax())]
-        step = torch.from_numpy(d)
-        model = (J + G @ d).max() + float(self.penalty(s.x + step)[0]) + 0.5 * d @ self._apply(s.memory, d)
-        return step, lam, float(s.phi - model)
+        return self._finish(s, np.clip(d, lo - x, hi - x), y[:B])
+
+    def _quadratic(self, s: Start, d: np.ndarray) -> float:
+        return 0.5 * d @ self._apply(s.memory, d)
 
     def _bfgs(self, s: Start, d: Tensor, y: Tensor) -> None:
         """Damped (Powell) limited-memory update with the pair ``(d, y)``: ``σ = sᵀy / sᵀs`` of the newest
         pair (as the first pair sets the dense mode's scale), the oldest pair dropped past
         ``memory``."""
         dn, yn = d.numpy(), y.numpy()
-        damped = powell_damped(dn, yn, self._apply(s.memory, dn))
+        try:
+            Bd = self._apply(s.memory, dn)
+        except ArithmeticError:  # a singular compact form: the pairs restart (as after a QP failure)
+            self._restart_curvature(s)
+            Bd = self._apply(s.memory, dn)
+        damped = powell_damped(dn, yn, Bd)
         if damped is None:
             return
         yn, sy, _ = damped
@@ -728,9 +773,11 @@ def minimize_max(fun: Callable[[Tensor], Tensor], x0: Tensor, *, upper: Tensor |
     def evaluate(X: Tensor) -> tuple[Tensor, Tensor]:
         J, G = [], []
         for x in X:
-            jac = torch.autograd.functional.jacobian(fun, x.detach())
-            J.append(fun(x.detach()).detach())
-            G.append(jac)
+            j = fun(x.detach()).detach()
+            if j.ndim != 1 or j.numel() == 0:
+                raise ValueError(f"fun: must return the costs (B,) with B >= 1, got shape {tuple(j.shape)}")
+            J.append(j)
+            G.append(torch.autograd.functional.jacobian(fun, x.detach()))
         return torch.stack(J).double(), torch.stack(G).double()
 
     solver = minimax_solver(SoftLimits(inf if upper is None else upper.double(), weight),

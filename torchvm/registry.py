@@ -5,9 +5,19 @@ A name resolves, in this order, to
 1. a built-in entry of :data:`SYSTEMS` / :data:`SCENARIOS` (or one added with :func:`register`),
 2. an installed package's entry point in the group ``torchvm.systems`` / ``torchvm.scenarios``
    (``[project.entry-points."torchvm.systems"] my_robot = "my_pkg.systems:my_robot"``),
-3. a dotted path ``"package.module:attribute"``, imported on demand,
+3. a dotted path ``"package.module:attribute"``, imported on demand — **only with the caller's
+   explicit opt-in** (``trust_code=True``),
 
 so a user's own system joins ``train.py`` without editing torchvm.
+
+**A run folder is data, not code.** A ``tuned_params.json`` records its configuration, and
+rebuilding its system must never import or call something the file names: a colleague's run or
+one downloaded with a paper would otherwise run its author's code. So a dotted path resolves
+only where the caller says it trusts it: ``trust_code=True`` of :func:`torchvm.deploy.load_system`,
+``ControllerRuntime.from_run`` and :func:`torchvm.export.export_run`, ``--trust-code`` of
+``python -m torchvm.export``, and in ``train.py`` a dotted path typed on the command line (or
+``trust_code=true`` typed there). Built-in names and installed entry points are registered
+code and always resolve.
 
 Protocols: a **system factory** is called with the ``system`` config's parameters as keyword
 arguments, plus ``scenario_count`` and ``seed`` (the run's) if its signature takes them (for
@@ -36,15 +46,26 @@ def register(kind: str, name: str, factory: Callable) -> None:
     _TABLES[kind][0][name] = factory
 
 
-def resolve(kind: str, name: str, field: str) -> Callable:
-    """The factory called ``name``; raises ``LookupError`` whose message starts with ``field``."""
+def resolve(kind: str, name: object, field: str, trust_code: bool = False) -> Callable:
+    """The factory called ``name``; raises ``LookupError`` whose message starts with ``field``.
+
+    A dotted path is imported only with ``trust_code=True`` (module docstring); without it, the
+    error names the opt-in and nothing is imported."""
     table, group = _TABLES[kind]
+    if not isinstance(name, str) or not name:
+        raise LookupError(f"{field}: must be a non-empty string (a registered name or 'package.module:function'), "
+                          f"got {name!r}")
     if name in table:
         return table[name]
     for ep in entry_points(group=group):
         if ep.name == name:
             return ep.load()
     if ":" in name:
+        if not trust_code:
+            raise LookupError(
+                f"{field}: {name!r} is a dotted path to code outside the registry; it is not imported unless the "
+                f"caller trusts it: pass trust_code=True (python -m torchvm.export --trust-code; train.py: name it on "
+                f"the command line, or add trust_code=true there), or register it as a {group!r} entry point")
         module, _, attribute = name.partition(":")
         try:
             obj = importlib.import_module(module)

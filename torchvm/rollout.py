@@ -16,7 +16,7 @@ the end: a non-finite entry, or one whose magnitude exceeds ``bound``, raises
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
 import torch
@@ -264,10 +264,12 @@ def parameter_sweep(
     return torch.stack(rows)
 
 
-def tunable_vector(system: nn.Module) -> Tensor:
-    """The tunable θ of ``system`` flattened into one vector ``(P,)`` (float64, detached), in the
-    order of ``system.tunable`` (a per-axis parameter contributes its ``d`` entries)."""
-    return torch.cat([p.theta.detach().reshape(-1).to(torch.float64) for p in system.tunable.values()])
+def tunable_vector(system: nn.Module | Mapping[str, nn.Module]) -> Tensor:
+    """The tunable θ of ``system`` (or of its ``tunable`` mapping) flattened into one vector ``(P,)``
+    (float64, detached), in the order of ``system.tunable`` (a per-axis parameter contributes its
+    ``d`` entries)."""
+    tunable = system.tunable if hasattr(system, "tunable") else system
+    return torch.cat([p.theta.detach().reshape(-1).to(torch.float64) for p in tunable.values()])
 
 
 def tunable_split(system: nn.Module, X: Tensor) -> dict[str, Tensor]:
@@ -311,8 +313,10 @@ def scenario_gradients(system: nn.Module, signals: Sines, metric: Metric, integr
     X = X.detach().to(torch.float64)
     N, B, names = X.shape[0], signals.batch, list(system.tunable)
     func = ClosedLoopODE(system, signals, metric, integrator.bound)
+    if N == 0 or B == 0:  # nothing to simulate: empty results of the right shapes
+        return X.new_zeros(N, B), X.new_zeros(N, B, X.shape[1])
     z0 = func.initial()
-    if integrator.fast and N > 0:
+    if integrator.fast:
         rows = fast.parameter_rows(system, tunable_split(system, X)).repeat_interleave(B, 0).requires_grad_(True)
         z = fast.final_state(system, signals.repeat(N), metric, integrator, z0.repeat(N, 1), thetas=rows, repeats=N)
         if z is not None:

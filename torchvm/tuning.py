@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import hashlib
 import io
 import math
 import os
@@ -76,7 +77,7 @@ __all__ = [
     "write_history_csv",
 ]
 
-CHECKPOINT_VERSION = 2
+CHECKPOINT_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -354,24 +355,29 @@ def regulariser(tunable: Mapping[str, PositiveParameter | WeightParameter], sett
     tensors' entries (``settings.weight_decay``; none if it is 0 or there are no weights). ``centre``
     (P,): the θ the decay pulls towards (default: the current θ)."""
     limits = soft_limits(tunable, settings.limits, settings.limit_weight)
-    mask = torch.cat([torch.full((p.theta.numel(),), is_weight(p)) for p in tunable.values()])
+    mask = weight_mask(tunable)
     if settings.weight_decay == 0 or not bool(mask.any()):
         return limits
-    centre = tunable_vector_of(tunable) if centre is None else centre.to(torch.float64)
+    centre = tunable_vector(tunable) if centre is None else centre.to(torch.float64)
     return SoftLimits(limits.upper, limits.weight, settings.weight_decay * mask.to(torch.float64), centre)
 
 
-def tunable_vector_of(tunable: Mapping[str, PositiveParameter | WeightParameter]) -> Tensor:
-    """``(P,)``: the θ of the entries of ``tunable`` flattened (float64, detached)."""
-    return torch.cat([p.theta.detach().reshape(-1).to(torch.float64) for p in tunable.values()])
+def weight_mask(tunable: Mapping[str, PositiveParameter | WeightParameter]) -> Tensor:
+    """``(P,)`` bool in :func:`~torchvm.rollout.tunable_vector` order: the entries of weight tensors."""
+    return torch.cat([torch.full((p.theta.numel(),), is_weight(p)) for p in tunable.values()])
+
+
+def penalty_of(penalty: SoftLimits, tunable: Mapping[str, PositiveParameter | WeightParameter]) -> Tensor:
+    """``penalty`` at the current θ of ``tunable`` (scalar, differentiable in θ)."""
+    theta = torch.cat([p.theta.reshape(-1) for p in tunable.values()])
+    return penalty(theta)[0].to(theta.dtype)
 
 
 def soft_limit_penalty(tunable: Mapping[str, PositiveParameter], limits: Mapping[str, float], weight: float) -> Tensor:
     """``weight · Σ_p max(0, θ_p − ln(limit_p / scale_p))²`` over the limited parameters (scalar,
     differentiable in θ): the paper's regulariser (eq. regularization), quadratic in how far
     ``ln value`` exceeds ``ln limit``."""
-    theta = torch.cat([p.theta.reshape(-1) for p in tunable.values()])
-    return soft_limits(tunable, limits, weight)(theta)[0].to(theta.dtype)
+    return penalty_of(soft_limits(tunable, limits, weight), tunable)
 
 
 def hard_bounds(tunable: Mapping[str, PositiveParameter], bounds: Mapping[str, tuple[float, float]]) -> tuple[Tensor, Tensor]:
@@ -385,10 +391,10 @@ def start_points(tunable: Mapping[str, PositiveParameter], settings: TunerSettin
     hard bounds if it has both; else in the ``start_decades`` decades below its soft limit (or its upper
     bound); else in the ``start_decades`` decades centred on its configured value (clipped into bounds).
     Weight tensors keep their configured values in every start."""
-    x0 = tunable_vector_of(tunable)
+    x0 = tunable_vector(tunable)
     if settings.starts == 1:
         return x0[None]
-    weights = torch.cat([torch.full((p.theta.numel(),), is_weight(p)) for p in tunable.values()])
+    weights = weight_mask(tunable)
     lo, hi = hard_bounds(tunable, settings.bounds)
     upper = torch.minimum(_entry_vector(tunable, settings.limits, math.inf), hi)
     span = settings.start_decades * math.log(10.0)
@@ -529,10 +535,18 @@ class _State:
     stale: int = 0  # consecutive adversary searches that did not grow the worst case
     solver: list[dict] | None = None  # the SQP's starts (``Start.to_dict``) once it has begun
     pool_added: list[int] = field(default_factory=list)  # the robust loop's pool scenarios in the training set
+    #: the hard max of the costs and its scenario at the SQP's points (keyed by :func:`_point_key`; kept
+    #: for the starts' current points): with the log-sum-exp max the solver's own values are the smooth ones
+    hard: dict[str, tuple[float, int]] = field(default_factory=dict)
 
 
 _STATE_FIELDS = ("round", "phase_step", "step", "history", "done", "stop_reason", "elapsed", "stale", "solver",
-                 "pool_added")
+                 "pool_added", "hard")
+
+
+def _point_key(x: Tensor) -> str:
+    """A point's key in ``_State.hard``: the SHA-256 of its float64 bytes."""
+    return hashlib.sha256(x.detach().to(torch.float64).contiguous().numpy().tobytes()).hexdigest()
 
 
 def _values(tunable: Mapping[str, PositiveParameter | WeightParameter], thetas: Mapping[str, Tensor]) -> dict[str, float | str]:
@@ -550,7 +564,7 @@ def _values(tunable: Mapping[str, PositiveParameter | WeightParameter], thetas: 
 
 def _load_checkpoint(path: Path, system: nn.Module, opt: torch.optim.Optimizer, fingerprint) -> _State:
     try:
-        ck = torch.load(path, weights_only=False)
+        ck = torch.load(path, weights_only=True)  # data only: a checkpoint never runs code
     except Exception as exc:  # noqa: BLE001 - any unreadable file
         raise CheckpointError(f"{path}: cannot read checkpoint ({type(exc).__name__}: {exc})") from exc
     if not isinstance(ck, dict) or ck.get("version") != CHECKPOINT_VERSION:
@@ -595,18 +609,7 @@ class _Run:
     base: tuple[nn.Module, Sines] | None = None  # the caller's system and scenarios (before any pool rows)
     _local: nn.Module | None = None
     _solver: MinimaxSQP | None = None
-    _hard: dict = field(default_factory=dict)  # hard max of the costs at the points the SQP saw (logsumexp runs)
     centre: Tensor | None = None  # θ at the configured start: where the weight decay pulls
-
-    def decay(self) -> Tensor:
-        """``½ γ ‖θ_w − centre_w‖²`` over the weight tensors (differentiable; Adam)."""
-        total, offset = 0.0, 0
-        for p in self.system.tunable.values():
-            n = p.theta.numel()
-            if is_weight(p):
-                total = total + ((p.theta.reshape(-1) - self.centre[offset : offset + n].to(p.theta)) ** 2).sum()
-            offset += n
-        return 0.5 * self.settings.weight_decay * total
 
     def elapsed(self) -> float:
         return time.perf_counter() - self.t_start
@@ -616,6 +619,8 @@ class _Run:
         st = self.state
         if self._solver is not None and self._solver.starts:
             st.solver = [start.to_dict() for start in self._solver.starts]
+            current = {_point_key(start.x) for start in self._solver.starts}
+            st.hard = {k: v for k, v in st.hard.items() if k in current}
         if self.checkpoint_path is None or not distributed.is_writer():
             return
         st.elapsed = self.elapsed()
@@ -666,9 +671,7 @@ class _Run:
             except DivergenceError as e:
                 raise self.diverged(e, f"controller step {st.step}, round {st.round}") from None
             worst = costs.detach().max()
-            penalty = soft_limit_penalty(self.system.tunable, s.limits, s.limit_weight)
-            if s.weight_decay:
-                penalty = penalty + self.decay()
+            penalty = penalty_of(regulariser(self.system.tunable, s, self.centre), self.system.tunable)
             smooth = worst_case(costs, s.max, s.temperature)
             loss = smooth + penalty
             self.row("controller", worst_cost=float(worst), worst_scenario=int(costs.detach().argmax()),
@@ -713,7 +716,7 @@ class _Run:
             J = torch.cat(distributed.gather(J.T.contiguous(), B)).T
             G = torch.cat(distributed.gather(G.transpose(0, 1).contiguous(), B)).transpose(0, 1)
         for x, j in zip(X, J):
-            self._hard[x.numpy().tobytes()] = (float(j.max()), int(j.argmax()))
+            self.state.hard[_point_key(x)] = (float(j.max()), int(j.argmax()))
         if self.settings.max == "logsumexp":
             T = self.settings.temperature
             weights = torch.softmax(J / T, 1)
@@ -747,7 +750,7 @@ class _Run:
         return self._solver
 
     def sqp_row(self, n: int, start: Start, record: Mapping | None = None) -> None:
-        worst, scenario = self._hard.get(start.x.numpy().tobytes(), (float(start.J.max()), int(start.J.argmax())))
+        worst, scenario = self.state.hard.get(_point_key(start.x), (float(start.J.max()), int(start.J.argmax())))
         cert = start.certificate
         self.row("controller", tunable_split(self.system, start.x), start=n, worst_cost=worst, worst_scenario=scenario,
                  penalty=start.phi - float(start.J.max()), loss=start.phi, stationarity=cert.measure,
@@ -812,7 +815,7 @@ class _Run:
         cert = {"measure": m, "tolerance": tol, "converged": best.status == "converged" or m <= tol,
                 "active": best.certificate.active, "multipliers": best.certificate.multipliers, "start": n,
                 "iterations": best.iterations}
-        starts = [{"start": k, "objective": start.phi, "worst_cost": self._hard.get(start.x.numpy().tobytes(), (float(start.J.max()),))[0],
+        starts = [{"start": k, "objective": start.phi, "worst_cost": self.state.hard.get(_point_key(start.x), (float(start.J.max()),))[0],
                    "status": start.status, "iterations": start.iterations, "stationarity": start.certificate.measure}
                   for k, start in enumerate(sqp.starts)]
         return reasons.get(best.status, best.status) + where, cert, starts

@@ -20,7 +20,10 @@ ranks compile it once; a compile writes a temporary file and renames it.
 
 Every failure — no compiler, a cache that cannot be written or is not private, a library that
 cannot be loaded (a ``noexec`` mount) — raises :class:`BuildError` with a one-line reason; the
-callers then run the eager code and say so in one line (:func:`notice`).
+callers then run the eager code and say so in one line (:func:`notice`). A library's build records
+its SHA-256 beside it (``<name>.so.sha256``): a cached library that does not match it (truncated by
+a crash or a full disk) or cannot be loaded is built again, once, before that. The
+cache's folders are created race-free: processes starting together each create what is missing.
 """
 
 from __future__ import annotations
@@ -90,13 +93,13 @@ def _private_dir() -> Path:
     while not p.exists() and p != p.parent:
         missing.append(p)
         p = p.parent
-    try:
-        for q in reversed(missing):
+    for q in reversed(missing):
+        try:
             q.mkdir(mode=0o700)
-    except FileExistsError:
-        pass
-    except OSError as exc:
-        raise BuildError(f"cannot create the kernel cache {d} ({exc.strerror or exc}); set TORCHVM_CACHE to a writable folder") from None
+        except FileExistsError:  # another process made it in the meantime: go on with the next level
+            pass
+        except OSError as exc:
+            raise BuildError(f"cannot create the kernel cache {d} ({exc.strerror or exc}); set TORCHVM_CACHE to a writable folder") from None
     if not d.is_dir():
         raise BuildError(f"the kernel cache {d} is not a folder; set TORCHVM_CACHE")
     _check_private(d.parent, "parent")
@@ -320,34 +323,78 @@ def library_path(source: str, tgt: Target) -> Path:
     return cache_dir() / f"{key}.so"
 
 
+def _digest_path(path: Path) -> Path:
+    return path.with_name(path.name + ".sha256")
+
+
+def _damage(path: Path) -> str | None:
+    """Why the cached library ``path`` is not the one its build recorded (its SHA-256 beside it), or
+    ``None``: a library truncated by a crash or a full disk is never handed to the dynamic loader
+    (which can die of a bus error on a short file instead of failing)."""
+    try:
+        recorded = _digest_path(path).read_text().strip()
+    except OSError:
+        return "it has no recorded SHA-256 (an older torchvm built it, or its build was cut short)"
+    try:
+        actual = hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError as exc:
+        return f"it cannot be read ({exc.strerror or exc})"
+    return None if actual == recorded else "it does not match the SHA-256 of its build (truncated or changed)"
+
+
+def _compile(source: str, tgt: Target, path: Path, folder: Path, announce: str | None) -> None:
+    """Compile ``source`` into ``path`` (a temporary file, then renamed) and record its SHA-256
+    beside it; the caller holds the lock."""
+    if announce:
+        notice(announce)
+    with tempfile.TemporaryDirectory(dir=folder) as tmp:
+        src, out = Path(tmp) / "kernel.cpp", Path(tmp) / "kernel.so"
+        src.write_text(source)
+        p = _run([tgt.compiler, *tgt.flags, "-o", str(out), str(src), *tgt.libs])
+        if p.returncode != 0:
+            log = path.with_suffix(".log")
+            log.write_text(p.stderr)
+            first = next((line for line in p.stderr.splitlines() if "error" in line), p.stderr.strip()[:200])
+            raise BuildError(f"{Path(tgt.compiler).name} failed on a generated kernel ({first.strip()}; full log: {log})")
+        os.chmod(out, 0o700)
+        digest = Path(tmp) / "kernel.sha256"
+        digest.write_text(hashlib.sha256(out.read_bytes()).hexdigest() + "\n")
+        os.replace(digest, _digest_path(path))
+        os.replace(out, path)
+
+
 def build(source: str, announce: str | None = None) -> ctypes.CDLL:
     """The loaded library of ``source``, compiled on a cache miss (then ``announce``, if given,
-    is printed as one line before compiling). Raises :class:`BuildError`."""
+    is printed as one line before compiling). A cached library that does not match the SHA-256 its
+    build recorded, or that cannot be loaded, is built again, once (said in one line); one that
+    this call built and that still cannot be loaded is a :class:`BuildError` (a ``noexec`` mount).
+    Raises :class:`BuildError`."""
     tgt = target()
     path = library_path(source, tgt)
     lib = _LOADED.get(str(path))
     if lib is not None:
         return lib
     folder = _private_dir()
-    with filelock.FileLock(str(path.with_suffix(".lock"))):
-        if not path.exists():
-            if announce:
-                notice(announce)
-            with tempfile.TemporaryDirectory(dir=folder) as tmp:
-                src, out = Path(tmp) / "kernel.cpp", Path(tmp) / "kernel.so"
-                src.write_text(source)
-                p = _run([tgt.compiler, *tgt.flags, "-o", str(out), str(src), *tgt.libs])
-                if p.returncode != 0:
-                    log = path.with_suffix(".log")
-                    log.write_text(p.stderr)
-                    first = next((line for line in p.stderr.splitlines() if "error" in line), p.stderr.strip()[:200])
-                    raise BuildError(f"{Path(tgt.compiler).name} failed on a generated kernel ({first.strip()}; full log: {log})")
-                os.chmod(out, 0o700)
-                os.replace(out, path)
-    _check_private(path, "file")
-    try:
-        lib = ctypes.CDLL(str(path))
-    except OSError as exc:
-        raise BuildError(f"cannot load the compiled kernel {path} ({exc}); a noexec mount? set TORCHVM_CACHE") from None
+    lock = filelock.FileLock(str(path.with_suffix(".lock")))
+    for attempt in range(2):
+        built = False
+        with lock:
+            damage = _damage(path) if path.exists() else None
+            if damage:
+                notice(f"the cached kernel {path.name} is not used: {damage}; building it again")
+                path.unlink()
+            if not path.exists():
+                _compile(source, tgt, path, folder, announce)
+                built = True
+        _check_private(path, "file")
+        try:
+            lib = ctypes.CDLL(str(path))
+            break
+        except OSError as exc:
+            if built or attempt:
+                raise BuildError(f"cannot load the compiled kernel {path} ({exc}); a noexec mount? set TORCHVM_CACHE") from None
+            notice(f"the cached kernel {path.name} cannot be loaded ({str(exc).splitlines()[0][:120]}); building it again")
+            with lock:
+                path.unlink(missing_ok=True)
     _LOADED[str(path)] = lib
     return lib

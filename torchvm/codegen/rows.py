@@ -64,8 +64,11 @@ class RowKernel:
             if x.shape[:-1] != batch or x.shape[-1] != n:
                 raise ValueError(f"input {i} must have shape {(*batch, n)}, got {tuple(x.shape)}")
         B = math.prod(batch)
-        rows = [x.detach().to(torch.float64).reshape(B, -1).contiguous() for x in inputs]
+        rows = [x.detach().to(torch.float64).reshape(B, n).contiguous() for x, n in zip(inputs, self.sizes_in)]
         outs = [torch.empty(B, math.prod(s), dtype=torch.float64) for s in self.shapes_out]
+        if B == 0:  # an empty batch: empty outputs, nothing to run
+            result = tuple(o.reshape(*batch, *s) for o, s in zip(outs, self.shapes_out))
+            return result[0] if len(result) == 1 else result
         valid = torch.empty(B, dtype=torch.int8)
         ins_p = (ctypes.c_void_p * len(rows))(*[r.data_ptr() for r in rows])
         outs_p = (ctypes.c_void_p * len(outs))(*[o.data_ptr() for o in outs])

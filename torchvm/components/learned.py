@@ -138,10 +138,14 @@ def sigmoid_difference(a: Tensor, delta: Tensor) -> Tensor:
     return torch.where(delta.abs() <= 1.0, near, far)
 
 
+#: The widest hidden layer a learned element takes (a 4096 × 4096 layer holds 16.8 M weights).
+MAX_WIDTH = 4096
+
+
 def _hidden(hidden: Sequence[int], owner: str) -> tuple[int, ...]:
     sizes = tuple(hidden)
-    if not sizes or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in sizes):
-        raise ValueError(f"{owner}: hidden must be a non-empty list of layer sizes >= 1, got {list(sizes)}")
+    if not sizes or any(isinstance(h, bool) or not isinstance(h, int) or not 1 <= h <= MAX_WIDTH for h in sizes):
+        raise ValueError(f"{owner}: hidden must be a non-empty list of layer sizes in [1, {MAX_WIDTH}], got {list(sizes)}")
     return sizes
 
 
@@ -424,8 +428,8 @@ class LearnedOptions:
                 _positive_float(getattr(opts, name), name)
             if isinstance(opts.floor, bool) or not isinstance(opts.floor, (int, float)) or not 0 < opts.floor < 1:
                 raise ValueError(f"floor: must be in (0, 1), got {opts.floor!r}")
-            if isinstance(opts.seed, bool) or not isinstance(opts.seed, int):
-                raise ValueError(f"seed: must be an integer, got {opts.seed!r}")
+            if isinstance(opts.seed, bool) or not isinstance(opts.seed, int) or not 0 <= opts.seed < 2**63:
+                raise ValueError(f"seed: must be an integer in [0, 2**63), got {opts.seed!r}")
         except ValueError as exc:
             raise ValueError(f"{where}.{exc}") from None
         return opts

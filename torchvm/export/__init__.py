@@ -21,8 +21,17 @@ robot's own gravity compensation must know it).
 
 Refused at export time, by name (``ValueError``): a run that is not a controller (not a
 ``ClosedLoop``), a run whose robot the target cannot drive (another number of joints or another
-kinematic chain than the Panda for ``franka``), a missing gravity setting, more than 31 joints.
-:class:`ExportedStep` loads a compiled export through ctypes (tests, simulation).
+kinematic chain than the Panda for ``franka``), a missing gravity setting, more than 31 joints, a
+controller with a constant that is not finite (an overflowed parameter), a run naming an
+unregistered factory without ``trust_code`` (:func:`torchvm.deploy.load_system`), an ``out`` that
+is a file. :class:`ExportedStep` loads a compiled export through ctypes (tests, simulation).
+
+**Writing the folder.** Every file is generated in memory first, so a failure writes nothing; the
+files are then written into a staging folder beside ``out`` and renamed into it, ``export.json``
+last. ``export.json`` is the export's record: it lists every file's SHA-256 (``files``), and
+:class:`ExportedStep` refuses a folder whose files do not match it (a folder that a crash left
+between two exports). Numbers that are not finite are ``null`` there (a joint without an effort
+limit, no torque rate limit).
 """
 
 from __future__ import annotations
@@ -31,8 +40,10 @@ import ctypes
 import hashlib
 import json
 import math
+import os
 import shutil
 import subprocess
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +51,7 @@ import torch
 
 from ..codegen.emit import Source, head99, write_function
 from ..deploy import FAULTS, ControllerFault, ControllerRuntime, RobotInterface, robot_interface
-from ..io import write_atomic
+from ..io import finite_or_null
 
 __all__ = ["export", "export_run", "flange_load", "build_shared", "ExportedStep"]
 
@@ -95,14 +106,67 @@ def flange_load(robot, model: str = "panda", flange: str = "link8") -> dict:
     return {"mass": mass, "com": com_f.tolist(), "inertia": inertia_f.T.reshape(-1).tolist()}
 
 
+#: Operations whose infinite constant operands are bounds (``clamp(x, 0, inf)``, a comparison with an
+#: unbounded limit), not values the step computes with.
+BOUNDING_OPS = frozenset({"clamp", "min", "max", "amax", "amin", "lt", "le", "eq", "nan_to_num"})
+
+
+def _nonfinite_constants(runtime: ControllerRuntime, trace) -> list[str]:
+    """What the step would compute with that is not finite: tunable parameters whose value is not
+    finite (and, for the positive ones, > 0), and constant operands of the traced program that are
+    not finite, other than bounds (:data:`BOUNDING_OPS`) and NaN-replacement parameters."""
+    bad = []
+    for name, p in runtime.controller.parameters_by_name().items():
+        value = p.value.detach()
+        ok = torch.isfinite(value).all() and (getattr(p, "scale", None) is None or (value > 0).all())
+        if not bool(ok):
+            bad.append(f"parameter {name} = {value.tolist()}")
+    for node in trace.program.nodes:
+        if node.op in BOUNDING_OPS:
+            continue
+        for a in node.args:
+            if isinstance(a, float) and not math.isfinite(a):
+                bad.append(f"a constant {a} in a {node.op} operation")
+    for values in trace.outputs:
+        bad += [f"an output constant {v}" for v in values if isinstance(v, float) and not math.isfinite(v)]
+    return bad
+
+
+def _check_out(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out: {out} exists and is not a folder (the export writes a folder of files)")
+
+
+def _write_folder(out: Path, files: dict[str, str]) -> None:
+    """Write ``files`` into ``out`` through a staging folder beside it, ``export.json`` last
+    (module docstring)."""
+    out.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.export-", dir=out.parent))
+    try:
+        for name, text in files.items():
+            with open(stage / name, "wb") as f:
+                f.write(text.encode())
+                f.flush()
+                os.fsync(f.fileno())
+        for name in sorted(files, key=lambda n: n == "export.json"):
+            os.replace(stage / name, out / name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
 def export(runtime: ControllerRuntime, out: str | Path, info: dict | None = None) -> dict[str, Path]:
     """Write the C99 control step of ``runtime`` (its interface, limits, energy bound, initial
     structure state) into the folder ``out``; returns ``{file name: path}``."""
     if runtime.n_r > 31:
         raise ValueError(f"export: at most 31 joints (the fault bit masks), the robot {runtime.robot.name!r} has {runtime.n_r}")
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    _check_out(out)
     trace = runtime.trace()
+    bad = _nonfinite_constants(runtime, trace)
+    if bad:
+        raise ValueError(f"export: the controller of robot {runtime.robot.name!r} computes with {len(bad)} value(s) that "
+                         f"are not finite ({'; '.join(bad[:3])}{'; ...' if len(bad) > 3 else ''}); refusing to print "
+                         "them into C")
     interface: RobotInterface = runtime.interface
     sizes_out = [int(np.prod(s)) for s in trace.shapes_out]
     body = Source()
@@ -159,20 +223,21 @@ def export(runtime: ControllerRuntime, out: str | Path, info: dict | None = None
                 "max_dtau": runtime.max_dtau if math.isfinite(runtime.max_dtau) else None,
                 "effort": runtime.effort.tolist(), "operations": len(trace.program), "workspace": workspace,
                 "faults": FAULTS, "load": load, "source_sha256": digest}
-    files["export.json"] = json.dumps(manifest, indent=2) + "\n"
-    paths = {}
-    for name, text in files.items():
-        write_atomic(out / name, text.encode())
-        paths[name] = out / name
-    return paths
+    manifest["files"] = {name: hashlib.sha256(text.encode()).hexdigest() for name, text in files.items()}
+    files["export.json"] = json.dumps(finite_or_null(manifest), indent=2, allow_nan=False) + "\n"
+    _write_folder(out, files)
+    return {name: out / name for name in files}
 
 
 def export_run(run: str | Path, target: "str | RobotInterface | None", out: str | Path, *, scenario: int = 0,
-               max_energy: float = 1.0, robot: str | None = None) -> dict[str, Path]:
+               max_energy: float = 1.0, robot: str | None = None, trust_code: bool = False) -> dict[str, Path]:
     """Export the controller of a tuned run (folder or ``tuned_params.json``) for ``target`` (a
-    name in :data:`torchvm.deploy.TARGETS` or a :class:`RobotInterface`; required)."""
+    name in :data:`torchvm.deploy.TARGETS` or a :class:`RobotInterface`; required). ``trust_code``:
+    see :func:`torchvm.deploy.load_system`."""
     interface = robot_interface(target)
+    _check_out(Path(out))
     runtime = ControllerRuntime.from_run(run, interface, robot=robot, scenario=scenario, max_energy=max_energy,
+                                         trust_code=trust_code,
                                          compiled=False)  # its trace is the compiled step's (the same function)
     return export(runtime, out, {"run": str(run), "scenario": scenario})
 
@@ -201,6 +266,10 @@ class ExportedStep:
     def __init__(self, folder: str | Path, library: str | Path | None = None):
         folder = Path(folder)
         self.manifest = json.loads((folder / "export.json").read_text())
+        for name, digest in self.manifest.get("files", {}).items():
+            if hashlib.sha256((folder / name).read_bytes()).hexdigest() != digest:
+                raise ValueError(f"{folder / name}: does not match the SHA-256 that {folder / 'export.json'} records "
+                                 "(a folder left between two exports, or an edited file): export again")
         self.n_r, self.n_c, nref = self.manifest["nq"], self.manifest["nc"], self.manifest["nref"]
         self.lib = ctypes.CDLL(str(library or build_shared(folder)))
         nc = max(self.n_c, 1)

@@ -25,6 +25,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=1000.0, help="--target c: control rate [Hz]")
     ap.add_argument("--max-energy", type=float, default=1.0, help="largest stored energy [J] (default 1)")
     ap.add_argument("--scenario", type=int, default=0, help="which scenario's setup (per-scenario systems)")
+    ap.add_argument("--trust-code", action="store_true",
+                    help="allow a run whose config names a dotted-path factory (package.module:function) to import "
+                         "and call it; without it such a run is refused (a run folder is data, not code)")
     a = ap.parse_args(argv)
     if a.target == "franka":
         if a.gravity not in (None, "robot") or a.torque_rate_limit is not None or a.rate != 1000.0:
@@ -40,8 +43,8 @@ def main(argv=None) -> int:
         except ValueError as exc:
             ap.error(str(exc))
     try:
-        paths = export_run(a.run, target, a.out, scenario=a.scenario, max_energy=a.max_energy)
-    except (ValueError, FileNotFoundError) as exc:
+        paths = export_run(a.run, target, a.out, scenario=a.scenario, max_energy=a.max_energy, trust_code=a.trust_code)
+    except (ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     for path in paths.values():

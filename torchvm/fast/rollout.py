@@ -362,7 +362,10 @@ def final_state(system: nn.Module, signals: Sines, metric: Metric, integrator, z
 
     ``thetas`` (B, P) gives every scenario its own flattened parameters (the order of
     ``system.parameters()``): parameter sweeps, where the scenarios are ``repeats`` copies of the
-    system's own, and per-scenario parameter rows; the gradient then flows to ``thetas``."""
+    system's own, and per-scenario parameter rows; the gradient then flows to ``thetas``. An empty
+    batch is its own result (as on the eager path)."""
+    if z0.shape[0] == 0:
+        return z0.clone()
     kernel = _kernel_or_none(system, signals, metric, integrator, z0)
     if kernel is None:
         return None
@@ -379,10 +382,12 @@ def final_state(system: nn.Module, signals: Sines, metric: Metric, integrator, z
 def states(system: nn.Module, signals: Sines, metric: Metric, integrator, z0: Tensor) -> Tensor | None:
     """The augmented states at every point of the time grid, ``(N + 1, B, n_z)`` (no gradients);
     ``None`` where the fast path does not apply."""
+    B = z0.shape[0]
+    if B == 0:
+        return z0.new_zeros(time_grid(integrator.horizon, integrator.dt).shape[0], 0, z0.shape[1])
     kernel = _kernel_or_none(system, signals, metric, integrator, z0)
     if kernel is None:
         return None
-    B = z0.shape[0]
     grid, theta, sig, rc = kernel_inputs(system, signals, integrator, B)
     storage = kernel.state_storage(B, grid.shape[0] - 1)
     _, fail, bad = kernel.forward(grid, z0, theta, sig, rc, integrator.bound, storage, torch.get_num_threads())
