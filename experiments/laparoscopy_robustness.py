@@ -22,7 +22,7 @@ potential), supplied only through the moving reference; friction dissipates. The
 the largest ``E(t) − E(0) − ∫P_reference`` over every draw (≤ 0 up to the zero-order-hold error
 means the closed loop stayed within the supplied energy) and the largest |q − q0|.
 
-``--end-stops`` adds passive virtual end stops (:func:`torchvm.components.end_stops`) on every
+``--end-stops`` adds passive virtual end stops (:func:`torchvm.controller.end_stops`) on every
 joint to the tuned controller: 0.2 rad inside each URDF limit, a one-sided spring of 20 N·m/rad
 and a damper reaching 2 N·m·s/rad at the limit. The table gives, per pose, how close any plant's
 joint came to its limit (negative: beyond it) and how many plants left a limit; with end stops
@@ -44,7 +44,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 
 from torchvm.codegen.rows import compile_rows
-from torchvm.components import end_stops
+from torchvm.controller import end_stops
 from torchvm.coordinates import mechanism_state
 from torchvm.deploy import ControllerRuntime, RobotInterface
 from torchvm.io import load_tuned_params, write_atomic

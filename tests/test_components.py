@@ -502,7 +502,7 @@ def test_end_stop_is_continuous_at_the_boundary_and_reaches_full_damping_at_the_
 
 
 def test_end_stops_on_the_panda_and_their_errors():
-    from torchvm.components import end_stops
+    from torchvm.controller import end_stops
     from torchvm.rigid import load_robot
 
     panda = load_robot("panda")

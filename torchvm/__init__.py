@@ -20,9 +20,8 @@ from .components import (
     TanhDamper,
     TanhSpring,
     WeightParameter,
-    end_stops,
 )
-from .controller import Controller
+from .controller import Controller, end_stops
 from .coordinates import (
     AxisPointNearest,
     Difference,

@@ -17,19 +17,23 @@ with ``F_k`` the force carried by component k (``Spring.force(z)``, ``Damper.for
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from typing import Mapping
 
 import torch
 from torch import Tensor, nn
 
-from .components import Damper, Inerter, PositiveParameter, Spring, WeightParameter
-from .coordinates import Coordinate, CoordinateValue, Difference, MechanismState, StructurePoint, WorldPoint
+from .components import Damper, EndStopDamper, EndStopSpring, Inerter, PositiveParameter, Spring, WeightParameter
+from .components.positive import ValueLike
+from .coordinates import (Coordinate, CoordinateValue, Difference, MechanismState, RobotJoints, StructurePoint,
+                          WorldPoint)
 from .rigid.dynamics import BodyInertias, crba, gravity_torque
 from .rigid.model import RigidBodyModel
 from .structures import point_mass_inertias
 from .system import register_scenario_buffer
 
-__all__ = ["Controller"]
+__all__ = ["Controller", "end_stops"]
 
 
 def _inerter_point(name: str, coord: Coordinate) -> StructurePoint:
@@ -152,7 +156,7 @@ class Controller(nn.Module):
 
     def with_components(self, extra: Mapping[str, tuple[Coordinate, nn.Module]]) -> "Controller":
         """A new controller with this one's robot, structure, options and components (the same
-        objects, so the same parameters) plus ``extra`` (e.g. :func:`~torchvm.components.end_stops`).
+        objects, so the same parameters) plus ``extra`` (e.g. :func:`end_stops`).
         Raises ``ValueError`` for a name this controller already has."""
         clash = sorted(set(extra) & set(self.components))
         if clash:
@@ -232,3 +236,29 @@ class Controller(nn.Module):
         for v, F in self._component_forces(s).values():
             total = total + (F * v.z_t).sum(-1)
         return total
+
+
+def end_stops(robot, margin: float, stiffness: ValueLike | PositiveParameter, damping: ValueLike | PositiveParameter,
+              joints: Sequence[int | str] | None = None, name: str = "end_stop") -> dict:
+    """End stops on the joint limits of ``robot``: ``{name + "_spring": (RobotJoints, EndStopSpring),
+    name + "_damper": (the same coordinate, EndStopDamper)}``, for a
+    :class:`~torchvm.controller.Controller`'s components (or :meth:`Controller.with_components`).
+
+    The safe range of each joint is ``[lower + margin, upper − margin]`` (its URDF limits); the
+    spring acts beyond it and the damping reaches ``damping`` at the limit itself (``ramp =
+    margin``). ``joints``: indices or names (default: every joint). Raises ``ValueError`` for a
+    joint without finite limits, or limits closer than ``2 margin``."""
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0 < margin < math.inf:
+        raise ValueError(f"end_stops: margin must be a finite number > 0 [rad or m], got {margin!r}")
+    coordinate = RobotJoints(list(range(robot.nq)) if joints is None else list(joints))
+    index = [robot.joint_names.index(j) if isinstance(j, str) and j in robot.joint_names else j for j in coordinate.joints]
+    coordinate.check(robot, None)
+    lower, upper = robot.lower[index].double(), robot.upper[index].double()
+    for i, lo, hi in zip(index, lower.tolist(), upper.tolist()):
+        joint = robot.joint_names[i]
+        if not (math.isfinite(lo) and math.isfinite(hi) and hi - lo > 2 * margin):
+            raise ValueError(f"end_stops: joint {joint!r} has limits [{lo}, {hi}]: an end stop needs finite limits "
+                             f"more than 2 margin = {2 * margin} apart")
+    lo, hi = lower + margin, upper - margin
+    return {f"{name}_spring": (coordinate, EndStopSpring(lo, hi, stiffness)),
+            f"{name}_damper": (coordinate, EndStopDamper(lo, hi, margin, damping))}

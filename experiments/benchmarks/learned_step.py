@@ -1,6 +1,9 @@
 """Benchmark (not a test): the tuning step of the learned laparoscopy loop against the linear one.
 
-    flock /work/notes/bench.lock python -m experiments.benchmarks.learned_step [--quick] [--out FILE]
+    python -m experiments.benchmarks.learned_step [--quick] [--out FILE]
+
+(On a shared machine, run it under ``flock LOCKFILE`` with one lock file for every benchmark, so that
+no two benchmarks run at once.)
 
 The learned loop has the EE-ref spring and the J1 and J4 dampers as learned elements with two hidden
 layers of 32 (3 700 weights; ``experiments/learned_components.py``'s elements), the linear one the

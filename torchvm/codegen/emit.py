@@ -19,13 +19,12 @@ keep finite values finite, and a value whose finiteness follows from a checked o
 from __future__ import annotations
 
 import contextlib
-import math
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from .expr import Node, Program, affine, topological
-from .ops import OPS, VMATH
+from .ops import OPS, VMATH, literal
 
 __all__ = ["Source", "Output", "literal", "write_function", "head", "head99"]
 
@@ -63,18 +62,6 @@ class Source:
 
     def text(self) -> str:
         return "\n".join(self._lines) + "\n"
-
-
-def literal(c) -> str:
-    """A constant as C++: ``MTRUE``/``MFALSE`` for masks, ``C(...)`` (broadcast) for values."""
-    if isinstance(c, bool):
-        return "MTRUE" if c else "MFALSE"
-    c = float(c)
-    if math.isnan(c):
-        return "C(NAN)"
-    if math.isinf(c):
-        return "C(INFINITY)" if c > 0 else "C(-INFINITY)"
-    return f"C({c!r})"
 
 
 def head(lanes: int, mvec_prefix: str | None, programs: Sequence[Program] = ()) -> Source:

@@ -43,7 +43,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-__all__ = ["Op", "OPS", "VMATH"]
+from .node import affine
+
+__all__ = ["Op", "OPS", "VMATH", "literal"]
 
 aten = torch.ops.aten
 
@@ -108,9 +110,19 @@ def _call(name: str):
     return lambda a, prm: f"{name}({', '.join(a)})"
 
 
-def _lit(x: float) -> str:
-    from .emit import literal
+def literal(c) -> str:
+    """A constant as C++: ``MTRUE``/``MFALSE`` for masks, ``C(...)`` (broadcast) for values."""
+    if isinstance(c, bool):
+        return "MTRUE" if c else "MFALSE"
+    c = float(c)
+    if math.isnan(c):
+        return "C(NAN)"
+    if math.isinf(c):
+        return "C(INFINITY)" if c > 0 else "C(-INFINITY)"
+    return f"C({c!r})"
 
+
+def _lit(x: float) -> str:
     return literal(x)
 
 
@@ -454,8 +466,6 @@ def _gemm_vjp(p, n, g):
     An operand stored transposed among the inputs (``nn.Linear``'s weight in ``x Wᵀ``) gets its
     gradient computed transposed (``B̄ᵀ = Ḡᵀ A``), so that it comes out in storage order and
     accumulates into the parameter gradient as one loop."""
-    from .expr import affine
-
     m, k, nn = n.params
     A, B = n.args[: m * k], n.args[m * k :]
     out: list = [None] * len(n.args)

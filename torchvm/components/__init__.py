@@ -8,7 +8,7 @@ generalized force it applies to the mechanism along ``z`` is ``-F``, realised on
 """
 
 from .dampers import Damper, LinearDamper, LocalisedDamper, TanhDamper
-from .end_stops import EndStopDamper, EndStopSpring, end_stops
+from .end_stops import EndStopDamper, EndStopSpring
 from .inerters import Inerter, LinearInerter
 from .learned import (
     LearnedDamper,
@@ -64,7 +64,6 @@ __all__ = [
     "LocalisedDamper",
     "EndStopSpring",
     "EndStopDamper",
-    "end_stops",
     "Inerter",
     "LinearInerter",
     "tanh_ratio",

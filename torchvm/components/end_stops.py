@@ -1,7 +1,7 @@
 """Virtual end stops: a one-sided spring and damper that keep each coordinate inside a range.
 
-On a coordinate ``z`` (..., d) — typically robot joint positions (:func:`end_stops` builds them
-for a robot's joint limits) — with a safe range ``[lower_i, upper_i]`` per axis, the penetration
+On a coordinate ``z`` (..., d) — typically robot joint positions (:func:`torchvm.controller.end_stops`
+builds them for a robot's joint limits) — with a safe range ``[lower_i, upper_i]`` per axis, the penetration
 beyond it is ``δ_i = max(z_i − upper_i, 0) + max(lower_i − z_i, 0) ≥ 0``, zero inside.
 
 * :class:`EndStopSpring`: ``V = ½ Σ k_i δ_i²``, ``F_i = k_i (max(z_i − upper_i, 0) −
@@ -18,9 +18,6 @@ tuned; stiffness and damping are :class:`~torchvm.components.positive.PositivePa
 
 from __future__ import annotations
 
-import math
-from collections.abc import Sequence
-
 import torch
 from torch import Tensor
 
@@ -28,7 +25,7 @@ from .dampers import Damper
 from .positive import DAMPING_SCALE, STIFFNESS_SCALE, PositiveParameter, ValueLike, as_positive_parameter
 from .springs import Spring
 
-__all__ = ["EndStopSpring", "EndStopDamper", "end_stops"]
+__all__ = ["EndStopSpring", "EndStopDamper"]
 
 
 def _range(lower, upper, owner: str) -> tuple[Tensor, Tensor]:
@@ -103,30 +100,3 @@ class EndStopDamper(Damper):
             raise ValueError(f"EndStopDamper: zd must have shape (..., {self.lower.shape[0]}), got {tuple(zd.shape)}")
         return self.damping.value_for(zd) * self.weight(z).to(zd) * zd
 
-
-def end_stops(robot, margin: float, stiffness: ValueLike | PositiveParameter, damping: ValueLike | PositiveParameter,
-              joints: Sequence[int | str] | None = None, name: str = "end_stop") -> dict:
-    """End stops on the joint limits of ``robot``: ``{name + "_spring": (RobotJoints, EndStopSpring),
-    name + "_damper": (the same coordinate, EndStopDamper)}``, for a
-    :class:`~torchvm.controller.Controller`'s components (or :meth:`Controller.with_components`).
-
-    The safe range of each joint is ``[lower + margin, upper − margin]`` (its URDF limits); the
-    spring acts beyond it and the damping reaches ``damping`` at the limit itself (``ramp =
-    margin``). ``joints``: indices or names (default: every joint). Raises ``ValueError`` for a
-    joint without finite limits, or limits closer than ``2 margin``."""
-    from ..coordinates import RobotJoints
-
-    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0 < margin < math.inf:
-        raise ValueError(f"end_stops: margin must be a finite number > 0 [rad or m], got {margin!r}")
-    coordinate = RobotJoints(list(range(robot.nq)) if joints is None else list(joints))
-    index = [robot.joint_names.index(j) if isinstance(j, str) and j in robot.joint_names else j for j in coordinate.joints]
-    coordinate.check(robot, None)
-    lower, upper = robot.lower[index].double(), robot.upper[index].double()
-    for i, lo, hi in zip(index, lower.tolist(), upper.tolist()):
-        joint = robot.joint_names[i]
-        if not (math.isfinite(lo) and math.isfinite(hi) and hi - lo > 2 * margin):
-            raise ValueError(f"end_stops: joint {joint!r} has limits [{lo}, {hi}]: an end stop needs finite limits "
-                             f"more than 2 margin = {2 * margin} apart")
-    lo, hi = lower + margin, upper - margin
-    return {f"{name}_spring": (coordinate, EndStopSpring(lo, hi, stiffness)),
-            f"{name}_damper": (coordinate, EndStopDamper(lo, hi, margin, damping))}
