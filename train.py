@@ -15,7 +15,7 @@ with a ``checkpoint.pt`` that cannot be resumed from (truncated, of other settin
 file and why (exit status 4).
 
 Your own system: ``python train.py system=custom system.factory=my_pkg.my_module:factory
-system.params.k=30`` (the factory gets ``system.params`` as keyword arguments; see README).
+system.params.k=30`` (the factory gets ``system.params`` as keyword arguments; see docs/tutorials/own_robot.md).
 Systems are built in float64, the framework's dtype.
 """
 

@@ -1,4 +1,5 @@
-"""The README's Python examples run as written (in order, sharing one namespace)."""
+"""The README's Python example runs as written (its blocks in order, sharing one namespace). The
+tutorials of docs/ run in tests/test_docs.py (the deployment code the README once held among them)."""
 
 import pytest
 import re
@@ -14,5 +15,7 @@ def test_readme_python_blocks_run():
     namespace: dict = {}
     for code in blocks:
         exec(compile(code, str(README), "exec"), namespace)
-    assert float(namespace["y"].detach().abs().max()) < 0.05  # the flange settled near its target
-    assert namespace["tau"].shape == (7,) and abs(namespace["tau"]).max() > 1.0  # gravity-compensating torques
+    y = namespace["y"].detach()
+    assert float(y.abs().max()) < 0.05  # the flange settled near its target
+    assert 1e-3 < float(y[0, 2]) < 0.05  # ... pushed up by the 2 N along z, held by the spring
+    assert float(namespace["loop"].storage(namespace["ts"][-1], namespace["xs"][-1])) > 0  # the spring stores energy

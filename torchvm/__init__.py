@@ -1,7 +1,7 @@
 """torchvm: optimal virtual model control of robots in PyTorch.
 
-The public API in one place; see README.md for a worked example and docs/INTERFACES.md for the
-contracts between the layers.
+The public API in one place; see the documentation site (docs/, its tutorials and API reference)
+for worked examples, and docs/INTERFACES.md for the contracts between the layers.
 """
 
 from .closed_loop import Channel, ClosedLoop, Output

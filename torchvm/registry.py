@@ -26,7 +26,11 @@ from importlib.metadata import entry_points
 
 __all__ = ["SYSTEMS", "SCENARIOS", "register", "resolve", "call_factory"]
 
+#: System factories by name; the built-ins (``pd_cart``, ``pd_cart_closed_form``, ``laparoscopy``)
+#: and those added with :func:`register`.
 SYSTEMS: dict[str, Callable] = {}
+#: Scenario builders by name; the built-ins (``sine_bank``, ``sum_of_sines``, ``random_sines``,
+#: ``laparoscopy_table3``) and those added with :func:`register`.
 SCENARIOS: dict[str, Callable] = {}
 _TABLES = {"system": (SYSTEMS, "torchvm.systems"), "scenarios": (SCENARIOS, "torchvm.scenarios")}
 

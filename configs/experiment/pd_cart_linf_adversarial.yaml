@@ -19,4 +19,4 @@ tuner:
     candidates: 256
     restarts: 4
     patience: 3      # stop after 3 rounds in a row without growth of the worst case
-    phases: true     # every channel its own phase (eta sin + zeta cos): the paper's eta sin(Omega t) cannot express the worst MIMO direction (README)
+    phases: true     # every channel its own phase (eta sin + zeta cos): the paper's eta sin(Omega t) cannot express the worst MIMO direction (docs/concepts/minimax.md)

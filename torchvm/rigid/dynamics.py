@@ -42,6 +42,7 @@ __all__ = [
     "DEFAULT_GRAVITY",
 ]
 
+#: Gravity in the root frame [m/s²] where none is given (as Pinocchio's default).
 DEFAULT_GRAVITY = (0.0, 0.0, -9.81)
 
 
