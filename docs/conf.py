@@ -7,6 +7,24 @@ Markdown pages (MyST), the furo theme, the API reference generated from the docs
 copy that ships in the ``sphinx-mathjax-offline`` wheel (so the built site renders them without a
 network). Nothing is executed here but the imports autodoc needs: the tutorials' code runs in the
 test suite (``tests/test_docs.py``).
+
+Why Sphinx rather than mkdocs-material with mkdocstrings: autodoc imports the package and reads
+its Google-style docstrings (napoleon) as they are; autosummary derives each module's reference
+from its ``__all__``, so the reference covers the public API by construction and a new submodule
+is one line of ``api/index.md``; ``-W`` turns every docutils and cross-reference problem into an
+error; MyST keeps the pages Markdown that GitHub renders too, with Sphinx's toctrees (a glob over
+``results/``) and ``include`` (the committed result tables, verbatim). furo is a plain,
+fast theme with a light/dark mode and no JavaScript framework.
+
+``_static/getting_started.png`` is the built getting-started page as headless Chromium renders it
+(Debian's ``chromium --headless --no-sandbox --disable-gpu --disable-background-networking
+--disable-component-update --disable-sync --no-first-run --user-data-dir=<a fresh folder>
+--hide-scrollbars --window-size=1280,2200 --screenshot=…``, the site served on 127.0.0.1): the
+equations typeset offline, the tables rendered.
+
+The build also fails (a warning under ``-W``) on a broken internal link or anchor of the built
+pages (:func:`check_html_links`, the local link check) and on a name of a documented module's
+``__all__`` without an entry (:func:`check_api_coverage`).
 """
 
 from __future__ import annotations
