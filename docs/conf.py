@@ -106,7 +106,7 @@ def check_api_coverage(app, env) -> None:
     modules = documented_modules()
     objects = env.get_domain("py").objects
     for required in ("torchvm", *REQUIRED_SUBMODULES):
-        if importlib.util.find_spec(required) is not None and required not in modules:
+        if in_package(required) and required not in modules:
             log.warning(f"api/index.md: the public module {required} is not in the API reference")
     for name in modules:
         module = importlib.import_module(name)
@@ -118,6 +118,12 @@ def check_api_coverage(app, env) -> None:
 
 #: Public submodules the reference must list whenever they exist (torchvm.identify once it lands).
 REQUIRED_SUBMODULES = ("torchvm.deploy", "torchvm.export", "torchvm.minimax", "torchvm.identify")
+
+
+def in_package(module: str) -> bool:
+    """Whether ``module`` (``torchvm.x.y``) is a file of the torchvm package this build documents."""
+    base = Path(torchvm.__file__).parent.joinpath(*module.split(".")[1:])
+    return base.with_suffix(".py").is_file() or (base / "__init__.py").is_file()
 
 
 def reexported() -> dict[str, list[str]]:

@@ -148,11 +148,15 @@ def api_modules() -> list[str]:
 
 
 def test_the_api_reference_lists_torchvm_and_its_public_submodules():
-    import importlib.util
+    import importlib
 
+    import torchvm
+
+    package = Path(torchvm.__file__).parent
     listed = api_modules()
     required = ["torchvm", "torchvm.deploy", "torchvm.export", "torchvm.minimax"]
-    required += [m for m in ("torchvm.identify",) if importlib.util.find_spec(m) is not None]
+    required += [m for m in ("torchvm.identify",)  # once it exists in this checkout
+                 if (package / "identify.py").is_file() or (package / "identify" / "__init__.py").is_file()]
     assert set(required) <= set(listed), sorted(set(required) - set(listed))
     for name in listed:  # each documents exactly its __all__ (the docs build fails on a name without an entry)
         module = importlib.import_module(name)

@@ -9,14 +9,15 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 # A path that exists on one machine only: a home or work folder, or a temporary folder's generated
-# name. Preceded by neither a word character nor a dot, so URLs ('…/work/…') and relative paths are
-# not matched. ('~/.cache/…' and '$TORCHVM_CACHE' name every user's own folder, and are allowed.)
+# name. Preceded by neither a word character nor a dot, so the same folder names inside URLs and
+# relative paths are not matched. ('~/.cache/…' and '$TORCHVM_CACHE' name every user's own folder, and
+# are allowed.) No pattern below matches its own source text, so this file passes its own test.
 MACHINE_PATH = re.compile(
     r"(?<![\w.~-])("
     r"/(?:root|work|scratch|mnt/data)/"  # the home of root; shared work folders
     r"|/home/[A-Za-z0-9_.-]+/"  # a user's home on Linux
     r"|/Users/[A-Za-z0-9_.-]+/"  # on macOS
-    r"|/private/var/folders/"  # macOS temporary folders
+    r"|/private/var/folder[s]/"  # macOS temporary folders
     r"|/tmp/(?:tmp|pytest-of-)[\w-]*"  # tempfile's and pytest's generated names
     r"|[A-Za-z]:\\Users\\"  # Windows
     r")"
