@@ -13,6 +13,21 @@ Energy audit (gravity compensated): the storage is
 (``q̇ᵀ Δu_r + q̇_cᵀ Δu_c``, Δ = noisy − noise-free control) + power through moving references.
 Hence ``E(t1) − E(t0) ≤ ∫ P_supplied``: see :meth:`ClosedLoop.power_balance` and
 :meth:`ClosedLoop.audit_dynamics`.
+
+**A plant other than the controller's model** (``plant``, a :class:`~torchvm.plant.Plant`, e.g. an
+identified one): the robot then moves with the plant's bodies (its payload mounted), armature and
+friction, and the controller's torque ``u_r`` reaches the joints through the plant's actuators —
+the delay approximated by a first-order lag ``1 / (1 + s d)`` (the same phase, ``−ω d``, to first
+order in ``ω d``: a transport delay of a few milliseconds against closed-loop frequencies of at
+most a few hundred rad/s), then the lag ``1 / (1 + s T)`` — whose states ``[η (n), ξ (n)]`` follow
+the robot's in ``x`` (they start at rest at the initial torque). A joint with ``d = 0`` or
+``T = 0`` passes its torque through. The poles at ``1/d`` and ``1/T`` are fast: RK4 needs
+``dt < 2.78 min(d, T)``. (Replaying a sampled log, :mod:`torchvm.identify.actuator` uses the exact
+zero-order hold, delay and lag instead.) The energy audit then counts, in ``P_supplied``, the actuators' deviation from the
+noise-free control ``q̇ᵀ (τ_a − u_true)`` (it replaces the measurement-noise term of the robot),
+the gravity the controller's model does not cancel, ``q̇ᵀ (g_controller − g_plant)``, and the
+friction offset's ``−q̇ᵀ offset``; ``P_dissipated`` gains the friction's passive part
+``q̇ᵀ (τ_f − offset) ≥ 0``. The storage uses the plant's kinetic energy, armature included.
 """
 
 from __future__ import annotations
@@ -26,7 +41,8 @@ from torch import Tensor, nn
 from .components import PositiveParameter, WeightParameter
 from .controller import Controller
 from .coordinates import Coordinate, MechanismState, mechanism_state
-from .rigid.dynamics import forward_dynamics, kinetic_energy
+from .plant import Plant
+from .rigid.dynamics import BodyInertias, forward_dynamics, gravity_torque, kinetic_energy, rnea
 from .system import register_scenario_buffer
 
 __all__ = ["Channel", "Output", "ClosedLoop", "EnergyAudit", "CHANNEL_KINDS"]
@@ -87,6 +103,9 @@ class ClosedLoop(nn.Module):
         environment: passive springs and dampers acting on the *true* robot state (walls,
             tissue), given as a :class:`Controller` without structure or gravity compensation;
             they enter the storage and the dissipation.
+        plant: the robot as it moves (module docstring; default: the controller's own model,
+            without friction, armature or actuator dynamics). Its kinematics must be the
+            controller robot's (the same joints).
 
     Attributes: ``n_w``, ``n_y``, ``channels`` (name → slice of w), ``outputs_slices``,
     ``tunable`` (``{name: PositiveParameter or WeightParameter}``, a view of the controller's parameters),
@@ -105,6 +124,7 @@ class ClosedLoop(nn.Module):
         tunable: Sequence[str] | None = None,
         plant_gravity: Tensor | None = None,
         environment: Controller | None = None,
+        plant: Plant | None = None,
     ):
         super().__init__()
         self.controller = controller
@@ -115,6 +135,18 @@ class ClosedLoop(nn.Module):
         self.n_r = self.robot.nq
         self.n_c = controller.structure.nq if controller.structure is not None else 0
         self.plant_gravity = plant_gravity
+        self.plant = plant
+        self.n_a = 0
+        if plant is not None:
+            if plant.robot.joint_names != self.robot.joint_names:
+                raise ValueError(f"plant: its joints {plant.robot.joint_names} are not the controller robot's "
+                                 f"{self.robot.joint_names}")
+            inertias = plant.inertias(payload=True)
+            for name, value in zip(("plant_mass", "plant_com", "plant_inertia"), inertias):
+                self.register_buffer(name, value.detach().clone())
+            for name in ("viscous", "coulomb", "smoothing", "offset", "armature", "lag", "delay"):
+                self.register_buffer(f"plant_{name}", getattr(plant, name).detach().clone())
+            self.n_a = 2 * self.n_r
         dims = {"q_noise": self.n_r, "qd_noise": self.n_r, "reference": 3}
         self.channel_specs = dict(channels or {})
         self.channels: dict[str, slice] = {}
@@ -191,7 +223,7 @@ class ClosedLoop(nn.Module):
     # ------------------------------------------------------------------------------------
     @property
     def n_x(self) -> int:
-        return 2 * (self.n_r + self.n_c)
+        return 2 * (self.n_r + self.n_c) + self.n_a
 
     def initial_state(self, batch: int) -> Tensor:
         """Initial states (batch, n_x) in the dtype/device of the controller's parameters."""
@@ -201,14 +233,43 @@ class ClosedLoop(nn.Module):
             if t.ndim == 2 and t.shape[0] not in (1, batch):
                 raise ValueError(f"initial state has {t.shape[0]} rows but the batch has {batch} scenarios")
             parts.append(t.to(like).expand(batch, t.shape[-1]))
-        return torch.cat(parts, -1)
+        x = torch.cat(parts, -1)
+        if not self.n_a:
+            return x
+        rest = self._states(torch.cat((x, x.new_zeros(batch, self.n_a)), -1), {})[0]
+        u = self.controller.forces(rest)[0].expand(batch, self.n_r)  # the actuators start at rest at the initial torque
+        return torch.cat((x, u, u), -1)
 
     def split(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """``x`` (..., n_x) -> ``(q, q_c, q̇, q̇_c)``."""
+        """``x`` (..., n_x) -> ``(q, q_c, q̇, q̇_c)`` (the actuator states, if any, are :meth:`actuators`)."""
         if x.shape[-1] != self.n_x:
             raise ValueError(f"state must have shape (..., {self.n_x}), got {tuple(x.shape)}")
         r, c = self.n_r, self.n_c
-        return x[..., :r], x[..., r : r + c], x[..., r + c : 2 * r + c], x[..., 2 * r + c :]
+        return x[..., :r], x[..., r : r + c], x[..., r + c : 2 * r + c], x[..., 2 * r + c : 2 * (r + c)]
+
+    def actuators(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The plant's actuators at state ``x`` under the command ``u`` (..., n_r): ``(τ_a, η̇, ξ̇)``,
+        the applied torque and the derivatives of the delay and lag states (module docstring)."""
+        eta, xi = x[..., -2 * self.n_r : -self.n_r], x[..., -self.n_r :]
+        d, T = self.plant_delay.to(u), self.plant_lag.to(u)
+        has_d, has_T = d > 0, T > 0
+        delayed = torch.where(has_d, eta, u)
+        eta_dot = torch.where(has_d, (u - eta) / torch.where(has_d, d, torch.ones_like(d)), torch.zeros_like(u))
+        tau = torch.where(has_T, xi, delayed)
+        xi_dot = torch.where(has_T, (delayed - xi) / torch.where(has_T, T, torch.ones_like(T)), torch.zeros_like(u))
+        return tau, eta_dot, xi_dot
+
+    def _plant_inertias(self) -> BodyInertias:
+        return BodyInertias(self.plant_mass, self.plant_com, self.plant_inertia)
+
+    def _friction(self, qd: Tensor) -> tuple[Tensor, Tensor]:
+        """The plant's friction torque ``τ_f`` and its offset (..., n_r)."""
+        offset = self.plant_offset.to(qd)
+        if self.plant.friction == "coulomb":
+            tau = self.plant_viscous.to(qd) * qd + self.plant_coulomb.to(qd) * torch.tanh(qd / self.plant_smoothing.to(qd))
+        else:
+            tau = self.plant.friction_torque(qd) - offset
+        return tau + offset, offset.expand_as(tau)
 
     def _inputs(self, w: Tensor | None, w_dot: Tensor | None) -> dict[str, Tensor]:
         if w is None:  # no exogenous input: every channel is zero
@@ -280,7 +341,13 @@ class ClosedLoop(nn.Module):
         tau_d, tau_dc, _ = self._port_forces(true, inputs)
         if self.environment is not None:
             tau_d = tau_d + self.environment.forces(true)[0]
-        qdd = forward_dynamics(self.robot, true.kin, true.qd, u_r + tau_d, gravity=self.plant_gravity)
+        if self.n_a:
+            tau_a, eta_dot, xi_dot = self.actuators(x, u_r)
+            friction, _ = self._friction(true.qd)
+            qdd = forward_dynamics(self.robot, true.kin, true.qd, tau_a + tau_d - friction, gravity=self.plant_gravity,
+                                   inertias=self._plant_inertias(), armature=self.plant_armature)
+        else:
+            qdd = forward_dynamics(self.robot, true.kin, true.qd, u_r + tau_d, gravity=self.plant_gravity)
         batch = qdd.shape[:-1]
         if self.n_c:
             zero_g = true.qc.new_tensor(_ZERO_GRAVITY)
@@ -289,6 +356,8 @@ class ClosedLoop(nn.Module):
         else:
             qcdd = qdd.new_zeros(*batch, 0)
         xdot = torch.cat((true.qd.expand(*batch, self.n_r), true.qcd.expand(*batch, self.n_c), qdd, qcdd), -1)
+        if self.n_a:
+            xdot = torch.cat((xdot, eta_dot.expand(*batch, self.n_r), xi_dot.expand(*batch, self.n_r)), -1)
         return xdot, self._output(true, u_vm)
 
     forward = dynamics
@@ -299,7 +368,11 @@ class ClosedLoop(nn.Module):
         spring energies (gravity is compensated, so the robot's potential does not enter)."""
         inputs = self._inputs(w, None)
         true, _ = self._states(x, inputs)
-        E = kinetic_energy(self.robot, true.kin, true.qd) + self.controller.storage(true)
+        if self.n_a:
+            E = (kinetic_energy(self.robot, true.kin, true.qd, inertias=self._plant_inertias())
+                 + 0.5 * (self.plant_armature.to(true.qd) * true.qd**2).sum(-1) + self.controller.storage(true))
+        else:
+            E = kinetic_energy(self.robot, true.kin, true.qd) + self.controller.storage(true)
         if self.environment is not None:
             E = E + self.environment.storage(true)
         if self.n_c:
@@ -311,14 +384,23 @@ class ClosedLoop(nn.Module):
         inputs = self._inputs(w, w_dot)
         true, meas = self._states(x, inputs)
         _, _, power = self._port_forces(true, inputs)
-        if meas is not true:
+        if meas is not true or self.n_a:
             ur_m, uc_m, _ = self.controller.forces(meas)
             ur_t, uc_t, _ = self.controller.forces(true)
-            power = power + ((ur_m - ur_t) * true.qd).sum(-1)
+            applied = self.actuators(x, ur_m)[0] if self.n_a else ur_m
+            power = power + ((applied - ur_t) * true.qd).sum(-1)
             if self.n_c:
                 power = power + ((uc_m - uc_t) * true.qcd).sum(-1)
         power = power + self.controller.reference_power(true)
         dissipated = self.controller.dissipation(true)
+        if self.n_a:
+            friction, offset = self._friction(true.qd)
+            compensated = (gravity_torque(self.robot, true.kin, gravity=self.controller.gravity)
+                           if self.controller.gravity_compensation else torch.zeros_like(true.qd))
+            actual = rnea(self.robot, true.kin, torch.zeros_like(true.qd), torch.zeros_like(true.qd), gravity=self.plant_gravity,
+                          inertias=self._plant_inertias())
+            power = power + ((compensated - actual - offset) * true.qd).sum(-1)
+            dissipated = dissipated + ((friction - offset) * true.qd).sum(-1)
         if self.environment is not None:
             dissipated = dissipated + self.environment.dissipation(true)
         return power, dissipated

@@ -10,3 +10,5 @@ stiffness: 1000.0                  # initial stiffness of the 3 springs [N/m] (t
 damping: 10.0                      # initial damping of the 5 dampers [N s/m, N m s/rad] (exp(6.91)/100)
 initial: {}                        # initial values of single parameters, e.g. {ee_ref_spring.stiffness: 3000.0}
 learned: {}                        # learned elements in place of springs/dampers, e.g. {ee_ref_spring: {hidden: [32, 32], length_scale: 0.005}}
+plant: null                        # an identified plant folder (python -m torchvm.identify): the robot as it moves
+compensation: identified           # the controller's gravity model on such a plant: identified | nominal

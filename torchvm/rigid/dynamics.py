@@ -226,9 +226,11 @@ def forward_dynamics(
     gravity: Tensor | None = None,
     f_ext: Tensor | None = None,
     inertias: BodyInertias | None = None,
+    armature: Tensor | None = None,
 ) -> Tensor:
-    """Joint accelerations q̈ (..., n) solving ``M(q) q̈ = τ − h(q, q̇)`` by Cholesky, where
-    ``h = rnea(q, q̇, 0)`` includes gravity and the external wrenches."""
+    """Joint accelerations q̈ (..., n) solving ``(M(q) + diag(armature)) q̈ = τ − h(q, q̇)`` by
+    Cholesky, where ``h = rnea(q, q̇, 0)`` includes gravity and the external wrenches; ``armature``
+    (n,): the reflected rotor inertias (default none)."""
     check_q(model, qd, "qd")
     check_q(model, tau, "tau")
     _check_f_ext(model, f_ext)
@@ -236,11 +238,17 @@ def forward_dynamics(
     g = _gravity(gravity, kin.like)
     args = [R, p, S] + [to_batch_last(x, batch, k) for x, k in ((qd, 1), (tau, 1), (g, 1))]
     args.append(None if f_ext is None else to_batch_last(f_ext, batch, 2))
+    if armature is not None and tuple(armature.shape) != (model.nq,):
+        raise ValueError(f"armature must have shape ({model.nq},), got {tuple(armature.shape)}")
 
     def run(R, p, S, qd, tau, g, f_ext):
         inertia = _WorldInertia(inertias, R, p)
         h = _rnea_bl(model, inertia, p, S, qd, None, g, f_ext)
-        return _spd_solve_bl(_crba_bl(model, inertia, S), tau - h)
+        M = _crba_bl(model, inertia, S)
+        if armature is not None:
+            eye = torch.eye(model.nq, dtype=M.dtype, device=M.device)
+            M = M + (eye * armature.to(M)[:, None])[..., None]
+        return _spd_solve_bl(M, tau - h)
 
     return batch_last_call(run, batch, args)
 

@@ -45,6 +45,7 @@ from ..components import (
     TanhSpring,
 )
 from ..controller import Controller
+from ..plant import Plant
 from ..coordinates import (
     AxisPointNearest,
     Difference,
@@ -219,6 +220,8 @@ def laparoscopy_closed_loop(
     weights: Mapping[str, float] | None = None,
     start: tuple[Tensor, Tensor] | None = None,
     learned: Mapping[str, LearnedOptions] | None = None,
+    plant: Plant | None = None,
+    compensation: str = "identified",
 ) -> ClosedLoop:
     """The closed loop of paper Sec. VI.B: channels ``d_ee`` (8 N at the tip), ``d_rcm`` (4 N on
     the instrument at the point nearest the RCM), ``n_q`` (0.002 rad), ``n_qd`` (0.1 rad/s),
@@ -229,7 +232,11 @@ def laparoscopy_closed_loop(
     (default: ``rcm + REFERENCE_OFFSET``); ``start`` the start poses ``(q, q_c)`` if already solved
     (:func:`initial_configurations`). ``learned``: ``{component: options}`` puts a learned element
     (:class:`~torchvm.components.LearnedSpring` / :class:`~torchvm.components.LearnedDamper`, whose
-    linear part has the parameter's value) in place of a spring or damper (:data:`LEARNABLE`). Raises
+    linear part has the parameter's value) in place of a spring or damper (:data:`LEARNABLE`).
+    ``plant``: the robot as it moves (an identified :class:`~torchvm.plant.Plant` on the
+    :func:`panda_with_instrument` kinematics, its payload the instrument), with ``compensation``
+    saying which model the controller's gravity compensation uses: ``"identified"`` (the plant's
+    bodies and payload) or ``"nominal"`` (the bundled Panda and the paper's instrument). Raises
     ``ValueError`` naming the field for an unknown channel or component, a negative or non-finite
     weight, or an RCM no start pose can reach.
     """
@@ -246,7 +253,11 @@ def laparoscopy_closed_loop(
     ref_t = rcm_t + torch.tensor(REFERENCE_OFFSET, dtype=torch.float64) if reference is None else _as_rows(reference, "laparoscopy.reference")
     if rcm_t.shape[0] != ref_t.shape[0] and 1 not in (rcm_t.shape[0], ref_t.shape[0]):
         raise ValueError(f"laparoscopy: {rcm_t.shape[0]} RCMs but {ref_t.shape[0]} references")
+    if compensation not in COMPENSATIONS:
+        raise ValueError(f"laparoscopy.compensation: must be one of {', '.join(COMPENSATIONS)}, got {compensation!r}")
     robot = panda_with_instrument()
+    if plant is not None and compensation == "identified":
+        robot = plant.model(payload=True)
     if start is None:
         q0, qc0, ok = initial_configurations(robot, rcm_t, ref_t)
         if not bool(ok.all()):
@@ -311,7 +322,11 @@ def laparoscopy_closed_loop(
         "rcm_error": Output(RCMError("tip", rcm_v), math.sqrt(0.2)),
     }
     tunable = [n for n in controller.parameters_by_name() if not n.startswith("vi_inerter")]
-    return ClosedLoop(controller, q0, channels, outputs, qc0=qc0, tunable=tunable)
+    return ClosedLoop(controller, q0, channels, outputs, qc0=qc0, tunable=tunable, plant=plant)
+
+
+#: Which model the controller's gravity compensation uses on an identified plant.
+COMPENSATIONS = ("identified", "nominal")
 
 
 #: The springs and dampers a learned element may replace, and the field of
@@ -445,6 +460,11 @@ class LaparoscopyConfig:
         learned: ``{component: options}``: learned elements in place of these springs or dampers
             (:data:`LEARNABLE`; options: :class:`~torchvm.components.LearnedOptions`), with the
             component's value as their linear part.
+        plant: an identified plant folder (``python -m torchvm.identify``: ``plant.json`` and
+            ``robot.urdf``): the robot as it moves (bodies, payload, friction, armature, actuator),
+            or ``None`` (the nominal Panda with the paper's instrument, ideal actuators).
+        compensation: the model of the controller's gravity compensation on such a plant:
+            ``"identified"`` (the plant's) or ``"nominal"`` (:data:`COMPENSATIONS`).
     """
 
     rcm: tuple[float, float, float] = RCM
@@ -457,8 +477,14 @@ class LaparoscopyConfig:
     damping: float = 10.0
     initial: Mapping[str, float] = None  # type: ignore[assignment]
     learned: Mapping[str, Mapping] = None  # type: ignore[assignment]
+    plant: str | None = None
+    compensation: str = "identified"
 
     def __post_init__(self) -> None:
+        if self.plant is not None and (not isinstance(self.plant, str) or not self.plant):
+            raise ValueError(f"laparoscopy.plant: must be the path of an identified plant folder, got {self.plant!r}")
+        if self.compensation not in COMPENSATIONS:
+            raise ValueError(f"laparoscopy.compensation: must be one of {', '.join(COMPENSATIONS)}, got {self.compensation!r}")
         for name in ("rcm", "reference_offset"):
             v = getattr(self, name)
             if len(v) != 3 or not all(isinstance(x, (int, float)) and math.isfinite(x) for x in v):
@@ -517,15 +543,38 @@ def laparoscopy_system(scenario_count: int | None = None, seed: int = 0, **optio
     cfg = LaparoscopyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in options.items()})
     params, learned = cfg.parameters(), cfg.learned_options()
     offset = torch.tensor(cfg.reference_offset, dtype=torch.float64)
+    plant, plant_info = _identified(cfg.plant)
+    model = {"plant": plant, "compensation": cfg.compensation}
     if cfg.rcm_std > 0:
         if scenario_count is None:
             raise ValueError("laparoscopy.rcm_std: one RCM per scenario needs the scenario count")
         draw = draw_rcms(scenario_count, cfg.rcm_std, seed, cfg.rcm)
         loop = laparoscopy_closed_loop(params, draw.rcm, draw.rcm + offset, cfg.inputs, cfg.weights,
-                                       start=(draw.q0, draw.qc0), learned=learned)
-        loop.build_info = {"rcm_draws_rejected": draw.redrawn, "rcm": draw.rcm.tolist()}
+                                       start=(draw.q0, draw.qc0), learned=learned, **model)
+        loop.build_info = {"rcm_draws_rejected": draw.redrawn, "rcm": draw.rcm.tolist(), **plant_info}
         return loop
     rcm = torch.tensor(cfg.rcm, dtype=torch.float64)
-    loop = laparoscopy_closed_loop(params, rcm, rcm + offset, cfg.inputs, cfg.weights, learned=learned)
-    loop.build_info = {}
+    loop = laparoscopy_closed_loop(params, rcm, rcm + offset, cfg.inputs, cfg.weights, learned=learned, **model)
+    loop.build_info = dict(plant_info)
     return loop
+
+
+def _identified(folder: str | None) -> tuple[Plant | None, dict]:
+    """The identified plant of ``folder`` on the instrument's kinematics, and what to record of it
+    (its path and the SHA-256 of its ``plant.json``)."""
+    if folder is None:
+        return None, {}
+    import hashlib
+    from pathlib import Path
+
+    from ..identify.files import PLANT_FILE, PlantFileError, load_plant
+
+    try:
+        plant, _ = load_plant(folder, panda_with_instrument())
+    except (FileNotFoundError, PlantFileError) as exc:
+        raise ValueError(f"laparoscopy.plant: {exc}") from None
+    if plant.payload is None or plant.flange != "link8":
+        raise ValueError(f"laparoscopy.plant: {folder} has no payload on link8 (the instrument): identify it with the "
+                         "instrument's logs (payload on link8)")
+    digest = hashlib.sha256((Path(folder) / PLANT_FILE).read_bytes()).hexdigest()
+    return plant, {"plant": {"path": str(folder), "sha256": digest}}

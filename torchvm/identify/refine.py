@@ -1,0 +1,237 @@
+"""Stage 2 of the identification: simulation-error refinement of what is not linear in the torque.
+
+The actuator's lag and delay, the Coulomb friction's smoothing (and, with a prior, the friction
+itself) are fitted so that the plant *simulated* from the logged commands follows the logged
+motion. Multiple shooting: short windows (``window`` seconds) start at the measured state (the
+zero-phase filtered ``q``, ``q̇``), and the plant is integrated over each by RK4 at the log's
+period, driven by the applied torque of the logged commands in closed form
+(:func:`torchvm.identify.actuator.applied_torque`: zero-order hold, delay, lag). The residuals are
+the simulated minus the measured ``q`` and ``q̇`` at every sample of every window, each divided by
+that signal's noise (the RMS of raw minus filtered), and, where the log has torque sensors, the
+applied minus the sensed torque at every sample. A Gaussian prior centred on stage 1's friction,
+with its standard errors, keeps what the torque regression determined.
+
+Gradients are exact: the residuals of the discrete simulation are differentiated by automatic
+differentiation (forward mode, one pass per parameter, which also gives the Gauss–Newton matrix),
+and the parameters move by Levenberg–Marquardt steps. The standard errors are those of the
+Gauss–Newton matrix at the end (``σ² (JᵀJ)⁻¹`` with the residuals in noise units).
+
+Parameters are fitted through logarithms (``lag = e^x``, ...), so they stay positive.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .actuator import applied_torque
+from .fit import FitSettings, applied_command
+from .log import Log
+from ..plant import Plant
+
+__all__ = ["RefineSettings", "Windows", "windows_of", "simulate", "simulation_residual", "refine", "FREE"]
+
+#: The parameters stage 2 may fit, per joint.
+FREE = ("lag", "delay", "smoothing", "viscous", "coulomb", "armature")
+
+
+@dataclass(frozen=True)
+class RefineSettings:
+    """Settings of stage 2.
+
+    Attributes:
+        window: length [s] of each shooting window.
+        windows: how many windows, spread evenly over the logs.
+        iterations: most Levenberg–Marquardt iterations.
+        free: the per-joint parameters fitted (:data:`FREE`).
+        start_lag, start_delay: the start values [s] of the lag and the delay (they are not in
+            stage 1).
+    """
+
+    window: float = 0.1
+    windows: int = 40
+    iterations: int = 20
+    free: tuple[str, ...] = ("lag", "delay", "smoothing", "viscous", "coulomb")
+    start_lag: float = 2e-3
+    start_delay: float = 1e-3
+
+    def __post_init__(self) -> None:
+        unknown = [f for f in self.free if f not in FREE]
+        if unknown:
+            raise ValueError(f"identify.refine.free: unknown parameter {unknown[0]!r} (parameters: {', '.join(FREE)})")
+        for name in ("window", "start_lag", "start_delay"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"identify.refine.{name}: must be a finite number > 0, got {v!r}")
+        for name in ("windows", "iterations"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"identify.refine.{name}: must be an integer >= 1, got {v!r}")
+
+
+@dataclass(frozen=True)
+class Windows:
+    """The shooting windows of one log: its commands ``u`` (N, n), ``period``, ``payload``; the window
+    start samples ``starts`` (W,) and length ``length`` (samples); the measured (filtered) start
+    states ``q0``, ``qd0`` (W, n); the raw measured ``q``, ``qd`` (W, length + 1, n) of every
+    window; the sensed torque ``tau`` (N, n) or ``None``; the noise levels ``noise_q``,
+    ``noise_qd``, ``noise_tau`` (n,)."""
+
+    u: Tensor
+    period: float
+    payload: bool
+    starts: Tensor
+    length: int
+    q0: Tensor
+    qd0: Tensor
+    q: Tensor
+    qd: Tensor
+    tau: Tensor | None
+    noise_q: Tensor
+    noise_qd: Tensor
+    noise_tau: Tensor | None
+
+
+def windows_of(logs: Sequence[Log], nominal: Plant, settings: RefineSettings, fit: FitSettings = FitSettings()) -> list[Windows]:
+    """The shooting windows of ``logs`` (``settings.windows`` in all, spread evenly over the
+    usable samples of every log, in proportion to their lengths)."""
+    from scipy.signal import butter, filtfilt
+
+    usable = []
+    for log in logs:
+        edge = int(round(fit.edge / log.period))
+        length = max(2, int(round(settings.window / log.period)))
+        usable.append((edge, len(log) - edge - length - 1, length))
+    total = sum(max(stop - start, 0) for start, stop, _ in usable)
+    if total <= 0:
+        raise ValueError(f"identify.refine.window: the logs are too short for {settings.window} s windows")
+    out = []
+    for log, (start, stop, length) in zip(logs, usable):
+        share = max(1, round(settings.windows * max(stop - start, 0) / total)) if stop > start else 0
+        if not share:
+            continue
+        b, a = butter(fit.order, fit.cutoff / (0.5 / log.period))
+        qf, qdf = filtfilt(b, a, log.q, axis=0), filtfilt(b, a, log.qd, axis=0)
+        starts = np.linspace(start, stop, share).round().astype(int)
+        idx = starts[:, None] + np.arange(length + 1)[None]
+        edge = slice(start, stop)
+        noise = lambda raw, filt: torch.from_numpy(np.sqrt(np.mean((raw - filt)[edge] ** 2, axis=0))).clamp(min=1e-9)  # noqa: E731
+        tau = None if log.tau_measured is None else torch.from_numpy(log.tau_measured)
+        noise_tau = None
+        if log.tau_measured is not None:
+            noise_tau = noise(log.tau_measured, filtfilt(b, a, log.tau_measured, axis=0))
+        out.append(Windows(torch.from_numpy(applied_command(log, nominal)), log.period, log.payload, torch.from_numpy(starts),
+                           length, torch.from_numpy(qf[starts]), torch.from_numpy(qdf[starts]),
+                           torch.from_numpy(log.q[idx]), torch.from_numpy(log.qd[idx]), tau,
+                           noise(log.q, qf), noise(log.qd, qdf), noise_tau))
+    return out
+
+
+def simulate(plant: Plant, w: Windows) -> tuple[Tensor, Tensor]:
+    """``(q, q̇)`` (W, length + 1, n) of the plant simulated over every window of ``w`` from its
+    measured start, driven by the applied torque of the logged commands (RK4 at the log's period)."""
+    h = w.period
+    t0 = w.starts.to(w.u) * h
+    steps = torch.arange(w.length, dtype=w.u.dtype)
+    # the applied torque at every RK4 stage time: t0 + k h + {0, h/2, h}
+    stages = t0[:, None, None] + steps[None, :, None] * h + torch.tensor([0.0, 0.5, 1.0], dtype=w.u.dtype) * h
+    tau = applied_torque(w.u, h, plant.lag, plant.delay, stages)  # (W, length, 3, n)
+
+    def f(q, qd, t):
+        return qd, plant.forward_dynamics(q, qd, t, payload=w.payload)
+
+    q, qd = w.q0, w.qd0
+    qs, qds = [q], [qd]
+    for k in range(w.length):
+        t_a, t_b, t_c = tau[:, k, 0], tau[:, k, 1], tau[:, k, 2]
+        k1q, k1v = f(q, qd, t_a)
+        k2q, k2v = f(q + 0.5 * h * k1q, qd + 0.5 * h * k1v, t_b)
+        k3q, k3v = f(q + 0.5 * h * k2q, qd + 0.5 * h * k2v, t_b)
+        k4q, k4v = f(q + h * k3q, qd + h * k3v, t_c)
+        q = q + h / 6 * (k1q + 2 * k2q + 2 * k3q + k4q)
+        qd = qd + h / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
+        qs.append(q)
+        qds.append(qd)
+    return torch.stack(qs, 1), torch.stack(qds, 1)
+
+
+def simulation_residual(plant: Plant, windows: Sequence[Windows]) -> Tensor:
+    """The residual vector of stage 2 (module docstring): simulated minus measured ``q`` and ``q̇``
+    over every window, and applied minus sensed torque over every sample, in noise units."""
+    parts = []
+    for w in windows:
+        q, qd = simulate(plant, w)
+        parts += [((q - w.q) / w.noise_q).reshape(-1), ((qd - w.qd) / w.noise_qd).reshape(-1)]
+        if w.tau is not None:
+            times = torch.arange(w.u.shape[0], dtype=w.u.dtype) * w.period
+            parts.append(((applied_torque(w.u, w.period, plant.lag, plant.delay, times) - w.tau) / w.noise_tau).reshape(-1))
+    return torch.cat(parts)
+
+
+def refine(plant: Plant, windows: Sequence[Windows], settings: RefineSettings, prior_std: dict[str, Tensor] | None = None,
+           progress=None) -> tuple[Plant, dict]:
+    """Stage 2 from ``plant`` (stage 1's; its lag and delay start at ``settings.start_*`` where zero):
+    ``(plant, info)`` with ``info["std"]`` ``{name: (n,)}`` standard errors of the fitted
+    parameters, ``info["rms"]`` the residual RMS in noise units and ``info["iterations"]``.
+
+    ``prior_std``: stage 1's standard errors ``{name: (n,)}`` of ``viscous``/``coulomb``/``armature``
+    (a prior centred on their stage-1 values; an entry that is not finite adds no prior)."""
+    n = plant.nq
+    free = list(settings.free)
+    base = replace(plant, lag=torch.where(plant.lag > 0, plant.lag, torch.full((n,), settings.start_lag)),
+                   delay=torch.where(plant.delay > 0, plant.delay, torch.full((n,), settings.start_delay)))
+    centre = {name: getattr(plant, name).detach().clone() for name in free}
+    floor = 1e-9
+
+    def plant_of(x: Tensor) -> Plant:
+        values = {name: x[i * n : (i + 1) * n].exp() for i, name in enumerate(free)}
+        return replace(base, **values)
+
+    def residual(x: Tensor) -> Tensor:
+        parts = [simulation_residual(plant_of(x), windows)]
+        for i, name in enumerate(free):
+            std = (prior_std or {}).get(name)
+            if std is None:
+                continue
+            ok = torch.isfinite(std) & (std > 0)
+            value = x[i * n : (i + 1) * n].exp()
+            parts.append(torch.where(ok, (value - centre[name]) / torch.where(ok, std, torch.ones_like(std)), torch.zeros_like(value)))
+        return torch.cat(parts)
+
+    x = torch.cat([getattr(base, name).clamp(min=floor).log() for name in free]).detach()
+    r = residual(x)
+    cost, mu, history = float(r @ r), 1e-3, []
+    jac = torch.func.jacfwd(residual)
+    iterations = 0
+    for iterations in range(1, settings.iterations + 1):
+        J = jac(x)
+        JtJ, g = J.T @ J, J.T @ r
+        improved = False
+        for _ in range(12):
+            step = torch.linalg.solve(JtJ + mu * torch.diag(torch.diagonal(JtJ).clamp(min=1e-12)), -g)
+            trial = x + step
+            r_t = residual(trial)
+            c_t = float(r_t @ r_t)
+            if math.isfinite(c_t) and c_t < cost:
+                x, r, improved = trial, r_t, True
+                relative = (cost - c_t) / cost
+                cost, mu = c_t, max(mu / 3, 1e-9)
+                break
+            mu *= 4
+        history.append(cost)
+        if progress is not None:
+            progress(iterations, cost)
+        if not improved or relative < 1e-9:
+            break
+    J = jac(x)
+    sigma2 = cost / max(len(r) - len(x), 1)
+    cov = sigma2 * torch.linalg.pinv(J.T @ J, hermitian=True)
+    fitted = plant_of(x)
+    std_x = torch.sqrt(torch.diagonal(cov).clamp(min=0))
+    std = {name: getattr(fitted, name) * std_x[i * n : (i + 1) * n] for i, name in enumerate(free)}  # d e^x = e^x dx
+    return fitted, {"std": std, "rms": math.sqrt(cost / len(r)), "iterations": iterations, "history": history}
