@@ -13,9 +13,10 @@ starts at rest (``q̇(0) = q̈(0) = 0``: ``Σ_l a_jl = 0``, ``Σ_l l b_jl = 0``)
 :func:`design` chooses the coefficients of several trajectories together to minimise the condition
 number of the column-scaled base regressor over their samples (the arm's inertial parameters,
 viscous and Coulomb friction, offsets and armature; the base columns from the structural rank),
-with penalties that keep every sample inside the joint position limits (less a margin), the
-velocity limits (a fraction of them) and the effort limits (a fraction of the nominal model's
-torque), by Adam on the log of the condition number.
+by Adam on the log of the condition number. Every iterate is feasible by construction: each
+joint's harmonics are scaled down until its samples stay inside the position limits (less a
+margin) and the velocity limits (a fraction of them), its offset moved into the limits; the
+effort limits (a fraction of the nominal model's torque) are a penalty.
 
 :class:`Tracker` plays them: a computed-torque tracking controller on the nominal model
 (``τ = M(q) (q̈_d + K_d ė + K_p e) + h(q, q̇)``, gravity included unless the robot adds it), after a
@@ -176,60 +177,71 @@ def _limits(robot: RigidBodyModel, settings: DesignSettings) -> tuple[Tensor, Te
     return lo, hi, settings.velocity * torch.full_like(lo, 2.0), settings.effort * effort
 
 
+def _feasible(raw: tuple[Tensor, Tensor, Tensor], period: float, lo: Tensor, hi: Tensor, vmax: Tensor, t: Tensor) -> Fourier:
+    """The trajectory of the raw coefficients ``(centre, a, b)`` scaled down per joint (never up)
+    until its speed stays within ``vmax`` and its range within ``[lo, hi]`` on the samples ``t``,
+    its offset then moved into the limits: feasible by construction, differentiable almost
+    everywhere."""
+    centre, a, b = raw
+    shape = Fourier.from_free(torch.zeros_like(centre), a, b, period)
+    q, qd, _ = shape(t)
+    q = torch.cat((q, shape(torch.zeros((), dtype=t.dtype))[0][None]))  # the start too
+    low, high = q.min(0).values, q.max(0).values
+    scale = torch.minimum(vmax / qd.abs().max(0).values.clamp(min=1e-12), (hi - lo) / (high - low).clamp(min=1e-12))
+    scale = torch.clamp(scale, max=1.0)
+    q0 = torch.minimum(torch.maximum(centre, lo - scale * low), hi - scale * high)
+    return Fourier.from_free(q0, a * scale[:, None], b * scale[:, None], period)
+
+
 def design(robot: RigidBodyModel, settings: DesignSettings = DesignSettings(), velocity_limits: Tensor | None = None,
            progress=None) -> tuple[list[Fourier], dict]:
     """Trajectories for ``robot`` (module docstring): ``(trajectories, info)`` with ``info`` the
-    ``condition`` number, the largest ``violation`` of a limit (0 when all hold), the ``columns``
-    (base parameters) and the ``history`` of the condition number. ``velocity_limits`` (n,)
-    [rad/s] default to 2 rad/s for every joint."""
+    ``condition`` number, the largest ``violation`` of an effort limit (0 when all hold: position
+    and velocity limits hold by construction, every trajectory being scaled into them), the
+    ``columns`` (base parameters) and the ``history`` of the condition number. ``velocity_limits``
+    (n,) [rad/s] default to 2 rad/s for every joint."""
     n, L = robot.nq, settings.harmonics
     lo, hi, vmax, tmax = _limits(robot, settings)
     if velocity_limits is not None:
         vmax = settings.velocity * torch.as_tensor(velocity_limits, dtype=torch.float64)
     columns = base_columns(robot, settings.smoothing)
     g = torch.Generator().manual_seed(settings.seed)
-    centre = 0.5 * (lo + hi)
-    span = 0.5 * (hi - lo)
+    centre, span = 0.5 * (lo + hi), 0.5 * (hi - lo)
     params = []
     for _ in range(settings.trajectories):
-        q0 = (centre + 0.3 * span * (2 * torch.rand(n, generator=g, dtype=torch.float64) - 1)).requires_grad_()
-        a = (0.15 * vmax[:, None] * torch.randn(n, L - 1, generator=g, dtype=torch.float64)).requires_grad_()
-        b = (0.15 * vmax[:, None] * torch.randn(n, L - 1, generator=g, dtype=torch.float64)).requires_grad_()
-        params.append((q0, a, b))
+        c = (centre + 0.3 * span * (2 * torch.rand(n, generator=g, dtype=torch.float64) - 1)).requires_grad_()
+        a = (vmax[:, None] * torch.randn(n, L - 1, generator=g, dtype=torch.float64)).requires_grad_()
+        b = (vmax[:, None] * torch.randn(n, L - 1, generator=g, dtype=torch.float64)).requires_grad_()
+        params.append((c, a, b))
     opt = torch.optim.Adam([p for trio in params for p in trio], lr=settings.lr)
-    history, best = [], (math.inf, None)
     t = torch.linspace(0.0, settings.period, settings.samples + 1, dtype=torch.float64)[:-1]
 
-    def violation(trajs) -> Tensor:
-        total = torch.zeros((), dtype=torch.float64)
-        for traj in trajs:
-            q, qd, qdd = traj(t)
-            tau = rnea(robot, q, qd, qdd)
-            total = total + (torch.relu(lo - q) ** 2 + torch.relu(q - hi) ** 2).sum()
-            total = total + (torch.relu(qd.abs() - vmax) ** 2).sum() + (torch.relu(tau.abs() / tmax - 1) ** 2).sum()
-            q_start = traj(torch.zeros((), dtype=torch.float64))[0]
-            total = total + (torch.relu(lo - q_start) ** 2 + torch.relu(q_start - hi) ** 2).sum()
-        return total
+    def build():
+        return [_feasible(raw, settings.period, lo, hi, vmax, t) for raw in params]
 
+    def effort(trajs) -> Tensor:
+        return sum((torch.relu(rnea(robot, *tr(t)).abs() / tmax - 1) ** 2).sum() for tr in trajs)
+
+    history, best = [], (math.inf, None)
     for it in range(settings.iterations):
-        trajs = [Fourier.from_free(q0, a, b, settings.period) for q0, a, b in params]
+        trajs = build()
         cond = condition_number(robot, trajs, columns, settings.samples, settings.smoothing)
-        bad = violation(trajs)
+        bad = effort(trajs)
         loss = torch.log(cond) + 1e3 * bad
         opt.zero_grad()
         loss.backward()
         opt.step()
-        c, v = float(cond), float(bad)
+        c, v = float(cond.detach()), float(bad.detach())
         history.append(c)
         if v == 0.0 and c < best[0]:
-            best = (c, [tuple(p.detach().clone() for p in trio) for trio in params])
+            best = (c, [Fourier(tr.q0.detach(), tr.a.detach(), tr.b.detach(), tr.period) for tr in trajs])
         if progress is not None:
             progress(it, c, v)
-    chosen = best[1] or [tuple(p.detach().clone() for p in trio) for trio in params]
-    trajs = [Fourier.from_free(q0, a, b, settings.period) for q0, a, b in chosen]
     with torch.no_grad():
+        trajs = best[1] or build()
         cond = float(condition_number(robot, trajs, columns, settings.samples, settings.smoothing))
-        bad = float(violation(trajs))
+        bad = float(effort(trajs))
+    trajs = [Fourier(tr.q0.detach(), tr.a.detach(), tr.b.detach(), tr.period) for tr in trajs]
     return trajs, {"condition": cond, "violation": bad, "columns": columns, "history": history,
                    "limits": {"position": [lo.tolist(), hi.tolist()], "velocity": vmax.tolist(), "effort": tmax.tolist()}}
 
