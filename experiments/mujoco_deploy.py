@@ -26,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 from torchvm import Integrator, link_pose
 from torchvm.deploy import ControllerRuntime, load_system
+from torchvm.identify import LogRecorder
 from torchvm.rigid import bundled_urdf
 from torchvm.rollout import trajectory
 from torchvm.signals import Sines
@@ -78,14 +79,17 @@ def mujoco_panda(timestep: float = 2.5e-4, gravity_compensation: bool = False):
 
 def run_mujoco(runtime, q0: np.ndarray, horizon: float, rate: float = 1000.0, torque_sign: float = 1.0,
                plant_gravity: bool = False, reference_step: tuple[float, np.ndarray] | None = None,
-               record: bool = False):
+               record: bool = False, log: bool = False):
     """Times and joint positions of MuJoCo's Panda driven by ``runtime`` (anything with the
     runtime's ``reset(q, qd)`` and ``step(q, qd, r, ṙ)``: a :class:`ControllerRuntime` or an
     exported C step, :class:`torchvm.export.ExportedStep`), its torque held over each control
     period. ``plant_gravity``: the plant adds its own gravity compensation (a Franka);
     ``torque_sign = -1`` is a negative control; ``reference_step = (t, Δr)`` adds Δr to the
     reference from time t on. ``record``: also return the measured inputs of every period
-    ``(q, q̇, r, ṙ)`` (steps, 2 n + 6) and the torques sent (steps, n)."""
+    ``(q, q̇, r, ṙ)`` (steps, 2 n + 6) and the torques sent (steps, n). ``log``: also return the
+    replay as a :class:`torchvm.identify.Log` (the torque sent, and as ``tau_measured`` the torque
+    MuJoCo applied: the torque sent plus, with ``plant_gravity``, the plant's gravity compensation
+    at the sampled state; ``gravity_by_robot`` = ``plant_gravity``), last."""
     import mujoco
 
     period = 1.0 / rate
@@ -93,10 +97,12 @@ def run_mujoco(runtime, q0: np.ndarray, horizon: float, rate: float = 1000.0, to
     substeps = round(period / model.opt.timestep)
     data = mujoco.MjData(model)
     data.qpos[:], data.qvel[:] = q0, 0.0
+    mujoco.mj_forward(model, data)
     runtime.reset(q0, np.zeros_like(q0))
     steps = round(horizon * rate)
     ts, qs = np.arange(steps + 1) * period, np.empty((steps + 1, len(q0)))
     inputs, torques = np.empty((steps, 2 * len(q0) + 6)), np.empty((steps, len(q0)))
+    recorder = LogRecorder(len(q0), period, plant_gravity, robot="panda", note="MuJoCo replay") if log else None
     for k in range(steps):
         qs[k] = data.qpos
         r, rd = figure8(k * period)
@@ -106,10 +112,14 @@ def run_mujoco(runtime, q0: np.ndarray, horizon: float, rate: float = 1000.0, to
         tau = runtime.step(data.qpos, data.qvel, r, rd)
         torques[k] = tau
         data.qfrc_applied[:] = torque_sign * tau
+        if recorder is not None:
+            applied = torque_sign * np.asarray(tau) + (data.qfrc_gravcomp if plant_gravity else 0.0)
+            recorder.append(data.qpos, data.qvel, tau, applied)
         for _ in range(substeps):
             mujoco.mj_step(model, data)
     qs[steps] = data.qpos
-    return (ts, qs, inputs, torques) if record else (ts, qs)
+    out = (ts, qs, inputs, torques) if record else (ts, qs)
+    return (*out, recorder.log()) if log else out
 
 
 def torque_rates(torques: np.ndarray, rate: float = 1000.0, start: np.ndarray | None = None) -> np.ndarray:

@@ -171,6 +171,10 @@ class RealPanda:
         self.commands, self.k = [], 0
         return self.measure()
 
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        """The true ``(q, q̇)`` now (for scoring and for external forces, never for control)."""
+        return self.data.qpos.copy(), self.data.qvel.copy()
+
     def measure(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The noisy ``(q, q̇, τ_sensed)`` now."""
         n = self.p.noise
@@ -184,22 +188,23 @@ class RealPanda:
         rows = np.clip(k, 0, len(self.commands) - 1)
         return np.array([self.commands[rows[j]][j] if k[j] >= 0 else self.rest[j] for j in range(JOINTS)])
 
-    def step(self, tau, xfrc: dict | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Send ``tau`` (7,) now, advance one period (``xfrc``: ``{body: (force (3,), torque (3,))}``
-        in world axes at the body's com, held over the period); returns the next measurement."""
+    def step(self, tau, external=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Send ``tau`` (7,) now and advance one period; returns the next measurement.
+        ``external`` (7,): the generalized force [N·m] of external forces on the arm (``Σ Jᵀ F`` of
+        forces at points of its links), held over the period beside the actuators' torque."""
         import mujoco
 
         self.commands.append(np.asarray(tau, dtype=float).copy())
         d = self.data
-        d.xfrc_applied[:] = 0.0
-        for body, (force, torque) in (xfrc or {}).items():
-            d.xfrc_applied[body, :3], d.xfrc_applied[body, 3:] = force, torque
+        extra = np.zeros(JOINTS) if external is None else np.asarray(external, dtype=float)
+        if extra.shape != (JOINTS,) or not np.isfinite(extra).all():
+            raise ValueError(f"external: must be {JOINTS} finite generalized forces, got {extra!r}")
         dt = self.period / self.substeps
         t0 = self.k * self.period
         for s in range(self.substeps):
             a, b = t0 + s * dt, t0 + (s + 1) * dt
             mean = self._advance(a, b)
-            d.qfrc_applied[:] = mean
+            d.qfrc_applied[:] = mean + extra
             mujoco.mj_step(self.model, d)
         self.k += 1
         return self.measure()

@@ -183,3 +183,37 @@ def test_bad_runs_are_refused_by_name(run, tmp_path):
         load_system(other)
     with pytest.raises(FileNotFoundError, match="no such file"):
         load_system(tmp_path / "nowhere")
+
+
+def test_runtime_and_mujoco_replay_record_logs_for_identification(loop, tmp_path):
+    """ControllerRuntime.start_log and the MuJoCo replay record the same torques, at the runtime's
+    period; with the Franka's gravity setting the log says gravity_by_robot, and what MuJoCo
+    applied is the torque sent plus the plant's gravity torque (what identification adds back)."""
+    from experiments.mujoco_deploy import run_mujoco
+    from torchvm.identify import Log
+    from torchvm.rigid import gravity_torque
+
+    runtime = ControllerRuntime(loop.controller, "franka", qc0=loop.qc0, compiled=False)
+    with pytest.raises(RuntimeError, match="start_log"):
+        runtime.stop_log()
+    q0 = loop.q0.numpy()
+
+    class Recording:  # start the runtime's log at its reset, as a user would at the start of a run
+        def reset(self, q, qd):
+            runtime.reset(q, qd)
+            runtime.start_log(note="test")
+
+        def step(self, *args):
+            return runtime.step(*args)
+
+    _, qs, _, torques, replay = run_mujoco(Recording(), q0, 0.1, plant_gravity=True, record=True, log=True)
+    recorded = runtime.stop_log()
+    assert len(recorded.t) == len(torques) == 100 and recorded.gravity_by_robot and replay.gravity_by_robot
+    np.testing.assert_allclose(np.diff(recorded.t), 1e-3, rtol=1e-12)
+    np.testing.assert_array_equal(recorded.tau, torques)
+    np.testing.assert_array_equal(replay.tau, torques)
+    np.testing.assert_array_equal(replay.q, qs[:-1])
+    g = gravity_torque(loop.robot, torch.from_numpy(replay.q)).numpy()
+    np.testing.assert_allclose(replay.tau_measured - replay.tau, g, rtol=1e-6, atol=1e-6)
+    path = recorded.save(tmp_path / "run.npz")
+    np.testing.assert_array_equal(Log.load(path).tau, torques)

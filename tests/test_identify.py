@@ -329,3 +329,35 @@ def test_the_cli_names_a_bad_log_and_an_unexcited_joint(tmp_path, capsys):
                        timeout=300)
     assert p.returncode == 2 and "joints not excited" in p.stderr and "Traceback" not in p.stderr, p.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_the_excitation_cli_writes_a_feasible_design_the_tracker_plays(tmp_path, capsys, panda):
+    """python -m torchvm.identify.excite: every designed trajectory inside the position limits
+    (less the margin) and the velocity limits, on a grid denser than the design's; the file's
+    condition number is the design's recomputed; bad arguments are one named line, exit 2."""
+    from torchvm.identify.excite import Tracker, base_columns, condition_number, load_design, main
+
+    args = ["--robot", "panda", "--out", str(tmp_path / "x"), "--iterations", "3", "--samples", "40", "--period", "3.0",
+            "--velocity-limits", "2,2,2,2,2.5,2.5,2.5", "--quiet"]
+    assert main(args) == 0
+    doc = json.loads((tmp_path / "x" / "excitation.json").read_text())
+    trajectories = load_design(tmp_path / "x" / "excitation.json")
+    t = torch.linspace(0.0, 3.0, 2001, dtype=torch.float64)
+    vmax = 0.6 * torch.tensor([2, 2, 2, 2, 2.5, 2.5, 2.5], dtype=torch.float64)
+    for tr in trajectories:
+        q, qd, _ = tr(t)
+        assert bool((q >= panda.lower + 0.25 - 1e-9).all() and (q <= panda.upper - 0.25 + 1e-9).all())
+        assert bool((qd.abs() <= vmax * (1 + 1e-3)).all())
+        start = tr(torch.zeros((), dtype=torch.float64))
+        assert float(start[1].abs().max()) < 1e-12 and float(start[2].abs().max()) < 1e-9  # starts at rest
+    cond = condition_number(panda, trajectories, base_columns(panda, 0.01), 40, 0.01)
+    assert math.isclose(float(cond), doc["condition"], rel_tol=1e-9) and doc["condition_at_rate"] > 1
+    tracker = Tracker(panda, trajectories, approach=0.1, settle=0.05)
+    assert math.isclose(tracker.duration, 2 * (0.15 + 3.0))
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(ValueError, match="bad.json: not an excitation design"):
+        load_design(tmp_path / "bad.json")
+    capsys.readouterr()
+    assert main(["--robot", "panda", "--out", str(tmp_path / "y"), "--velocity-limits", "1,2", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "--velocity-limits" in err and len(err.strip().splitlines()) == 1

@@ -145,3 +145,33 @@ def test_the_energy_audit_balances_on_the_laparoscopy_loop_on_an_identified_plan
     assert bool((dissipated > 0).all())  # friction and dampers take energy out
     assert float(residual.abs().max()) <= 1e-6 * float((supplied.abs() + dissipated.abs()).max())
     assert bool((E1 - E0 <= supplied + 1e-9).all())
+
+
+def test_exogenous_inputs_are_the_forces_the_model_applies():
+    """ClosedLoop.exogenous (what drives another plant with a loop's scenarios): its force-channel
+    torque is Jᵀ d at the tip (independently, from point_jacobian) plus the RCM channel's, and it is
+    what the dynamics add: M(q) Δq̈ = τ between the input and the input with the forces zeroed; the
+    noise and reference channels come out scaled by their weights."""
+    from torchvm.rigid import crba, point_jacobian
+
+    torch.manual_seed(0)
+    loop = laparoscopy_closed_loop()
+    x = loop.initial_state(2)
+    x = x + 0.01 * torch.randn_like(x)
+    w = torch.randn(2, loop.n_w)
+    ex = loop.exogenous(x, w, torch.randn(2, loop.n_w))
+    q = loop.split(x)[0]
+    only_tip = torch.zeros_like(w)
+    only_tip[:, loop.channels["d_ee"]] = w[:, loop.channels["d_ee"]]
+    d = w[:, loop.channels["d_ee"]] * loop._w_d_ee
+    J = point_jacobian(loop.robot, q, "tip")[..., :3, :]
+    torch.testing.assert_close(loop.exogenous(x, only_tip)["tau"], (J.transpose(-1, -2) @ d[..., None])[..., 0])
+    forces = torch.zeros_like(w)
+    for name in ("d_ee", "d_rcm"):
+        forces[:, loop.channels[name]] = w[:, loop.channels[name]]
+    qdd = lambda inp: loop.dynamics(torch.zeros(()), x, inp)[0][:, loop.n_r + loop.n_c : 2 * loop.n_r + loop.n_c]  # noqa: E731
+    M = crba(loop.robot, q)
+    torch.testing.assert_close((M @ (qdd(w) - qdd(w - forces))[..., None])[..., 0], ex["tau"], rtol=1e-7, atol=1e-9)
+    torch.testing.assert_close(ex["q_noise"], w[:, loop.channels["n_q"]] * loop._w_n_q)
+    torch.testing.assert_close(ex["reference"], w[:, loop.channels["r"]] * loop._w_r)
+    assert set(ex) == {"tau", "q_noise", "qd_noise", "reference", "reference_rate"}

@@ -320,6 +320,24 @@ class ClosedLoop(nn.Module):
             power = power + (d * v.zd).sum(-1)
         return tau, tau_c, power
 
+    def exogenous(self, x: Tensor, w: Tensor, w_dot: Tensor | None = None) -> dict[str, Tensor]:
+        """What the raw input ``w`` (..., n_w) does at state ``x`` (..., n_x), in physical units
+        (the channel weights applied), for driving another plant with this loop's scenarios:
+        ``"tau"`` (..., n_r), the generalized force of every force channel on the robot at the
+        true state (``Σ Jᵀ d``, gravity not included), and, where the loop has such channels,
+        ``"q_noise"``, ``"qd_noise"`` (..., n_r) (added to the measurement), ``"reference"`` and
+        ``"reference_rate"`` (the reference displacement [m] and its rate, ``w_dot`` given)."""
+        inputs = self._inputs(w, w_dot)
+        true, _ = self._states(x, inputs)
+        out = {"tau": self._port_forces(true, inputs)[0]}
+        for kind in ("q_noise", "qd_noise", "reference"):
+            value = self._kind(inputs, kind)
+            if value is not None:
+                out[kind] = value
+        if "reference_rate" in inputs:
+            out["reference_rate"] = inputs["reference_rate"]
+        return out
+
     def _output(self, s: MechanismState, u_vm: Tensor) -> Tensor:
         parts = []
         for name, out in self.output_specs.items():

@@ -53,6 +53,7 @@ import json
 import math
 import warnings
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +69,9 @@ from .coordinates import mechanism_state
 from .errors import RunFileError
 from .rigid.dynamics import forward_dynamics, kinetic_energy
 from .system import scenario_buffers, select_scenarios
+
+if TYPE_CHECKING:
+    from .identify.log import Log
 
 __all__ = ["ControllerRuntime", "ControllerFault", "RobotInterface", "TARGETS", "FAULTS", "robot_interface",
            "load_system"]
@@ -264,6 +268,7 @@ class ControllerRuntime:
         self._safe = np.zeros(self.n_r)
         self.energy = math.nan
         self._qc = self._qcd = None
+        self._recorder = None
 
     def _initial(self, x, name: str) -> Tensor:
         if x is None:
@@ -497,4 +502,25 @@ class ControllerRuntime:
         self._safe = out.copy()
         self.energy = energy
         self.steps += 1
+        if self._recorder is not None:
+            self._recorder.append(q, qd, out)
         return out
+
+    def start_log(self, payload: bool = True, note: str = "") -> None:
+        """Record every :meth:`step` from now on (the measured ``(q, q̇)`` and the torque sent,
+        after the limits) into a :class:`torchvm.identify.Log` for identification; ``payload``:
+        whether the tool is mounted. With a ``gravity="robot"`` target the log says so
+        (``gravity_by_robot``): the torque sent lacks the gravity the robot adds."""
+        from .identify.log import LogRecorder
+
+        self._recorder = LogRecorder(self.n_r, self.dt, self.interface.gravity == "robot", payload=payload,
+                                     robot=self.robot.name, note=note)
+
+    def stop_log(self) -> "Log":
+        """The log recorded since :meth:`start_log` (:class:`torchvm.identify.Log`); recording stops.
+        Raises ``RuntimeError`` when no log was started, :class:`~torchvm.identify.LogError` when
+        no step was recorded."""
+        if self._recorder is None:
+            raise RuntimeError("stop_log: no log was started (call start_log() first)")
+        recorder, self._recorder = self._recorder, None
+        return recorder.log()

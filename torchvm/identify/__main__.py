@@ -37,13 +37,15 @@ def main(argv=None) -> int:
     ap.add_argument("--robot", required=True, help="a bundled robot name (panda) or a URDF file")
     ap.add_argument("--out", type=Path, required=True, help="the folder to write")
     ap.add_argument("--validate", type=Path, action="append", default=[], help="a log not used for fitting")
-    ap.add_argument("--flange", default=None, help="the link the payload is fixed to (default: none, no payload)")
+    ap.add_argument("--flange", default=None,
+                    help="the link the payload is fixed to (default: the robot's last link when --payload-inertial is "
+                         "given or the logs hold runs with the payload both on and off; else no separate payload)")
     ap.add_argument("--payload-inertial", default=None,
                     help="the nominal payload MASS,CX,CY,CZ,IXX,IYY,IZZ in the flange frame (the prior where the logs "
                          "cannot see it; default 0.1 kg at the flange)")
     ap.add_argument("--cutoff", type=float, default=10.0, help="low-pass cut-off [Hz] (default 10)")
     ap.add_argument("--no-refine", action="store_true", help="stage 1 only (no lag, delay or smoothing)")
-    ap.add_argument("--windows", type=int, default=40, help="shooting windows of stage 2 (default 40)")
+    ap.add_argument("--windows", type=int, default=16, help="shooting windows of stage 2 (default 16)")
     ap.add_argument("--allow-unexcited", action="store_true",
                     help="fit the other joints when a joint was not excited (its parameters are reported as not identified)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -58,10 +60,13 @@ def main(argv=None) -> int:
         source = bundled_urdf(a.robot) if not a.robot.endswith(".urdf") else Path(a.robot)
         robot = load_robot(source)
         payload = _payload(a.payload_inertial)
-        if a.flange is not None and payload is None:
-            payload = BodyInertias(torch.tensor(0.1), torch.zeros(3), 1e-4 * torch.eye(3))
-        nominal = nominal_plant(robot, payload, a.flange)
         logs = [Log.load(p) for p in a.logs]
+        flange = a.flange
+        if flange is None and (payload is not None or len({log.payload for log in logs}) == 2):
+            flange = robot.link_names[-1]
+        if flange is not None and payload is None:
+            payload = BodyInertias(torch.tensor(0.1), torch.zeros(3), 1e-4 * torch.eye(3))
+        nominal = nominal_plant(robot, payload, flange)
         validation = [Log.load(p) for p in a.validate]
         for log in logs + validation:
             log.check_robot(robot.nq, robot.name)

@@ -14,7 +14,7 @@ starts at rest (``q̇(0) = q̈(0) = 0``: ``Σ_l a_jl = 0``, ``Σ_l l b_jl = 0``)
 number of the column-scaled base regressor over their samples (the arm's inertial parameters,
 viscous and Coulomb friction, offsets and armature; the base columns from the structural rank),
 by Adam on the log of the condition number. Every iterate is feasible by construction: each
-joint's harmonics are scaled down until its samples stay inside the position limits (less a
+joint's harmonics are scaled down until it stays inside the position limits (less a
 margin) and the velocity limits (a fraction of them), its offset moved into the limits; the
 effort limits (a fraction of the nominal model's torque) are a penalty.
 
@@ -24,9 +24,10 @@ quintic approach from where the robot stands to the trajectory's start, with a r
 ``settle`` seconds between trajectories. :meth:`Tracker.step` has the runtime's shape
 (``reset(q, q̇)``, ``step(q, q̇) -> τ``) and records a :class:`~torchvm.identify.log.Log`.
 
-``python -m torchvm.identify.excite --robot ROBOT --out DIR`` writes ``DIR/trajectories.json``
-(the coefficients, the design's condition number and limits), ``DIR/trajectories.png`` and
-``DIR/tracker.json`` (gains and timing for :meth:`Tracker.from_folder`).
+``python -m torchvm.identify.excite --robot ROBOT --out DIR`` writes ``DIR/excitation.json`` (the
+coefficients, the settings, the limits, the condition number on the design's samples and on the
+samples of a 1 kHz log) and ``DIR/excitation.png`` (:func:`write_design`); on the robot,
+``Tracker(load_robot(ROBOT), load_design("DIR/excitation.json"))`` plays them.
 """
 
 from __future__ import annotations
@@ -43,10 +44,12 @@ from torch import Tensor
 
 from ..rigid.dynamics import crba, gravity_torque, rnea
 from ..rigid.model import RigidBodyModel
+from ..rigid.urdf import load_robot
 from ..rigid.regressor import torque_regressor
 from .log import LogRecorder
 
-__all__ = ["Fourier", "DesignSettings", "design", "base_columns", "condition_number", "Tracker"]
+__all__ = ["Fourier", "DesignSettings", "design", "base_columns", "condition_number", "Tracker", "write_design",
+           "load_design", "main"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -149,10 +152,13 @@ def base_columns(robot: RigidBodyModel, smoothing: float = 0.01, samples: int = 
     qd, qdd = torch.randn(samples, n, generator=g, dtype=torch.float64), torch.randn(samples, n, generator=g, dtype=torch.float64)
     A = _columns(robot, q, qd, qdd, smoothing).numpy()
     norms = np.linalg.norm(A, axis=0)
-    W = A / np.where(norms > 0, norms, 1.0)
+    # a column that is zero up to rounding (a first moment along a vertical first axis, ...) is
+    # not a parameter the data can see: scaled to unit norm it would read as an independent one
+    live = np.flatnonzero(norms > 1e-9 * norms.max())
+    W = A[:, live] / norms[live]
     _, R, piv = qr(W, mode="economic", pivoting=True)
     d = np.abs(np.diag(R))
-    return sorted(int(c) for c in piv[: int((d > 1e-8 * d[0]).sum())])
+    return sorted(int(live[c]) for c in piv[: int((d > 1e-8 * d[0]).sum())])
 
 
 def condition_number(robot: RigidBodyModel, trajectories: Sequence[Fourier], columns: Sequence[int], samples: int = 200,
@@ -215,9 +221,12 @@ def design(robot: RigidBodyModel, settings: DesignSettings = DesignSettings(), v
         params.append((c, a, b))
     opt = torch.optim.Adam([p for trio in params for p in trio], lr=settings.lr)
     t = torch.linspace(0.0, settings.period, settings.samples + 1, dtype=torch.float64)[:-1]
+    # the limits are held on 100 points per period of the highest harmonic (a sine's peak between
+    # them is at most 1 - cos(pi / 100) = 0.05 % higher), however few samples the condition number takes
+    check = torch.linspace(0.0, settings.period, 100 * L + 1, dtype=torch.float64)
 
     def build():
-        return [_feasible(raw, settings.period, lo, hi, vmax, t) for raw in params]
+        return [_feasible(raw, settings.period, lo, hi, vmax, check) for raw in params]
 
     def effort(trajs) -> Tensor:
         return sum((torch.relu(rnea(robot, *tr(t)).abs() / tmax - 1) ** 2).sum() for tr in trajs)
@@ -330,3 +339,100 @@ class Tracker:
         if self.recorder is None:
             raise ValueError("the tracker was reset with record=False")
         return self.recorder.log()
+
+
+def write_design(out: str | Path, robot_source: str, trajectories: Sequence[Fourier], info: dict,
+                 settings: DesignSettings, rate: float = 1000.0) -> dict[str, Path]:
+    """Write ``OUT/excitation.json`` (the trajectories' coefficients, the settings, the limits, the
+    condition number on the design's samples and, as ``condition_at_rate``, on the samples the
+    robot will log at ``rate`` [Hz]: the number that the identification sees, which the design's
+    coarser grid only estimates) and ``OUT/excitation.png`` (the joint positions); atomically.
+    :func:`load_design` reads the trajectories back for :class:`Tracker`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..io import save_figure, write_atomic
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    robot = load_robot(robot_source)
+    logged = max(round(settings.period * rate), settings.samples)
+    with torch.no_grad():
+        denser = float(condition_number(robot, trajectories, info["columns"], logged, settings.smoothing))
+    doc = {"robot": str(robot_source), "settings": dict(settings.__dict__), "condition": info["condition"],
+           "condition_at_rate": denser, "rate": rate, "violation": info["violation"],
+           "base_columns": len(info["columns"]), "limits": info["limits"],
+           "trajectories": [tr.to_dict() for tr in trajectories]}
+    json_path = out / "excitation.json"
+    write_atomic(json_path, (json.dumps(doc, indent=2) + "\n").encode())
+    fig, axes = plt.subplots(len(trajectories), 1, figsize=(7, 2.4 * len(trajectories)), squeeze=False)
+    for ax, tr in zip(axes[:, 0], trajectories):
+        t = torch.linspace(0.0, tr.period, 400, dtype=torch.float64)
+        ax.plot(t.numpy(), tr(t)[0].numpy())
+        ax.set_ylabel("q [rad]")
+    axes[-1, 0].set_xlabel("t [s]")
+    axes[0, 0].set_title(f"excitation: condition number {denser:.1f} at {rate:g} Hz ({info['condition']:.1f} on the "
+                         f"design's {settings.samples} samples)")
+    png = out / "excitation.png"
+    save_figure(fig, png)
+    plt.close(fig)
+    return {"excitation.json": json_path, "excitation.png": png}
+
+
+def load_design(path: str | Path) -> list[Fourier]:
+    """The trajectories of an ``excitation.json`` (:func:`write_design`); ``ValueError`` naming the
+    file for one that is not such a file."""
+    import json
+
+    path = Path(path)
+    try:
+        return [Fourier.from_dict(d) for d in json.loads(path.read_text())["trajectories"]]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: not an excitation design (key 'trajectories': {exc})") from None
+
+
+def main(argv=None) -> int:
+    """``python -m torchvm.identify.excite --robot ROBOT --out DIR [options]``: design, write
+    (:func:`write_design`), print the paths. Errors are one line, exit status 2."""
+    import argparse
+    import sys
+
+    ap = argparse.ArgumentParser(prog="python -m torchvm.identify.excite",
+                                 description="Fourier excitation trajectories for identification (Swevers 1997)")
+    ap.add_argument("--robot", required=True, help="a bundled robot name (panda) or a URDF file")
+    ap.add_argument("--out", type=Path, required=True, help="the folder to write")
+    ap.add_argument("--velocity-limits", default=None, help="comma-separated joint velocity limits [rad/s] (default 2)")
+    defaults = DesignSettings()
+    for name, value in defaults.__dict__.items():
+        ap.add_argument(f"--{name}", type=type(value), default=value, help=f"DesignSettings.{name} (default {value})")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    a = ap.parse_args(argv)
+    from tqdm.auto import tqdm
+
+    try:
+        settings = DesignSettings(**{name: getattr(a, name) for name in defaults.__dict__})
+        robot = load_robot(a.robot)
+        limits = None
+        if a.velocity_limits is not None:
+            limits = torch.tensor([float(v) for v in a.velocity_limits.split(",")], dtype=torch.float64)
+            if limits.shape != (robot.nq,) or not bool((limits > 0).all()):
+                raise ValueError(f"--velocity-limits: {robot.nq} numbers > 0, got {a.velocity_limits!r}")
+        with tqdm(total=settings.iterations, disable=a.quiet, desc="excite", dynamic_ncols=True) as bar:
+            def progress(it, cond, bad):
+                bar.update(1)
+                bar.set_postfix(condition=f"{cond:.1f}", violation=f"{bad:.2g}")
+
+            trajectories, info = design(robot, settings, limits, progress)
+        paths = write_design(a.out, a.robot, trajectories, info, settings)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for path in paths.values():
+        print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

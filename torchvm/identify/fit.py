@@ -241,8 +241,11 @@ def identifiability(reg: Regression, tolerance: float, joints: int) -> Identifia
     A = (reg.A * reg.weights[:, None]).numpy()
     b = (reg.b * reg.weights).numpy()
     scale = np.linalg.norm(A, axis=0)
-    scale = np.where(scale > 0, scale, 1.0)
-    W = A / scale
+    # a column that is zero up to rounding is a parameter the data cannot see; scaled to unit norm
+    # its rounding noise would read as an independent column
+    dead = scale <= 1e-9 * scale.max()
+    scale = np.where(dead, 1.0, scale)
+    W = np.where(dead[None, :], 0.0, A / scale)
     _, R, piv = qr(W, mode="economic", pivoting=True)
     diag = np.abs(np.diag(R))
     rank = int((diag > tolerance * diag[0]).sum())

@@ -9,7 +9,10 @@ period, driven by the applied torque of the logged commands in closed form
 the simulated minus the measured ``q`` and ``q̇`` at every sample of every window, each divided by
 that signal's noise (the RMS of raw minus filtered), and, where the log has torque sensors, the
 applied minus the sensed torque at every sample. A Gaussian prior centred on stage 1's friction,
-with its standard errors, keeps what the torque regression determined.
+with its standard errors, keeps what the torque regression determined; the parameters without
+one (lag, delay, smoothing) have a weak prior in log space (:data:`LOG_PRIOR`) at their start,
+which holds them there along directions the data cannot see. A Levenberg–Marquardt step that
+leaves the physical plants (a value overflowing) is rejected like one that does not lower the cost.
 
 Gradients are exact: the residuals of the discrete simulation are differentiated by automatic
 differentiation (forward mode, one pass per parameter, which also gives the Gauss–Newton matrix),
@@ -40,6 +43,11 @@ __all__ = ["RefineSettings", "Windows", "windows_of", "simulate", "simulation_re
 FREE = ("lag", "delay", "smoothing", "viscous", "coulomb", "armature")
 
 
+#: The standard deviation, in log space, of the prior that holds a refined parameter without a
+#: stage-1 standard error (lag, delay, smoothing) near its start where the data cannot see it.
+LOG_PRIOR = 2.0
+
+
 @dataclass(frozen=True)
 class RefineSettings:
     """Settings of stage 2.
@@ -49,13 +57,14 @@ class RefineSettings:
         windows: how many windows, spread evenly over the logs.
         iterations: most Levenberg–Marquardt iterations.
         free: the per-joint parameters fitted (:data:`FREE`).
-        start_lag, start_delay: the start values [s] of the lag and the delay (they are not in
+        start_lag, start_delay: the start values [s] of the lag and the delay without torque
+            sensors (with them, :func:`actuator_start` finds each joint's; they are not in
             stage 1).
     """
 
     window: float = 0.1
-    windows: int = 40
-    iterations: int = 20
+    windows: int = 16
+    iterations: int = 10
     free: tuple[str, ...] = ("lag", "delay", "smoothing", "viscous", "coulomb")
     start_lag: float = 2e-3
     start_delay: float = 1e-3
@@ -173,6 +182,40 @@ def simulation_residual(plant: Plant, windows: Sequence[Windows]) -> Tensor:
     return torch.cat(parts)
 
 
+#: The grid of :func:`actuator_start`: delays [s] and lags [s].
+DELAY_GRID = tuple(i * 5e-4 for i in range(21))  # 0 to 10 ms
+LAG_GRID = tuple(2e-4 * 1.35**i for i in range(16))  # 0.2 to 18 ms
+#: The samples per log that :func:`actuator_start` scores (its first ones).
+START_SAMPLES = 6000
+
+
+def actuator_start(windows: Sequence[Windows]) -> tuple[Tensor, Tensor] | None:
+    """Each joint's ``(lag, delay)`` (n,) on :data:`LAG_GRID` × :data:`DELAY_GRID` that best
+    explains the sensed torque from the commands (:func:`~torchvm.identify.actuator.applied_torque`
+    over the first :data:`START_SAMPLES` samples of every log with torque sensors), or ``None``
+    without such logs. The
+    joints are independent and the search global: Levenberg–Marquardt then starts in the right
+    basin (lag and delay trade off along a valley that a local start rarely leaves)."""
+    sensed = [w for w in windows if w.tau is not None]
+    if not sensed:
+        return None
+    n = sensed[0].u.shape[1]
+    best = torch.full((n,), math.inf, dtype=torch.float64)
+    lag_best, delay_best = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.float64)
+    with torch.no_grad():
+        for lag in LAG_GRID:
+            for delay in DELAY_GRID:
+                lags, delays = torch.full((n,), lag, dtype=torch.float64), torch.full((n,), delay, dtype=torch.float64)
+                cost = sum(((applied_torque(w.u[:START_SAMPLES], w.period, lags, delays,
+                                            torch.arange(min(w.u.shape[0], START_SAMPLES), dtype=w.u.dtype) * w.period)
+                             - w.tau[:START_SAMPLES]) / w.noise_tau).pow(2).sum(0) for w in sensed)
+                better = cost < best
+                best = torch.where(better, cost, best)
+                lag_best = torch.where(better, lags, lag_best)
+                delay_best = torch.where(better, delays, delay_best)
+    return lag_best, delay_best
+
+
 def refine(plant: Plant, windows: Sequence[Windows], settings: RefineSettings, prior_std: dict[str, Tensor] | None = None,
            progress=None) -> tuple[Plant, dict]:
     """Stage 2 from ``plant`` (stage 1's; its lag and delay start at ``settings.start_*`` where zero):
@@ -183,8 +226,13 @@ def refine(plant: Plant, windows: Sequence[Windows], settings: RefineSettings, p
     (a prior centred on their stage-1 values; an entry that is not finite adds no prior)."""
     n = plant.nq
     free = list(settings.free)
-    base = replace(plant, lag=torch.where(plant.lag > 0, plant.lag, torch.full((n,), settings.start_lag)),
-                   delay=torch.where(plant.delay > 0, plant.delay, torch.full((n,), settings.start_delay)))
+    start = actuator_start(windows)
+    start_lag, start_delay = start if start is not None else (torch.full((n,), settings.start_lag),
+                                                               torch.full((n,), settings.start_delay))
+    # a zero delay on the grid starts the log-parameterised fit at a small one instead
+    start_delay = start_delay.clamp(min=1e-4)
+    base = replace(plant, lag=torch.where(plant.lag > 0, plant.lag, start_lag),
+                   delay=torch.where(plant.delay > 0, plant.delay, start_delay))
     centre = {name: getattr(plant, name).detach().clone() for name in free}
     floor = 1e-9
 
@@ -192,18 +240,21 @@ def refine(plant: Plant, windows: Sequence[Windows], settings: RefineSettings, p
         values = {name: x[i * n : (i + 1) * n].exp() for i, name in enumerate(free)}
         return replace(base, **values)
 
+    x0 = torch.cat([getattr(base, name).clamp(min=floor).log() for name in free]).detach()
+
     def residual(x: Tensor) -> Tensor:
         parts = [simulation_residual(plant_of(x), windows)]
         for i, name in enumerate(free):
             std = (prior_std or {}).get(name)
-            if std is None:
+            if std is None:  # a weak prior in log space (a factor e^LOG_PRIOR is one standard deviation)
+                parts.append((x[i * n : (i + 1) * n] - x0[i * n : (i + 1) * n]) / LOG_PRIOR)
                 continue
             ok = torch.isfinite(std) & (std > 0)
             value = x[i * n : (i + 1) * n].exp()
             parts.append(torch.where(ok, (value - centre[name]) / torch.where(ok, std, torch.ones_like(std)), torch.zeros_like(value)))
         return torch.cat(parts)
 
-    x = torch.cat([getattr(base, name).clamp(min=floor).log() for name in free]).detach()
+    x = x0.clone()
     r = residual(x)
     cost, mu, history = float(r @ r), 1e-3, []
     jac = torch.func.jacfwd(residual)
@@ -215,8 +266,11 @@ def refine(plant: Plant, windows: Sequence[Windows], settings: RefineSettings, p
         for _ in range(12):
             step = torch.linalg.solve(JtJ + mu * torch.diag(torch.diagonal(JtJ).clamp(min=1e-12)), -g)
             trial = x + step
-            r_t = residual(trial)
-            c_t = float(r_t @ r_t)
+            try:
+                r_t = residual(trial)
+                c_t = float(r_t @ r_t)
+            except ValueError:  # the step left the physical plants (a value overflowed): a rejected step
+                c_t = math.inf
             if math.isfinite(c_t) and c_t < cost:
                 x, r, improved = trial, r_t, True
                 relative = (cost - c_t) / cost
