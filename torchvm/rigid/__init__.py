@@ -5,9 +5,12 @@ Pipeline stages (Pinocchio's Model/Data split): a :class:`RigidBodyModel` is the
 the stages :func:`link_pose`, :func:`point_position`, :func:`point_jacobian`,
 :func:`forward_kinematics`, :func:`rnea`, :func:`crba`, :func:`forward_dynamics`,
 :func:`gravity_torque`, :func:`kinetic_energy` and :func:`potential_energy` take that object (or
-``q`` itself, as a convenience).
+``q`` itself, as a convenience). A floating-base model (``load_robot(path, floating_base=True)``)
+runs through the same stages, with Pinocchio's free-flyer conventions; :func:`integrate` and
+:func:`difference` move on its configuration space.
 """
 
+from .configuration import check_quaternion, difference, integrate, neutral, quaternion_rotation
 from .dynamics import (
     DEFAULT_GRAVITY,
     BodyInertias,
@@ -41,6 +44,11 @@ __all__ = [
     "body_kinematics",
     "build_model",
     "bundled_urdf",
+    "check_quaternion",
+    "difference",
+    "integrate",
+    "neutral",
+    "quaternion_rotation",
     "crba",
     "forward_dynamics",
     "forward_kinematics",

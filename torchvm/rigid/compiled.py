@@ -35,6 +35,9 @@ class CompiledDynamics:
     same."""
 
     def __init__(self, model: RigidBodyModel, gravity: Tensor | None = None):
+        if model.floating:
+            raise ValueError(f"CompiledDynamics: model {model.name!r} has a floating base; it compiles fixed-base "
+                             "models only (use the eager functions of torchvm.rigid)")
         self.model, self.gravity = model, gravity
         self._kernels: dict[str, RowKernel | None] = {}
         self._said: set[str] = set()

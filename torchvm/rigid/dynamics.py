@@ -17,6 +17,16 @@ the keyword arguments
   structure with inerters folded in; differentiable).
 
 Joint forces ``tau`` are torques (N·m) for revolute joints and forces (N) for prismatic ones.
+
+Floating base (Pinocchio's free flyer, see :mod:`torchvm.rigid.model`): ``q`` (..., nj + 7),
+velocities, accelerations and forces (..., nv = nj + 6) with the base block first — ``[linear;
+angular]`` in base axes, the acceleration being the time derivative of those components and the
+generalized force on the base the ``[force; torque]`` about the base origin in base axes — as
+``pinocchio.rnea`` / ``crba`` / ``aba`` with ``JointModelFreeFlyer``. The bodies are the base, then
+one per joint: ``f_ext`` is (..., nj + 1, 6) and ``inertias`` has nj + 1 rows, the base first. The
+same ancestor sums run with the base's velocity and acceleration added at the root and its
+6-column motion subspace ``S₀ = [[0, R₀], [R₀, p₀× R₀]]`` (``[ω; v]`` about the world origin);
+:func:`forward_dynamics` solves the blocked CRBA by Cholesky (its docstring says why, not ABA).
 """
 
 from __future__ import annotations
@@ -27,7 +37,7 @@ import torch
 from torch import Tensor
 
 from ._layout import batch_last_call, batch_of, crm, hat, matmul, matvec, to_batch_last
-from .kinematics import BodyKinematics, check_q, kinematics_of
+from .kinematics import BodyKinematics, check_q, check_v, kinematics_of
 from .model import RigidBodyModel
 
 __all__ = [
@@ -55,7 +65,11 @@ class BodyInertias(NamedTuple):
 
 
 def model_inertias(model: RigidBodyModel) -> BodyInertias:
-    """The mass properties stored in ``model``."""
+    """The mass properties stored in ``model`` (a floating base's first)."""
+    if model.floating:
+        return BodyInertias(torch.cat((model.base_mass.reshape(1), model.mass)),
+                            torch.cat((model.base_com.unsqueeze(0), model.com)),
+                            torch.cat((model.base_inertia.unsqueeze(0), model.inertia)))
     return BodyInertias(model.mass, model.com, model.inertia)
 
 
@@ -89,14 +103,16 @@ def _gravity(gravity: Tensor | None, like: Tensor) -> Tensor:
 
 
 def _check_f_ext(model: RigidBodyModel, f_ext: Tensor | None) -> None:
-    if f_ext is not None and f_ext.shape[-2:] != (model.nq, 6):
-        raise ValueError(f"f_ext must have shape (..., {model.nq}, 6), got {tuple(f_ext.shape)}")
+    n = model.nj + model.floating
+    if f_ext is not None and f_ext.shape[-2:] != (n, 6):
+        base = " (the base first)" if model.floating else ""
+        raise ValueError(f"f_ext must have shape (..., {n}, 6){base}, got {tuple(f_ext.shape)}")
 
 
 def _check_inertias(model: RigidBodyModel, inertias: BodyInertias | None) -> BodyInertias:
     if inertias is None:
         return model_inertias(model)
-    n = model.nq
+    n = model.nj + model.floating
     for field, value, shape in zip(BodyInertias._fields, inertias, ((n,), (n, 3), (n, 3, 3))):
         if tuple(value.shape) != shape:
             raise ValueError(f"inertias.{field} must have shape {shape}, got {tuple(value.shape)}")
@@ -122,30 +138,92 @@ def _path_sum(model: RigidBodyModel, x: Tensor) -> Tensor:
 # ---------------------------------------------------------------------------------------------
 
 
-def _rnea_bl(model, inertia: _WorldInertia, p, S, qd, qdd, g, f_ext):
-    Sqd = S * qd.unsqueeze(-2)
-    V = _path_sum(model, Sqd)  # body velocities
-    Vx = crm(V)  # V× (n, 6, 6, B)
-    acc = matvec(Vx, Sqd)  # V × S q̇
-    if qdd is not None:
-        acc = torch.addcmul(acc, S, qdd.unsqueeze(-2))
-    a0 = torch.cat((torch.zeros_like(g), -g), -2)  # the base accelerates against gravity
-    A = a0 + _path_sum(model, acc)
+def _body_wrenches(inertia: _WorldInertia, p, V, A, Vx, f_ext):
+    """``I A + V ×* I V − f_ext`` (n, 6, B) about the world origin (``Vx = crm(V)``)."""
     IA, IV = matvec(inertia.I6, torch.stack((A, V))).unbind(0)
     F = IA - matvec(Vx.transpose(-3, -2), IV)  # I A + V ×* I V
     if f_ext is not None:
         force, torque = f_ext[..., :3, :], f_ext[..., 3:, :]
         F = F - torch.cat((torque + matvec(hat(p), force), force), -2)
-    return (S * _subtree_sum(model, F)).sum(-2)
+    return F
 
 
-def _crba_bl(model, inertia: _WorldInertia, S):
+def _rnea_bl(model, inertia: _WorldInertia, p, S, qd, qdd, g, f_ext, base=None):
+    """Joint forces (n, B); with ``base = (V₀, A₀)`` (6, B) each, the velocity and the acceleration
+    (gravity included) of a floating base, also the sum of the bodies' wrenches (6, B)."""
+    Sqd = S * qd.unsqueeze(-2)
+    V = _path_sum(model, Sqd)  # body velocities
+    if base is not None:
+        V = V + base[0]
+    Vx = crm(V)  # V× (n, 6, 6, B)
+    acc = matvec(Vx, Sqd)  # V × S q̇
+    if qdd is not None:
+        acc = torch.addcmul(acc, S, qdd.unsqueeze(-2))
+    a0 = torch.cat((torch.zeros_like(g), -g), -2) if base is None else base[1]  # the base accelerates against gravity
+    A = a0 + _path_sum(model, acc)
+    F = _body_wrenches(inertia, p, V, A, Vx, f_ext)
+    tau = (S * _subtree_sum(model, F)).sum(-2)
+    return tau if base is None else (tau, F.sum(0))
+
+
+def _crba_bl(model, inertia: _WorldInertia, S, forces: bool = False):
+    """M (n, n, B); with ``forces`` also the composite inertias times the subspaces (n, 6, B)."""
     comp = _subtree_sum(model, inertia.I6)  # composite inertias
     F = matvec(comp, S)
     G = (S.unsqueeze(1) * F.unsqueeze(0)).sum(-2)  # G[j, i] = S_j · (Ic_i S_i)   (n, n, B)
     anc = model.ancestors.to(F)
-    strict = anc - torch.eye(model.nq, dtype=F.dtype, device=F.device)
-    return anc[..., None] * G.transpose(0, 1) + strict.T[..., None] * G
+    strict = anc - torch.eye(model.nj, dtype=F.dtype, device=F.device)
+    M = anc[..., None] * G.transpose(0, 1) + strict.T[..., None] * G
+    return (M, F) if forces else M
+
+
+# ---------------------------------------------------------------------------------------------
+# Floating base, batch-last: base pose R₀ (3, 3, B), p₀ (3, B); v, a (6 + n, B); f_ext (n + 1, 6, B)
+# ---------------------------------------------------------------------------------------------
+
+
+def _base_subspace(R0: Tensor, p0: Tensor) -> Tensor:
+    """S₀ (6, 6, B): the base velocity ``[linear; angular]`` (base axes) as the spatial motion
+    ``[ω; v]`` about the world origin: ``ω = R₀ ω_b``, ``v = R₀ v_b + p₀ × R₀ ω_b``."""
+    top = torch.cat((torch.zeros_like(R0), R0), 1)
+    return torch.cat((top, torch.cat((R0, matmul(hat(p0), R0)), 1)), 0)
+
+
+def _split_inertias(inertias: BodyInertias) -> tuple[BodyInertias, BodyInertias]:
+    """``(base (1 row), joint bodies)`` of a floating model's inertias."""
+    return BodyInertias(*(x[:1] for x in inertias)), BodyInertias(*(x[1:] for x in inertias))
+
+
+class _FloatingInertia:
+    """World inertias of the base (``I0``, one row) and of the joint bodies (``joints``)."""
+
+    def __init__(self, inertias: BodyInertias, R0, p0, R, p):
+        base, joints = _split_inertias(inertias)
+        self.I0 = _WorldInertia(base, R0.unsqueeze(0), p0.unsqueeze(0))
+        self.joints = _WorldInertia(joints, R, p)
+
+
+def _floating_rnea_bl(model, inertia: _FloatingInertia, R0, p0, p, S, v, a, g, f_ext):
+    S0 = _base_subspace(R0, p0)
+    V0 = matvec(S0, v[:6])
+    A0 = torch.cat((torch.zeros_like(g), -g), -2)
+    A0 = A0.expand_as(V0) if a is None else A0 + matvec(S0, a[:6])
+    f_joints = None if f_ext is None else f_ext[1:]
+    tau, F = _rnea_bl(model, inertia.joints, p, S, v[6:], None if a is None else a[6:], g, f_joints, (V0, A0))
+    F0 = _body_wrenches(inertia.I0, p0.unsqueeze(0), V0.unsqueeze(0), A0.unsqueeze(0), crm(V0.unsqueeze(0)),
+                        None if f_ext is None else f_ext[:1])[0]
+    tau0 = (S0 * (F0 + F).unsqueeze(1)).sum(0)  # S₀ᵀ (total wrench)
+    return torch.cat((tau0, tau), 0)
+
+
+def _floating_crba_bl(model, inertia: _FloatingInertia, R0, p0, S):
+    S0 = _base_subspace(R0, p0)
+    Mjj, F = _crba_bl(model, inertia.joints, S, forces=True)
+    Mbj = (S0.unsqueeze(2) * F.transpose(0, 1).unsqueeze(1)).sum(0)  # (6, n, B): S₀ᵀ (Ic_j S_j)
+    total = inertia.I0.I6[0] + inertia.joints.I6.sum(0)
+    Mbb = matmul(S0.transpose(0, 1), matmul(total, S0))
+    Mbb = 0.5 * (Mbb + Mbb.transpose(0, 1))  # exactly symmetric
+    return torch.cat((torch.cat((Mbb, Mbj), 1), torch.cat((Mbj.transpose(0, 1), Mjj), 1)), 0)
 
 
 def _spd_solve_bl(M: Tensor, b: Tensor) -> Tensor:
@@ -178,11 +256,15 @@ def _spd_solve_bl(M: Tensor, b: Tensor) -> Tensor:
 
 
 def _setup(model, q, inertias, *extra: tuple[Tensor | None, int]):
-    """Kinematics, checked inertias, the batch of the call and the batch-last kinematics."""
+    """Kinematics, checked inertias, the batch of the call and the batch-last kinematics (with a
+    floating base: ``(R0, p0, R, p, S)``)."""
     kin = kinematics_of(model, q)
     inertias = _check_inertias(model, inertias)
     batch = torch.broadcast_shapes(kin.batch, batch_of(*extra))
-    return kin, inertias, batch, kin.batch_last(batch)
+    args = kin.batch_last(batch)
+    if model.floating:
+        args = kin.base_batch_last(batch) + args
+    return kin, inertias, batch, args
 
 
 def rnea(
@@ -195,14 +277,21 @@ def rnea(
     f_ext: Tensor | None = None,
     inertias: BodyInertias | None = None,
 ) -> Tensor:
-    """Inverse dynamics ``τ = M(q) q̈ + C(q, q̇) q̇ + g(q) − Σ Jᵢᵀ f_ext,i``; all (..., n)."""
-    check_q(model, qd, "qd")
-    check_q(model, qdd, "qdd")
+    """Inverse dynamics ``τ = M(q) q̈ + C(q, q̇) q̇ + g(q) − Σ Jᵢᵀ f_ext,i``; all (..., n)
+    (floating base: (..., nv), ``pinocchio.rnea``)."""
+    check_v(model, qd, "qd")
+    check_v(model, qdd, "qdd")
     _check_f_ext(model, f_ext)
-    kin, inertias, batch, (R, p, S) = _setup(model, q, inertias, (qd, 1), (qdd, 1), (gravity, 1), (f_ext, 2))
+    kin, inertias, batch, kin_args = _setup(model, q, inertias, (qd, 1), (qdd, 1), (gravity, 1), (f_ext, 2))
     g = _gravity(gravity, kin.like)
-    args = [R, p, S] + [to_batch_last(x, batch, k) for x, k in ((qd, 1), (qdd, 1), (g, 1))]
+    args = list(kin_args) + [to_batch_last(x, batch, k) for x, k in ((qd, 1), (qdd, 1), (g, 1))]
     args.append(None if f_ext is None else to_batch_last(f_ext, batch, 2))
+    if model.floating:
+        def run(R0, p0, R, p, S, v, a, g, f_ext):
+            inertia = _FloatingInertia(inertias, R0, p0, R, p)
+            return _floating_rnea_bl(model, inertia, R0, p0, p, S, v, a, g, f_ext)
+
+        return batch_last_call(run, batch, args)
 
     def run(R, p, S, qd, qdd, g, f_ext):
         return _rnea_bl(model, _WorldInertia(inertias, R, p), p, S, qd, qdd, g, f_ext)
@@ -211,8 +300,14 @@ def rnea(
 
 
 def crba(model: RigidBodyModel, q: Tensor | BodyKinematics, *, inertias: BodyInertias | None = None) -> Tensor:
-    """Joint-space inertia matrix M(q) (..., n, n), symmetric positive definite."""
+    """Joint-space inertia matrix M(q) (..., n, n), symmetric positive definite (floating base:
+    (..., nv, nv), the base block first, both triangles filled: Pinocchio's symmetrised ``crba``)."""
     kin, inertias, batch, args = _setup(model, q, inertias)
+    if model.floating:
+        def run(R0, p0, R, p, S):
+            return _floating_crba_bl(model, _FloatingInertia(inertias, R0, p0, R, p), R0, p0, S)
+
+        return batch_last_call(run, batch, args)
     return batch_last_call(lambda R, p, S: _crba_bl(model, _WorldInertia(inertias, R, p), S), batch, args)
 
 
@@ -227,14 +322,31 @@ def forward_dynamics(
     inertias: BodyInertias | None = None,
 ) -> Tensor:
     """Joint accelerations q̈ (..., n) solving ``M(q) q̈ = τ − h(q, q̇)`` by Cholesky, where
-    ``h = rnea(q, q̇, 0)`` includes gravity and the external wrenches."""
-    check_q(model, qd, "qd")
-    check_q(model, tau, "tau")
+    ``h = rnea(q, q̇, 0)`` includes gravity and the external wrenches.
+
+    Floating base: ``v̇`` (..., nv) as ``pinocchio.aba`` with a free flyer, from the blocked CRBA
+    ``[[M_bb, M_bj], [M_jb, M_jj]]`` (the base block is the composite inertia of the whole robot
+    in the base's coordinates) and the same Cholesky solve, not an O(n) articulated-body pass: for
+    the trees this library serves (nv ≤ ~40) the factorisation's nv³/6 multiply-adds (~1 000 for a
+    quadruped) cost no more than ABA's per-body 6×6 articulated-inertia updates (~13 × 300), its
+    passes are ancestor-matrix products over the whole batch instead of a sequential sweep up and
+    down the tree, the mass matrix it factors is the one the energies and the stance-mapped
+    components use, and it reuses the fixed-base code that is checked against Pinocchio (the
+    floating one is too, to 1e-10)."""
+    check_v(model, qd, "qd")
+    check_v(model, tau, "tau")
     _check_f_ext(model, f_ext)
-    kin, inertias, batch, (R, p, S) = _setup(model, q, inertias, (qd, 1), (tau, 1), (gravity, 1), (f_ext, 2))
+    kin, inertias, batch, kin_args = _setup(model, q, inertias, (qd, 1), (tau, 1), (gravity, 1), (f_ext, 2))
     g = _gravity(gravity, kin.like)
-    args = [R, p, S] + [to_batch_last(x, batch, k) for x, k in ((qd, 1), (tau, 1), (g, 1))]
+    args = list(kin_args) + [to_batch_last(x, batch, k) for x, k in ((qd, 1), (tau, 1), (g, 1))]
     args.append(None if f_ext is None else to_batch_last(f_ext, batch, 2))
+    if model.floating:
+        def run(R0, p0, R, p, S, v, tau, g, f_ext):
+            inertia = _FloatingInertia(inertias, R0, p0, R, p)
+            h = _floating_rnea_bl(model, inertia, R0, p0, p, S, v, None, g, f_ext)
+            return _spd_solve_bl(_floating_crba_bl(model, inertia, R0, p0, S), tau - h)
+
+        return batch_last_call(run, batch, args)
 
     def run(R, p, S, qd, tau, g, f_ext):
         inertia = _WorldInertia(inertias, R, p)
@@ -245,9 +357,10 @@ def forward_dynamics(
 
 
 def gravity_torque(model: RigidBodyModel, q: Tensor | BodyKinematics, *, gravity: Tensor | None = None) -> Tensor:
-    """Generalized gravity force g(q) (..., n): the τ that holds the robot still at ``q``."""
+    """Generalized gravity force g(q) (..., n): the τ that holds the robot still at ``q`` (floating
+    base: (..., nv), the base rows being the wrench the base would need)."""
     kin = kinematics_of(model, q)
-    zero = kin.like.new_zeros(*kin.batch, model.nq)
+    zero = kin.like.new_zeros(*kin.batch, model.nv)
     return rnea(model, kin, zero, zero, gravity=gravity)
 
 
@@ -255,8 +368,18 @@ def kinetic_energy(
     model: RigidBodyModel, q: Tensor | BodyKinematics, qd: Tensor, *, inertias: BodyInertias | None = None
 ) -> Tensor:
     """Kinetic energy ½ q̇ᵀ M(q) q̇ (...,)."""
-    check_q(model, qd, "qd")
-    kin, inertias, batch, (R, p, S) = _setup(model, q, inertias, (qd, 1))
+    check_v(model, qd, "qd")
+    kin, inertias, batch, kin_args = _setup(model, q, inertias, (qd, 1))
+    if model.floating:
+        def run(R0, p0, R, p, S, v):
+            inertia = _FloatingInertia(inertias, R0, p0, R, p)
+            V0 = matvec(_base_subspace(R0, p0), v[:6])
+            V = torch.cat((V0.unsqueeze(0), V0 + _path_sum(model, S * v[6:].unsqueeze(-2))))
+            I6 = torch.cat((inertia.I0.I6, inertia.joints.I6))
+            return 0.5 * (V * matvec(I6, V)).sum((0, 1))
+
+        return batch_last_call(run, batch, list(kin_args) + [to_batch_last(qd, batch, 1)])
+    R, p, S = kin_args
 
     def run(R, p, S, qd):
         V = _path_sum(model, S * qd.unsqueeze(-2))
@@ -266,9 +389,13 @@ def kinetic_energy(
 
 
 def potential_energy(model: RigidBodyModel, q: Tensor | BodyKinematics, *, gravity: Tensor | None = None) -> Tensor:
-    """Gravitational potential energy −Σ mᵢ g·cᵢ (...,), zero at the world origin."""
+    """Gravitational potential energy −Σ mᵢ g·cᵢ (...,), zero at the world origin (floating base:
+    the base's included)."""
     kin = kinematics_of(model, q)
     like = kin.like
     c = kin.p + (kin.R @ model.com.to(like).unsqueeze(-1)).squeeze(-1)
     h = (model.mass.to(like).unsqueeze(-1) * c).sum(-2)
+    if model.floating:
+        c0 = kin.base_p + (kin.base_R @ model.base_com.to(like).unsqueeze(-1)).squeeze(-1)
+        h = h + model.base_mass.to(like) * c0
     return -(h * _gravity(gravity, like)).sum(-1)

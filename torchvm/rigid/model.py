@@ -14,6 +14,19 @@ Frames and conventions
 * Links fixed to the root (and the root itself) do not move; their inertia is ignored.
 * Revolute joints rotate by ``q`` about their axis (right-hand rule); prismatic joints translate by
   ``q`` along it. Axes are given in the joint frame and normalised at build time.
+
+Floating base (``build_model(..., floating_base=True)``, ``load_robot(path, floating_base=True)``)
+---------------------------------------------------------------------------------------------------
+The root link (with the links fixed to it) is a free body, the *base*, as in Pinocchio's
+``buildModelFromUrdf(path, JointModelFreeFlyer())``: ``q = [p (3), quaternion (x, y, z, w),
+joint positions (n)]`` (``nq = n + 7``) with ``p`` the base origin in the world and the quaternion
+its orientation; ``v = [linear (3), angular (3), joint velocities (n)]`` (``nv = n + 6``) with the
+base's linear velocity (of its origin) and angular velocity in *base* axes. The per-joint buffers
+keep their meaning (one body per joint, ``parents`` −1 for a body hung on the base, ``link_body``
+−1 for a link of the base); the base's own mass properties are the buffers ``base_mass`` (),
+``base_com`` (3,) and ``base_inertia`` (3, 3) (root frame). The moving joints are ordered as
+Pinocchio orders them (depth first, the children of a link by the names of their joints), so a
+floating model's ``q`` and ``v`` are Pinocchio's vectors entry for entry.
 """
 
 from __future__ import annotations
@@ -93,6 +106,10 @@ class RigidBodyModel(nn.Module):
     ``lower``/``upper`` (n,) joint limits (±inf when absent); ``effort`` (n,) the largest joint
     torque/force (inf when absent).
 
+    ``floating``: the root is a free-flying base (see the module docstring); then ``nq = n + 7``,
+    ``nv = n + 6`` and the base's mass properties are ``base_mass``, ``base_com``, ``base_inertia``.
+    ``nj`` = n, the number of moving joints, in both cases; ``nv = nq = nj`` for a fixed base.
+
     Precomputed for the batched kinematics: the local transform of body i in its parent body,
     as a 4×4 homogeneous matrix, is ``joint_T0 + sin(q) joint_Tsin + (1 − cos(q)) joint_Tvers
     + q joint_Tlin`` (n,4,4 each; Rodrigues' formula for revolute joints, a slide for prismatic
@@ -110,9 +127,11 @@ class RigidBodyModel(nn.Module):
         link_names: Sequence[str],
         link_body: Sequence[int],
         arrays: Mapping[str, np.ndarray | Tensor],
+        floating: bool = False,
     ):
         super().__init__()
         self.name = name
+        self.floating = bool(floating)
         self.joint_names = list(joint_names)
         self.joint_types = list(joint_types)
         self.body_names = list(body_names)
@@ -132,8 +151,19 @@ class RigidBodyModel(nn.Module):
             self.register_buffer(key, value if isinstance(value, Tensor) else torch.as_tensor(np.asarray(value, dtype=np.float64)))
 
     @property
-    def nq(self) -> int:
+    def nj(self) -> int:
+        """Number of moving joints (= bodies moved by a joint)."""
         return len(self.joint_names)
+
+    @property
+    def nq(self) -> int:
+        """Size of the configuration ``q``: ``nj``, plus 7 (position, quaternion) for a floating base."""
+        return len(self.joint_names) + (7 if self.floating else 0)
+
+    @property
+    def nv(self) -> int:
+        """Size of the velocity ``v``: ``nj``, plus 6 (linear, angular) for a floating base."""
+        return len(self.joint_names) + (6 if self.floating else 0)
 
     def link_index(self, link: str) -> int:
         """Index of ``link`` in ``link_names``; raises a ``KeyError`` naming the known links."""
@@ -148,24 +178,30 @@ class RigidBodyModel(nn.Module):
         self, mass: Tensor | None = None, com: Tensor | None = None, inertia: Tensor | None = None
     ) -> "RigidBodyModel":
         """A new model with the per-body mass (n,), com (n,3) (body frame) and inertia about the
-        com (n,3,3) replaced (e.g. a perturbed plant). Differentiable: the tensors are used as
-        given. Raises ``ValueError`` for a wrong shape or a negative mass."""
+        com (n,3,3) replaced (e.g. a perturbed plant); for a floating base n = nj + 1, the base
+        first. Differentiable: the tensors are used as given. Raises ``ValueError`` for a wrong
+        shape or a negative mass."""
         arrays = dict(self._buffers)
-        for key, value, shape in (("mass", mass, (self.nq,)), ("com", com, (self.nq, 3)), ("inertia", inertia, (self.nq, 3, 3))):
+        n = self.nj + self.floating
+        for key, value, shape in (("mass", mass, (n,)), ("com", com, (n, 3)), ("inertia", inertia, (n, 3, 3))):
             if value is None:
                 continue
             if tuple(value.shape) != shape:
                 raise ValueError(f"with_inertials: {key} must have shape {shape}, got {tuple(value.shape)}")
             if key == "mass" and bool((value < 0).any()):
                 raise ValueError(f"with_inertials: mass must be non-negative, got {value.tolist()}")
+            if self.floating:
+                arrays[f"base_{key}"], value = value[0], value[1:]
             arrays[key] = value
         return RigidBodyModel(
             name=self.name, joint_names=self.joint_names, joint_types=self.joint_types, body_names=self.body_names,
             parents=self.parents, link_names=self.link_names, link_body=self.link_body, arrays=arrays,
+            floating=self.floating,
         )
 
     def extra_repr(self) -> str:
-        return f"name={self.name!r}, nq={self.nq}, joints={self.joint_names}"
+        base = ", floating base" if self.floating else ""
+        return f"name={self.name!r}, nq={self.nq}{base}, joints={self.joint_names}"
 
 
 def _merge_inertia(
@@ -190,12 +226,16 @@ def build_model(
     joint_order: Sequence[str] | None = None,
     name: str = "",
     source: str = "model",
+    floating_base: bool = False,
 ) -> RigidBodyModel:
     """Build a :class:`RigidBodyModel` from joints and link inertials.
 
     ``root`` is the root link; ``joints`` every joint (moving and fixed); ``inertials`` maps link
     names to :class:`Inertial` (links without an entry are massless); ``joint_order`` the order
-    of the moving joints in ``q`` (default: depth-first from the root, in the order given).
+    of the moving joints in ``q`` (default: depth-first from the root, in the order given; with
+    ``floating_base``: Pinocchio's order, depth first with the children of a link by joint name).
+    ``floating_base``: the root link is a free-flying base (module docstring) whose mass
+    properties are those of the root link and the links fixed to it.
     ``source`` names the origin of the data (a file) in error messages.
     Raises ``ValueError`` naming the culprit for unsupported joint types, several parents, cycles,
     unknown links and zero axes.
@@ -233,7 +273,7 @@ def build_model(
 
     moving = [j for j in walk if j.type != "fixed"]
     if joint_order is None:
-        joint_order = [j.name for j in moving]
+        joint_order = [j.name for j in (_pinocchio_walk(root, children) if floating_base else moving) if j.type != "fixed"]
     by_name = {j.name: j for j in moving}
     if sorted(joint_order) != sorted(by_name):
         raise ValueError(f"{source}: joint_order {list(joint_order)} does not list the moving joints {sorted(by_name)}")
@@ -261,16 +301,18 @@ def build_model(
         effort[i] = j.effort
         links[j.child] = (i, np.eye(3), np.zeros(3))
 
-    parts: list[list[tuple[float, np.ndarray, np.ndarray]]] = [[] for _ in range(n)]
+    parts: list[list[tuple[float, np.ndarray, np.ndarray]]] = [[] for _ in range(n + 1)]  # the root's last
     for link, inertial in inertials.items():
         b, R, p = links[link]
-        if b < 0:
-            continue  # fixed to the world: does not move
         Ic = np.asarray(inertial.inertia, dtype=float)
         parts[b].append((float(inertial.mass), p + R @ np.asarray(inertial.com, dtype=float), R @ Ic @ R.T))
     mass, com, inertia = np.zeros(n), np.zeros((n, 3)), np.zeros((n, 3, 3))
     for i in range(n):
         mass[i], com[i], inertia[i] = _merge_inertia(parts[i])
+    base = {}
+    if floating_base:  # the root with its fixed links is the base; for a fixed base it does not move
+        base = dict(zip(("base_mass", "base_com", "base_inertia"), _merge_inertia(parts[n])))
+        base["base_mass"] = np.array(base["base_mass"])
 
     anc = np.zeros((n, n))
     for i in range(n):
@@ -303,6 +345,7 @@ def build_model(
         lower=lower,
         upper=upper,
         effort=effort,
+        **base,
     )
     return RigidBodyModel(
         name=name,
@@ -313,7 +356,20 @@ def build_model(
         link_names=link_names,
         link_body=[links[l][0] for l in link_names],
         arrays=arrays,
+        floating=floating_base,
     )
+
+
+def _pinocchio_walk(root: str, children: Mapping[str, list[Joint]]) -> list[Joint]:
+    """The joints depth first from ``root``, the children of each link in the order of their joint
+    names: the order in which Pinocchio's URDF parser (through urdfdom's name-sorted maps) adds them."""
+    out: list[Joint] = []
+    stack = sorted(children.get(root, []), key=lambda j: j.name, reverse=True)
+    while stack:
+        j = stack.pop()
+        out.append(j)
+        stack.extend(sorted(children.get(j.child, []), key=lambda c: c.name, reverse=True))
+    return out
 
 
 def _skew(a: np.ndarray) -> np.ndarray:

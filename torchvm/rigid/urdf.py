@@ -114,14 +114,17 @@ class UrdfTree:
     joint_order: list[str]
     joint_lines: dict[str, int] = field(default_factory=dict)
 
-    def build(self, allow_singular: bool = False) -> RigidBodyModel:
-        """Build the :class:`RigidBodyModel`. Raises :class:`UrdfError` naming the joint if the
-        joint-space inertia matrix at q = 0 is not finite or, unless ``allow_singular``, not
-        positive definite (some joint moves no mass)."""
+    def build(self, allow_singular: bool = False, floating_base: bool = False) -> RigidBodyModel:
+        """Build the :class:`RigidBodyModel` (with ``floating_base``: the root link a free-flying
+        base, joints in Pinocchio's order). Raises :class:`UrdfError` naming the joint (or the base)
+        if the inertia matrix at the neutral configuration is not finite or, unless
+        ``allow_singular``, not positive definite (some joint, or the base, moves no mass)."""
+        order = None if floating_base else self.joint_order
         try:
             # Overflow (numbers near 1e300) makes M(0) non-finite, which is refused just below.
             with np.errstate(over="ignore", invalid="ignore"):
-                model = build_model(self.root, self.joints, self.inertials, self.joint_order, self.name, str(self.path))
+                model = build_model(self.root, self.joints, self.inertials, order, self.name, str(self.path),
+                                    floating_base=floating_base)
         except ValueError as exc:
             raise UrdfError(str(exc)) from exc
         _check_mass_matrix(self, model, allow_singular)
@@ -160,11 +163,21 @@ def read_urdf(source: str | Path, *, strict: bool = False, balance_inertia: bool
 
 
 def load_robot(
-    source: str | Path, *, allow_singular: bool = False, strict: bool = False, balance_inertia: bool = False
+    source: str | Path,
+    *,
+    allow_singular: bool = False,
+    strict: bool = False,
+    balance_inertia: bool = False,
+    floating_base: bool = False,
 ) -> RigidBodyModel:
     """Load a :class:`RigidBodyModel` from a URDF file path or a bundled name (``"panda"``), with
     a fixed base (the root link is the world), as ``pinocchio.buildModelFromUrdf`` does. A file
     without a moving joint gives a model with ``nq = 0``. Mimic joints are independent joints.
+
+    ``floating_base=True``: the root link (with the links fixed to it) is a free-flying base, as
+    ``pinocchio.buildModelFromUrdf(path, JointModelFreeFlyer())``: ``q = [p, quaternion (x, y, z,
+    w), joints]``, ``v = [linear, angular (base axes), joints]``, the joints in Pinocchio's order
+    (see :mod:`torchvm.rigid.model`).
 
     Raises ``FileNotFoundError`` for a missing file and :class:`UrdfError` (a ``ValueError``)
     naming the file, the line and the element for malformed XML, missing names, elements or
@@ -181,7 +194,8 @@ def load_robot(
     ``balance_inertia=True`` replaces such an inertia by the mean of its principal moments about
     every axis (MuJoCo's ``balanceinertia``), and says so.
     """
-    return read_urdf(source, strict=strict, balance_inertia=balance_inertia).build(allow_singular=allow_singular)
+    tree = read_urdf(source, strict=strict, balance_inertia=balance_inertia)
+    return tree.build(allow_singular=allow_singular, floating_base=floating_base)
 
 
 def _report(path: Path, checked: "_Checked", strict: bool, balance_inertia: bool) -> dict[str, float]:
@@ -503,10 +517,18 @@ def _check_mass_matrix(tree: UrdfTree, model: RigidBodyModel, allow_singular: bo
     eigenvalue, the joint with the largest share of its eigenvector)."""
     if model.nq == 0:
         return
-    M = crba(model, torch.zeros(model.nq, dtype=torch.float64))
+    q = torch.zeros(model.nq, dtype=torch.float64)
+    if model.floating:
+        q[6] = 1.0  # the identity orientation
+    M = crba(model, q)
+    names = (["the floating base"] * 6 if model.floating else []) + model.joint_names
+
+    def where_row(i: int) -> str:
+        return f"{tree.path}: {names[i]}" if model.floating and i < 6 else tree.where_joint(names[i])
+
     bad_rows = (~torch.isfinite(M).all(dim=1)).nonzero()
     if len(bad_rows):
-        where = tree.where_joint(model.joint_names[int(bad_rows[0])])
+        where = where_row(int(bad_rows[0]))
         raise UrdfError(f"{where}: the joint-space inertia matrix at q = 0 is not finite (numbers too large?)")
     if allow_singular:
         return
@@ -516,14 +538,14 @@ def _check_mass_matrix(tree: UrdfTree, model: RigidBodyModel, allow_singular: bo
     i = int(diag.argmin())
     if not float(diag[i]) > tol:
         raise UrdfError(
-            f"{tree.where_joint(model.joint_names[i])}: moves no mass: M[{i},{i}] = {float(diag[i]):.3g} at q = 0 "
+            f"{where_row(i)}: moves no mass: M[{i},{i}] = {float(diag[i]):.3g} at q = 0 "
             f"(the joint-space inertia matrix is singular); {hint}"
         )
     eigval, eigvec = torch.linalg.eigh(M)
     if not float(eigval[0]) > tol:
         i = int(eigvec[:, 0].abs().argmax())
         raise UrdfError(
-            f"{tree.where_joint(model.joint_names[i])}: the joint-space inertia matrix at q = 0 is not positive "
+            f"{where_row(i)}: the joint-space inertia matrix at q = 0 is not positive "
             f"definite (smallest eigenvalue {float(eigval[0]):.3g}, largest diagonal entry {float(diag.max()):.3g}): "
             f"a motion mostly of this joint moves no mass; {hint}"
         )
