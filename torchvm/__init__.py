@@ -4,11 +4,12 @@ The public API in one place; see README.md for a worked example and docs/INTERFA
 contracts between the layers.
 """
 
-from .closed_loop import Channel, ClosedLoop, Output
+from .closed_loop import Channel, ClosedLoop, Output, Push
 from .components import (
     ContactSpring,
     EndStopDamper,
     EndStopSpring,
+    GroundContact,
     LearnedDamper,
     LearnedSpring,
     LinearDamper,
@@ -26,14 +27,20 @@ from .controller import Controller
 from .coordinates import (
     AxisPointNearest,
     Difference,
+    Distance,
     Projection,
     RCMError,
     Reference,
     RobotJoints,
     RobotPoint,
+    Stack,
+    Stance,
+    StanceMapped,
     StructureJoints,
     StructurePoint,
+    Tilt,
     WorldPoint,
+    stance_map,
 )
 from .metrics import Metric
 from .rigid import (
@@ -47,6 +54,7 @@ from .rigid import (
     UrdfWarning,
     body_kinematics,
     build_model,
+    configuration_rate,
     crba,
     difference,
     integrate,
@@ -65,6 +73,7 @@ from .rigid import (
     rnea,
 )
 from .errors import CheckpointError, WeightFileError
+from .ground import ground_contact
 from .rollout import DivergenceError, Integrator, rollout_costs
 from .signals import Sines
 from .structures import Body, rigid_tree
@@ -73,7 +82,8 @@ from .system import ClosedLoopSystem, check_system
 __version__ = "0.2.0"
 
 __all__ = [
-    "AxisPointNearest", "Body", "BodyInertias", "BodyKinematics", "Channel", "ClosedLoop", "ClosedLoopSystem",
+    "AxisPointNearest", "Body", "Distance", "GroundContact", "Push", "Stack", "Stance", "StanceMapped", "Tilt", "configuration_rate",
+    "ground_contact", "stance_map", "BodyInertias", "BodyKinematics", "Channel", "ClosedLoop", "ClosedLoopSystem",
     "CheckpointError", "ContactSpring", "Controller", "DEFAULT_GRAVITY", "Difference", "DivergenceError",
     "EndStopDamper", "EndStopSpring", "Inertial", "Integrator",
     "Joint", "LearnedDamper", "LearnedSpring", "LinearDamper", "LinearInerter", "LinearSpring", "LocalisedDamper", "Metric",

@@ -13,9 +13,22 @@ Energy audit (gravity compensated): the storage is
 (``q̇ᵀ Δu_r + q̇_cᵀ Δu_c``, Δ = noisy − noise-free control) + power through moving references.
 Hence ``E(t1) − E(t0) ≤ ∫ P_supplied``: see :meth:`ClosedLoop.power_balance` and
 :meth:`ClosedLoop.audit_dynamics`.
+
+Floating base (a robot loaded with ``floating_base=True``): the state is ``x = [q (nq), q_c, v
+(nv), q̇_c]`` with Pinocchio's ``q`` (base position, unit quaternion, joints) and ``v``; the
+configuration moves by :func:`~torchvm.rigid.configuration_rate` — the quaternion along its
+tangent, held on the unit sphere (the dynamics read it normalised) — and the motors apply the
+joint rows of ``u_r`` only. The robot's gravitational potential is part of the storage unless the
+controller compensates gravity (through its stance feet). What the controller could not realise
+— the base rows of ``u_r``, and what its stance-mapped elements miss while the feet slip — is the
+*leftover* power (:meth:`ClosedLoop.leftover_power`), counted in ``P_supplied`` and reported on its
+own. Contacts with the ground are ``environment`` elements
+(:class:`~torchvm.components.GroundContact`); pushes (:class:`Push`) supply energy like forces.
 """
 
 from __future__ import annotations
+
+import math
 
 from dataclasses import dataclass
 from typing import Mapping, Sequence
@@ -26,13 +39,17 @@ from torch import Tensor, nn
 from .components import PositiveParameter, WeightParameter
 from .controller import Controller
 from .coordinates import Coordinate, MechanismState, mechanism_state
-from .rigid.dynamics import forward_dynamics, kinetic_energy
+from .rigid.configuration import check_quaternion, configuration_rate, integrate
+from .rigid.dynamics import forward_dynamics, kinetic_energy, potential_energy
 from .system import register_scenario_buffer
 
-__all__ = ["Channel", "Output", "ClosedLoop", "EnergyAudit", "CHANNEL_KINDS"]
+__all__ = ["Channel", "Output", "Push", "ClosedLoop", "EnergyAudit", "CHANNEL_KINDS", "QUATERNION_STABILISATION"]
 
 CHANNEL_KINDS = ("force", "q_noise", "qd_noise", "reference")
 _ZERO_GRAVITY = (0.0, 0.0, 0.0)
+#: ``κ`` [1/s] of :func:`~torchvm.rigid.configuration_rate` in a floating-base closed loop: an
+#: integrator's drift of the quaternion's norm decays as ``exp(−2κ t)`` instead of accumulating.
+QUATERNION_STABILISATION = 1.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,6 +74,45 @@ class Output:
 
     source: Coordinate | str
     weight: float | Sequence[float] = 1.0
+
+
+def _per_scenario(module: nn.Module, name: str, value, tail: tuple[int, ...], positive: bool = False) -> None:
+    t = torch.as_tensor(value, dtype=torch.float64).clone()
+    if t.ndim not in (len(tail), len(tail) + 1) or tuple(t.shape[t.ndim - len(tail):]) != tail:
+        raise ValueError(f"Push: {name} must have shape {tail} or (B, {', '.join(map(str, tail))}), got {tuple(t.shape)}")
+    if not bool(torch.isfinite(t).all()) or (positive and not bool((t > 0).all())):
+        raise ValueError(f"Push: {name} must be finite{' and > 0' if positive else ''}, got {t.tolist()}")
+    if t.ndim > len(tail):
+        register_scenario_buffer(module, name, t)
+    else:
+        module.register_buffer(name, t)
+
+
+class Push(nn.Module):
+    """A push: a force pulse at a point coordinate ``at`` (a :class:`~torchvm.coordinates.RobotPoint`
+    on the torso), known in advance — a scenario of the system, not a signal.
+
+    ``f(t) = (impulse / duration) · 2 sin²(π s)`` for ``s = (t − start)/duration`` in [0, 1], zero
+    outside: smooth (its rate vanishes at both ends) and of total impulse ``impulse`` [N·s] (3,).
+    ``impulse`` (3,) or one per scenario (B, 3); ``start`` [s] and ``duration`` [s] floats or (B,).
+    It acts as ``+Jᵀ f`` and supplies the power ``f·ż``."""
+
+    def __init__(self, at: Coordinate, impulse, start=0.0, duration=0.1):
+        super().__init__()
+        if not isinstance(at, Coordinate) or at.dim != 3:
+            raise ValueError(f"Push: `at` must be a point coordinate (size 3), got {at!r}")
+        self.at = at
+        _per_scenario(self, "impulse", impulse, (3,))
+        _per_scenario(self, "start", start, ())
+        _per_scenario(self, "duration", duration, (), positive=True)
+
+    def force(self, t: Tensor | float, like: Tensor) -> Tensor:
+        """``f(t)`` (B or 1, 3)."""
+        duration = self.duration.to(like)
+        s = (torch.as_tensor(t, dtype=like.dtype) - self.start.to(like)) / duration
+        inside = (s > 0) & (s < 1)
+        shape = torch.where(inside, 2.0 * torch.sin(math.pi * s) ** 2, torch.zeros_like(s))
+        return (shape / duration).unsqueeze(-1) * self.impulse.to(like)
 
 
 def _weight(w, dim: int, where: str) -> Tensor:
@@ -85,12 +141,17 @@ class ClosedLoop(nn.Module):
             exports (default: every positive parameter of the controller).
         plant_gravity: gravity acting on the robot (default (0, 0, −9.81)).
         environment: passive springs and dampers acting on the *true* robot state (walls,
-            tissue), given as a :class:`Controller` without structure or gravity compensation;
-            they enter the storage and the dissipation.
+            tissue, ground contacts), given as a :class:`Controller` without structure or gravity
+            compensation; they enter the storage and the dissipation.
+        pushes: ``{name: Push}``, force pulses on the robot, one per scenario if they like.
 
     Attributes: ``n_w``, ``n_y``, ``channels`` (name → slice of w), ``outputs_slices``,
     ``tunable`` (``{name: PositiveParameter or WeightParameter}``, a view of the controller's parameters),
-    ``uses_input_rate``, ``n_r``, ``n_c``.
+    ``uses_input_rate``, ``n_r`` (size of q), ``n_v`` (size of q̇; ``n_r`` but for a floating base),
+    ``n_c``.
+
+    Raises ``ValueError`` naming the field for a bad channel, output or initial state (a floating
+    base's initial quaternion must be unit).
     """
 
     def __init__(
@@ -105,6 +166,7 @@ class ClosedLoop(nn.Module):
         tunable: Sequence[str] | None = None,
         plant_gravity: Tensor | None = None,
         environment: Controller | None = None,
+        pushes: Mapping[str, Push] | None = None,
     ):
         super().__init__()
         self.controller = controller
@@ -112,10 +174,19 @@ class ClosedLoop(nn.Module):
             raise ValueError("environment: a passive environment has no virtual structure and no gravity compensation")
         self.environment = environment
         self.robot = controller.robot
+        if environment is not None and environment.robot is not self.robot:
+            raise ValueError("environment: its controller must act on the same robot model as the loop's controller")
+        self.pushes = nn.ModuleDict(dict(pushes or {}))
+        for name, push in self.pushes.items():
+            if not isinstance(push, Push):
+                raise ValueError(f"pushes.{name}: must be a Push, got {type(push).__name__}")
+            push.at.check(self.robot, controller.structure)
         self.n_r = self.robot.nq
+        self.n_v = self.robot.nv
+        self.floating = self.robot.floating
         self.n_c = controller.structure.nq if controller.structure is not None else 0
         self.plant_gravity = plant_gravity
-        dims = {"q_noise": self.n_r, "qd_noise": self.n_r, "reference": 3}
+        dims = {"q_noise": self.n_v, "qd_noise": self.n_v, "reference": 3}
         self.channel_specs = dict(channels or {})
         self.channels: dict[str, slice] = {}
         self.ports = nn.ModuleDict()
@@ -151,15 +222,19 @@ class ClosedLoop(nn.Module):
                 self.output_coordinates[name] = out.source
                 dim = out.source.dim
             elif out.source == "control":
-                dim = self.n_r
+                dim = self.robot.nj
             else:
                 raise ValueError(f"output {name!r}: source must be a Coordinate or 'control', got {out.source!r}")
             self.register_buffer(f"_y_{name}", _weight(out.weight, dim, f"output {name!r}"))
             self.outputs_slices[name] = slice(start, start + dim)
             start += dim
         self.n_y = start
-        for name, value, n in (("q0", q0, self.n_r), ("qd0", qd0, self.n_r), ("qc0", qc0, self.n_c), ("qcd0", qcd0, self.n_c)):
+        if self.floating and q0 is not None and not isinstance(q0, Tensor):
+            q0 = torch.as_tensor(q0, dtype=torch.float64)
+        for name, value, n in (("q0", q0, self.n_r), ("qd0", qd0, self.n_v), ("qc0", qc0, self.n_c), ("qcd0", qcd0, self.n_c)):
             t = self._initial(name, value, n)
+            if name == "q0":
+                check_quaternion(self.robot, t, "q0")
             if t.ndim == 2 and t.shape[0] == 1:
                 t = t[0]
             if t.ndim == 2:  # one initial state per scenario
@@ -191,7 +266,7 @@ class ClosedLoop(nn.Module):
     # ------------------------------------------------------------------------------------
     @property
     def n_x(self) -> int:
-        return 2 * (self.n_r + self.n_c)
+        return self.n_r + self.n_v + 2 * self.n_c
 
     def initial_state(self, batch: int) -> Tensor:
         """Initial states (batch, n_x) in the dtype/device of the controller's parameters."""
@@ -207,12 +282,12 @@ class ClosedLoop(nn.Module):
         """``x`` (..., n_x) -> ``(q, q_c, q̇, q̇_c)``."""
         if x.shape[-1] != self.n_x:
             raise ValueError(f"state must have shape (..., {self.n_x}), got {tuple(x.shape)}")
-        r, c = self.n_r, self.n_c
-        return x[..., :r], x[..., r : r + c], x[..., r + c : 2 * r + c], x[..., 2 * r + c :]
+        r, c, v = self.n_r, self.n_c, self.n_v
+        return x[..., :r], x[..., r : r + c], x[..., r + c : r + c + v], x[..., r + c + v :]
 
-    def _inputs(self, w: Tensor | None, w_dot: Tensor | None) -> dict[str, Tensor]:
+    def _inputs(self, w: Tensor | None, w_dot: Tensor | None, t: Tensor | float | None = None) -> dict[str, Tensor]:
         if w is None:  # no exogenous input: every channel is zero
-            return {}
+            return {} if t is None else {"_t": t}
         if w.shape[-1] != self.n_w:
             raise ValueError(f"w must have shape (..., {self.n_w}) for channels {self.channels}, got {tuple(w.shape)}")
         out: dict[str, Tensor] = {}
@@ -222,6 +297,8 @@ class ClosedLoop(nn.Module):
             out[name] = w[..., sl] * weight
             if kind == "reference" and w_dot is not None:
                 out["reference_rate"] = w_dot[..., sl] * weight
+        if t is not None:
+            out["_t"] = t
         return out
 
     def _kind(self, inputs: dict[str, Tensor], kind: str) -> Tensor | None:
@@ -239,7 +316,7 @@ class ClosedLoop(nn.Module):
         nq, nqd = self._kind(inputs, "q_noise"), self._kind(inputs, "qd_noise")
         if nq is None and nqd is None:
             return true, true
-        qm = q if nq is None else q + nq
+        qm = q if nq is None else (integrate(self.robot, q, nq) if self.floating else q + nq)
         qdm = qd if nqd is None else qd + nqd
         return true, mechanism_state(self.robot, qm, qdm, c.structure, qc, qcd, ref, ref_rate, **structure)
 
@@ -257,13 +334,20 @@ class ClosedLoop(nn.Module):
             if self.n_c:
                 tau_c = tau_c + (v.J_c.transpose(-1, -2) @ d.unsqueeze(-1)).squeeze(-1)
             power = power + (d * v.zd).sum(-1)
+        for push in self.pushes.values():
+            v = push.at.evaluate(s)
+            f = push.force(inputs.get("_t", 0.0), s.q)
+            tau = tau + (v.J_r.transpose(-1, -2) @ f.unsqueeze(-1)).squeeze(-1)
+            if self.n_c:
+                tau_c = tau_c + (v.J_c.transpose(-1, -2) @ f.unsqueeze(-1)).squeeze(-1)
+            power = power + (f * v.zd).sum(-1)
         return tau, tau_c, power
 
     def _output(self, s: MechanismState, u_vm: Tensor) -> Tensor:
         parts = []
         for name, out in self.output_specs.items():
             weight = getattr(self, f"_y_{name}").to(s.q)
-            value = u_vm if isinstance(out.source, str) else self.output_coordinates[name].evaluate(s).z
+            value = u_vm[..., self.n_v - self.robot.nj :] if isinstance(out.source, str) else self.output_coordinates[name].evaluate(s).z
             parts.append(value * weight)
         if not parts:
             return s.q.new_zeros(*s.q.shape[:-1], 0)
@@ -274,12 +358,14 @@ class ClosedLoop(nn.Module):
         channels zero) and, when a
         reference channel exists, its time derivative ``w_dot`` (needed by components on
         references that use velocities; zero if omitted)."""
-        inputs = self._inputs(w, w_dot)
+        inputs = self._inputs(w, w_dot, t)
         true, meas = self._states(x, inputs)
         u_r, u_c, u_vm = self.controller.forces(meas)
         tau_d, tau_dc, _ = self._port_forces(true, inputs)
         if self.environment is not None:
             tau_d = tau_d + self.environment.forces(true)[0]
+        if self.floating:  # the motors drive the joints only
+            u_r = torch.cat((torch.zeros_like(u_r[..., :6]), u_r[..., 6:]), -1)
         qdd = forward_dynamics(self.robot, true.kin, true.qd, u_r + tau_d, gravity=self.plant_gravity)
         batch = qdd.shape[:-1]
         if self.n_c:
@@ -288,7 +374,8 @@ class ClosedLoop(nn.Module):
                                     gravity=zero_g, inertias=true.inertias_c)
         else:
             qcdd = qdd.new_zeros(*batch, 0)
-        xdot = torch.cat((true.qd.expand(*batch, self.n_r), true.qcd.expand(*batch, self.n_c), qdd, qcdd), -1)
+        qdot = configuration_rate(self.robot, true.q, true.qd, QUATERNION_STABILISATION) if self.floating else true.qd
+        xdot = torch.cat((qdot.expand(*batch, self.n_r), true.qcd.expand(*batch, self.n_c), qdd, qcdd), -1)
         return xdot, self._output(true, u_vm)
 
     forward = dynamics
@@ -300,6 +387,8 @@ class ClosedLoop(nn.Module):
         inputs = self._inputs(w, None)
         true, _ = self._states(x, inputs)
         E = kinetic_energy(self.robot, true.kin, true.qd) + self.controller.storage(true)
+        if self.floating and not self.controller.gravity_compensation:
+            E = E + potential_energy(self.robot, true.kin, gravity=self.plant_gravity)
         if self.environment is not None:
             E = E + self.environment.storage(true)
         if self.n_c:
@@ -307,8 +396,9 @@ class ClosedLoop(nn.Module):
         return E
 
     def power_balance(self, t: Tensor, x: Tensor, w: Tensor | None = None, w_dot: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """``(P_supplied, P_dissipated)`` (...,) at time ``t``; see the module docstring."""
-        inputs = self._inputs(w, w_dot)
+        """``(P_supplied, P_dissipated)`` (...,) at time ``t``; see the module docstring (a floating
+        base's leftover power is part of ``P_supplied``)."""
+        inputs = self._inputs(w, w_dot, t)
         true, meas = self._states(x, inputs)
         _, _, power = self._port_forces(true, inputs)
         if meas is not true:
@@ -321,15 +411,37 @@ class ClosedLoop(nn.Module):
         dissipated = self.controller.dissipation(true)
         if self.environment is not None:
             dissipated = dissipated + self.environment.dissipation(true)
+            power = power + self.environment.reference_power(true)
+        if self.floating:
+            power = power + self._leftover(true, meas)
         return power, dissipated
+
+    def _leftover(self, true: MechanismState, meas: MechanismState) -> Tensor:
+        u_r = self.controller.forces(meas)[0]
+        return self.controller.leftover_power(true) - (u_r[..., :6] * true.qd[..., :6]).sum(-1)
+
+    def leftover_power(self, t: Tensor, x: Tensor, w: Tensor | None = None) -> Tensor:
+        """A floating base's leftover power (...,), part of ``P_supplied``: what the controller
+        asks of the base and the motors cannot give (``−v_b·u_r,b``; zero for joint-realisable
+        elements) plus what its stance-mapped elements and gravity compensation put in while the
+        stance feet move (:meth:`Controller.leftover_power`). Zero for a fixed base."""
+        inputs = self._inputs(w, None, t)
+        true, meas = self._states(x, inputs)
+        if not self.floating:
+            return true.q.new_zeros(true.q.shape[:-1])
+        return self._leftover(true, meas)
 
     def audit_dynamics(self, t: Tensor, xa: Tensor, w: Tensor | None = None, w_dot: Tensor | None = None) -> Tensor:
         """Derivative of ``[x, ∫P_supplied, ∫P_dissipated]`` (..., n_x + 2), for checking
-        ``E(t1) − E(t0) = ∫P_supplied − ∫P_dissipated ≤ ∫P_supplied`` on a rollout."""
+        ``E(t1) − E(t0) = ∫P_supplied − ∫P_dissipated ≤ ∫P_supplied`` on a rollout; a floating
+        base adds ``∫P_leftover`` (..., n_x + 3), the part of ``∫P_supplied`` that is leftover."""
         x = xa[..., : self.n_x]
         xdot, _ = self.dynamics(t, x, w, w_dot)
         supplied, dissipated = self.power_balance(t, x, w, w_dot)
-        return torch.cat((xdot, supplied.unsqueeze(-1), dissipated.unsqueeze(-1)), -1)
+        parts = [xdot, supplied.unsqueeze(-1), dissipated.unsqueeze(-1)]
+        if self.floating:
+            parts.append(self.leftover_power(t, x, w).unsqueeze(-1))
+        return torch.cat(parts, -1)
 
 
 class EnergyAudit(nn.Module):
@@ -338,7 +450,9 @@ class EnergyAudit(nn.Module):
     system, so any rollout of it — the fast path included — is an energy audit of the loop.
 
     After a rollout to ``x_a(T)``: ``storage(T) − storage(0) = x_a[-2] − x_a[-1]`` up to the
-    integration error, and ``≤ x_a[-2]`` (passivity)."""
+    integration error, and ``≤ x_a[-2]`` (passivity). A floating base's loop has a third state,
+    ``∫P_leftover`` (then read ``x_a[-3]``, ``x_a[-2]`` for supplied and dissipated): see
+    :meth:`ClosedLoop.leftover_power`."""
 
     def __init__(self, loop: ClosedLoop):
         super().__init__()
@@ -351,7 +465,7 @@ class EnergyAudit(nn.Module):
 
     def initial_state(self, batch: int) -> Tensor:
         x0 = self.loop.initial_state(batch)
-        return torch.cat((x0, x0.new_zeros(batch, 2)), -1)
+        return torch.cat((x0, x0.new_zeros(batch, 3 if self.loop.floating else 2)), -1)
 
     def dynamics(self, t: Tensor, xa: Tensor, w: Tensor | None = None, w_dot: Tensor | None = None) -> tuple[Tensor, Tensor]:
         _, y = self.loop.dynamics(t, xa[..., : self.loop.n_x], w, w_dot)

@@ -13,6 +13,12 @@ with ``F_k`` the force carried by component k (``Spring.force(z)``, ``Damper.for
 ``g`` the gravity torque of the robot model. Since springs store ``V_k(z)`` and dampers dissipate
 ``F_k·ż ≥ 0``, the controller is passive (see :meth:`Controller.storage` and
 :meth:`Controller.dissipation`).
+
+On a floating-base robot the joint motors cannot hold the base against gravity: gravity
+compensation then needs the ``stance`` feet and is mapped through them (``g_j + Pᵀ g_b`` with
+``v_b = P q̇`` while the feet stand still, :func:`~torchvm.coordinates.stance_map`): exact while the
+feet do not slip, with the rest reported by :meth:`Controller.leftover_power`, like the components
+on :class:`~torchvm.coordinates.StanceMapped` coordinates.
 """
 
 from __future__ import annotations
@@ -23,7 +29,16 @@ import torch
 from torch import Tensor, nn
 
 from .components import Damper, Inerter, PositiveParameter, Spring, WeightParameter
-from .coordinates import Coordinate, CoordinateValue, Difference, MechanismState, StructurePoint, WorldPoint
+from .coordinates import (
+    Coordinate,
+    CoordinateValue,
+    Difference,
+    MechanismState,
+    Stance,
+    StanceMapped,
+    StructurePoint,
+    WorldPoint,
+)
 from .rigid.dynamics import BodyInertias, crba, gravity_torque
 from .rigid.model import RigidBodyModel
 from .structures import point_mass_inertias
@@ -61,8 +76,12 @@ class Controller(nn.Module):
         structure_origin: world position (3,) or per-scenario (B, 3) of the structure's root
             frame (default: the world origin), e.g. a virtual instrument whose pivot differs
             between scenarios.
-        gravity_compensation: add ``g(q)`` of the robot model to ``u_r``.
+        gravity_compensation: add ``g(q)`` of the robot model to ``u_r`` (a floating base: mapped
+            through the ``stance`` feet).
         gravity: gravity vector used for the compensation (default (0, 0, −9.81)).
+        stance: the stance feet (a :class:`~torchvm.coordinates.Stance`, shared with the
+            stance-mapped coordinates, or ``{name: (link, point)}``) of a floating-base robot's
+            gravity compensation.
 
     Parameters are named ``component.parameter`` (e.g. ``"spring.stiffness"``); see
     :meth:`parameters_by_name`.
@@ -80,10 +99,28 @@ class Controller(nn.Module):
         gravity_compensation: bool = True,
         gravity: Tensor | None = None,
         structure_origin: Tensor | None = None,
+        stance=None,
     ):
         super().__init__()
         self.robot = robot
         self.structure = structure
+        if structure is not None and structure.floating:
+            raise ValueError(f"structure: the virtual structure {structure.name!r} has a floating base; a virtual "
+                             "structure must be a fixed-base tree (rooted at its structure origin)")
+        if robot.floating and gravity_compensation and stance is None:
+            raise ValueError(
+                f"gravity_compensation: robot {robot.name!r} has a floating base, whose weight joint torques cannot "
+                "hold alone; give the stance feet (stance={name: (link, point)}) to map it through them, or "
+                "gravity_compensation=False")
+        self.stance = None
+        if stance is not None:
+            if not (robot.floating and gravity_compensation):
+                raise ValueError("stance: only a floating-base robot's gravity compensation uses stance feet")
+            self.stance = stance if isinstance(stance, Stance) else Stance(stance)
+            try:
+                self.stance.check(robot)
+            except ValueError as e:
+                raise ValueError(f"stance: {e}") from None
         if structure_origin is not None:
             if structure is None:
                 raise ValueError("structure_origin: the controller has no virtual structure")
@@ -160,7 +197,7 @@ class Controller(nn.Module):
         mine = {name: (self.coordinates[name], self.components[name]) for name in self.components}
         return Controller(self.robot, {**mine, **extra}, structure=self.structure,
                           gravity_compensation=self.gravity_compensation, gravity=self.gravity,
-                          structure_origin=self.structure_origin)
+                          structure_origin=self.structure_origin, stance=self.stance)
 
     def parameters_by_name(self) -> dict[str, PositiveParameter | WeightParameter]:
         """Every parameter, named ``component.parameter`` (in component order): the positive physical
@@ -188,16 +225,16 @@ class Controller(nn.Module):
         out = {}
         for name, v in self._values(s).items():
             comp = self.components[name]
-            F = comp.force(v.z) if isinstance(comp, Spring) else comp.force(v.z, v.zd)
+            F = comp.force(v.z, v.zd) if isinstance(comp, Damper) else comp.force(v.z)
             out[name] = (v, F)
         return out
 
     def forces(self, s: MechanismState) -> tuple[Tensor, Tensor, Tensor]:
         """Control actions at the (measured) state ``s``: ``(u_r (..., n_r), u_c (..., n_c),
         u_vm (..., n_r))`` where ``u_vm`` is the robot torque of the virtual mechanism alone
-        (``u_r`` without gravity compensation)."""
+        (``u_r`` without gravity compensation); ``n_r`` is the robot's ``nv``."""
         batch = torch.broadcast_shapes(s.q.shape[:-1], s.qc.shape[:-1])
-        u_vm = s.q.new_zeros(*batch, s.q.shape[-1])
+        u_vm = s.q.new_zeros(*batch, s.qd.shape[-1])
         u_c = s.q.new_zeros(*batch, s.qc.shape[-1])
         for v, F in self._component_forces(s).values():
             u_vm = u_vm - (v.J_r.transpose(-1, -2) @ F.unsqueeze(-1)).squeeze(-1)
@@ -205,7 +242,11 @@ class Controller(nn.Module):
                 u_c = u_c - (v.J_c.transpose(-1, -2) @ F.unsqueeze(-1)).squeeze(-1)
         u_r = u_vm
         if self.gravity_compensation:
-            u_r = u_vm + gravity_torque(s.robot, s.kin, gravity=self.gravity)
+            g = gravity_torque(s.robot, s.kin, gravity=self.gravity)
+            if s.robot.floating:  # mapped through the stance feet: g_j + Pᵀ g_b, no base rows
+                P = self.stance.map(s)
+                g = torch.cat((torch.zeros_like(g[..., :6]), g[..., 6:] + (P.transpose(-1, -2) @ g[..., :6, None])[..., 0]), -1)
+            u_r = u_vm + g
         return u_r, u_c, u_vm
 
     def storage(self, s: MechanismState) -> Tensor:
@@ -227,8 +268,26 @@ class Controller(nn.Module):
         return total
 
     def reference_power(self, s: MechanismState) -> Tensor:
-        """Power supplied through moving references, ``Σ F·z_t`` (...,)."""
+        """Power supplied through moving references, ``Σ F·z_t`` (...,), over the components not on
+        :class:`~torchvm.coordinates.StanceMapped` coordinates (those are :meth:`leftover_power`)."""
         total = s.q.new_zeros(s.q.shape[:-1])
-        for v, F in self._component_forces(s).values():
-            total = total + (F * v.z_t).sum(-1)
+        for name, (v, F) in self._component_forces(s).items():
+            if not isinstance(self.coordinates[name], StanceMapped):
+                total = total + (F * v.z_t).sum(-1)
+        return total
+
+    def leftover_power(self, s: MechanismState) -> Tensor:
+        """The power (...,) the controller puts into the robot beyond its passive elements' balance
+        through the stance feet moving: ``Σ F·z_t`` of the components on
+        :class:`~torchvm.coordinates.StanceMapped` coordinates plus, with a floating base's gravity
+        compensation, ``−g_b·(v_b − P q̇)``. Zero while the stance feet stand still."""
+        total = s.q.new_zeros(s.q.shape[:-1])
+        for name, (v, F) in self._component_forces(s).items():
+            if isinstance(self.coordinates[name], StanceMapped):
+                total = total + (F * v.z_t).sum(-1)
+        if self.gravity_compensation and s.robot.floating:
+            g = gravity_torque(s.robot, s.kin, gravity=self.gravity)[..., :6]
+            P = self.stance.map(s)
+            slip = s.qd[..., :6] - (P @ s.qd[..., 6:, None])[..., 0]
+            total = total - (g * slip).sum(-1)
         return total

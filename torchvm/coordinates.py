@@ -10,10 +10,22 @@ to a vector ``z`` (..., d) and gives the Jacobians of its velocity::
 by a component on ``z`` acts on the mechanism as the generalized forces ``−J_rᵀ F`` (robot) and
 ``−J_cᵀ F`` (virtual structure); an exogenous force ``d`` applied *at* a point coordinate acts as
 ``+J_rᵀ d``. All positions are in the world (root) frame.
+
+On a floating-base robot ``q`` (..., nq) holds the base pose and ``q̇`` is its velocity ``v``
+(..., nv) (:mod:`torchvm.rigid.model`); ``J_r`` then has ``nv`` columns, the base's six first.
+Joint coordinates index the moving joints. A component on a coordinate whose ``J_r`` has non-zero
+base columns asks for a force the joint motors cannot give; the closed loop applies the joint rows
+only and reports the rest (``ClosedLoop.leftover_power``). Forces along the line between two robot
+points (:class:`Distance`) and joint coordinates have zero base columns: joint torques realise them
+exactly. :class:`StanceMapped` maps a coordinate of the base (a world-anchored torso spring) through
+the stance feet, which is exact while the feet do not slip.
 """
 
 from __future__ import annotations
 
+import math
+import weakref
+from collections.abc import Mapping
 from typing import NamedTuple, Sequence
 
 import torch
@@ -38,6 +50,12 @@ __all__ = [
     "RCMError",
     "AxisPointNearest",
     "Projection",
+    "Distance",
+    "Stack",
+    "Tilt",
+    "Stance",
+    "StanceMapped",
+    "stance_map",
     "mechanism_state",
 ]
 
@@ -118,7 +136,7 @@ def _zeros_jac(z: Tensor, n: int) -> Tensor:
 def _value(z: Tensor, J: Tensor, s: MechanismState, on_robot: bool) -> CoordinateValue:
     """The value of a coordinate with no explicit time dependence whose Jacobian ``J`` acts on the
     robot (``on_robot``) or on the virtual structure."""
-    other = _zeros_jac(z, (s.qc if on_robot else s.q).shape[-1])
+    other = _zeros_jac(z, (s.qcd if on_robot else s.qd).shape[-1])
     J_r, J_c = (J, other) if on_robot else (other, J)
     z_t = torch.zeros_like(z)
     return CoordinateValue(z, _velocity(J_r, J_c, s, z_t), J_r, J_c, z_t)
@@ -201,7 +219,7 @@ class WorldPoint(Coordinate):
     def evaluate(self, s: MechanismState) -> CoordinateValue:
         z = self.position.to(s.q).expand(*torch.broadcast_shapes(self.position.shape[:-1], s.q.shape[:-1]), 3)
         zero = torch.zeros_like(z)
-        return CoordinateValue(z, zero, _zeros_jac(z, s.q.shape[-1]), _zeros_jac(z, s.qc.shape[-1]), zero)
+        return CoordinateValue(z, zero, _zeros_jac(z, s.qd.shape[-1]), _zeros_jac(z, s.qcd.shape[-1]), zero)
 
 
 class Reference(Coordinate):
@@ -220,7 +238,7 @@ class Reference(Coordinate):
             z = z + s.reference
             if s.reference_rate is not None:
                 z_t = z_t + s.reference_rate
-        return CoordinateValue(z, z_t, _zeros_jac(z, s.q.shape[-1]), _zeros_jac(z, s.qc.shape[-1]), z_t)
+        return CoordinateValue(z, z_t, _zeros_jac(z, s.qd.shape[-1]), _zeros_jac(z, s.qcd.shape[-1]), z_t)
 
 
 class Difference(Coordinate):
@@ -246,12 +264,16 @@ class Difference(Coordinate):
 
 
 class _Joints(Coordinate):
-    def __init__(self, joints: Sequence[int | str]):
+    def __init__(self, joints: Sequence[int | str], offset: Sequence[float] | Tensor | None = None):
         super().__init__()
         self.joints = list(joints)
         self.dim = len(self.joints)
         if not self.joints:
             raise ValueError(f"{type(self).__name__}: no joints given")
+        if offset is None:
+            self.offset = None
+        else:
+            _as_buffer(self, "offset", offset, (self.dim,))
 
     def _indices(self, model: RigidBodyModel | None) -> list[int]:
         where = "robot" if self.uses_robot else "virtual structure"
@@ -264,8 +286,8 @@ class _Joints(Coordinate):
                     raise ValueError(f"{type(self).__name__}: the {where} has no joint {j!r}; joints are {model.joint_names}")
                 out.append(model.joint_names.index(j))
             else:
-                if not 0 <= int(j) < model.nq:
-                    raise ValueError(f"{type(self).__name__}: joint index {j} out of range for the {where} ({model.nq} joints)")
+                if not 0 <= int(j) < model.nj:
+                    raise ValueError(f"{type(self).__name__}: joint index {j} out of range for the {where} ({model.nj} joints)")
                 out.append(int(j))
         return out
 
@@ -273,21 +295,28 @@ class _Joints(Coordinate):
         self._indices(robot if self.uses_robot else structure)
 
     def evaluate(self, s: MechanismState) -> CoordinateValue:
-        model, q = (s.robot, s.q) if self.uses_robot else (s.structure, s.qc)
+        model, q, qd = (s.robot, s.q, s.qd) if self.uses_robot else (s.structure, s.qc, s.qcd)
         idx = self._indices(model)
-        z = q[..., idx]
-        sel = torch.eye(q.shape[-1], dtype=q.dtype, device=q.device)[idx].expand(*z.shape, q.shape[-1])
-        return _value(z, sel, s, self.uses_robot)
+        if model.floating:  # skip the base's coordinates
+            z = q[..., [7 + i for i in idx]]
+            sel = torch.eye(qd.shape[-1], dtype=q.dtype, device=q.device)[[6 + i for i in idx]]
+        else:
+            z = q[..., idx]
+            sel = torch.eye(q.shape[-1], dtype=q.dtype, device=q.device)[idx]
+        if self.offset is not None:
+            z = z - self.offset.to(z)
+        return _value(z, sel.expand(*z.shape, qd.shape[-1]), s, self.uses_robot)
 
 
 class RobotJoints(_Joints):
-    """Robot joint positions ``q[joints]`` (by index or name)."""
+    """Robot joint positions ``q[joints] − offset`` (by index or name among the moving joints;
+    ``offset`` (d,) or per-scenario (B, d), default zero)."""
 
     uses_robot = True
 
 
 class StructureJoints(_Joints):
-    """Virtual-structure joint positions ``q_c[joints]`` (by index or name)."""
+    """Virtual-structure joint positions ``q_c[joints] − offset`` (by index or name)."""
 
     uses_structure = True
 
@@ -395,3 +424,181 @@ class Projection(Coordinate):
             (n.unsqueeze(-1) * v.J_c).sum(-2, keepdim=True),
             (v.z_t * n).sum(-1, keepdim=True),
         )
+
+
+class Distance(Coordinate):
+    """``z = |a − b| − rest`` (1,): the length of the line between two point coordinates, less a
+    rest length — a virtual leg from hip to foot, a spring from the torso to a foot. Its force acts
+    along the line, so on two robot points it is an internal force pair: joint torques realise it
+    exactly on a floating base (its base columns vanish). ``J = uᵀ (J_a − J_b)``, ``u`` the unit
+    vector from b to a (zero where the points meet)."""
+
+    dim = 1
+
+    def __init__(self, a: Coordinate, b: Coordinate, rest: float = 0.0):
+        super().__init__()
+        if a.dim != 3 or b.dim != 3:
+            raise ValueError(f"Distance: both coordinates must be points (size 3), got {a.dim} and {b.dim}")
+        if not math.isfinite(rest):
+            raise ValueError(f"Distance: rest must be finite, got {rest}")
+        self.a, self.b, self.rest = a, b, float(rest)
+        self.uses_robot = a.uses_robot or b.uses_robot
+        self.uses_structure = a.uses_structure or b.uses_structure
+
+    def check(self, robot, structure):
+        self.a.check(robot, structure)
+        self.b.check(robot, structure)
+
+    def evaluate(self, s: MechanismState) -> CoordinateValue:
+        d = CoordinateValue(*(x - y for x, y in zip(self.a.evaluate(s), self.b.evaluate(s))))
+        r2 = (d.z * d.z).sum(-1, keepdim=True)
+        nonzero = r2 > 0
+        r = torch.where(nonzero, torch.sqrt(torch.where(nonzero, r2, torch.ones_like(r2))), torch.zeros_like(r2))
+        u = d.z / torch.where(nonzero, r, torch.ones_like(r))
+        return CoordinateValue(r - self.rest, (u * d.zd).sum(-1, keepdim=True), (u.unsqueeze(-1) * d.J_r).sum(-2, keepdim=True),
+                               (u.unsqueeze(-1) * d.J_c).sum(-2, keepdim=True), (u * d.z_t).sum(-1, keepdim=True))
+
+
+class Stack(Coordinate):
+    """The coordinates ``parts`` one after the other: ``z = [z_1; z_2; …]`` (sum of their sizes), so
+    one component (one parameter) acts on several — e.g. four virtual legs sharing one stiffness."""
+
+    def __init__(self, parts: Sequence[Coordinate]):
+        super().__init__()
+        if not parts:
+            raise ValueError("Stack: no coordinates given")
+        self.parts = nn.ModuleList(parts)
+        self.dim = sum(c.dim for c in parts)
+        self.uses_robot = any(c.uses_robot for c in parts)
+        self.uses_structure = any(c.uses_structure for c in parts)
+
+    def check(self, robot, structure):
+        for c in self.parts:
+            c.check(robot, structure)
+
+    def evaluate(self, s: MechanismState) -> CoordinateValue:
+        values = [c.evaluate(s) for c in self.parts]
+        return CoordinateValue(*(torch.cat(xs, -2 if k in (2, 3) else -1) for k, xs in enumerate(zip(*values))))
+
+
+class Tilt(Coordinate):
+    """The tilt of a robot link (2,): the world x and y components of its z axis, ``(R e_z)_xy``
+    (zero when upright, norm sin of the tilt angle; ≈ (pitch, −roll) for small angles). Its
+    velocity is ``(ω × R e_z)_xy``."""
+
+    dim = 2
+    uses_robot = True
+
+    def __init__(self, link: str):
+        super().__init__()
+        self.link = link
+
+    def check(self, robot, structure):
+        if self.link not in robot.link_names:
+            raise ValueError(f"Tilt: the robot has no link {self.link!r}; links are {robot.link_names}")
+
+    def evaluate(self, s: MechanismState) -> CoordinateValue:
+        R, _ = link_pose(s.robot, s.kin, self.link)
+        a = R[..., :, 2]
+        Jw = point_jacobian(s.robot, s.kin, self.link)[..., 3:, :]
+        J = -torch.linalg.cross(a.unsqueeze(-1).expand_as(Jw), Jw, dim=-2)  # (ω × a) = −a × ω
+        return _value(a[..., :2], J[..., :2, :], s, on_robot=True)
+
+
+def stance_map(robot: RigidBodyModel, kin: BodyKinematics, feet: Sequence[tuple[str, Tensor]]) -> Tensor:
+    """``P`` (..., 6, nj): the base velocity that joint velocities ``q̇`` give a floating-base robot
+    whose stance feet do not move, ``v_b = P q̇`` — the least-squares solution of
+    ``J_c,b v_b + J_c,j q̇ = 0`` over the feet's point Jacobians ``J_c`` (3 rows per foot): exact for
+    three or more feet not on one line. ``feet``: ``(link, point in the link frame)`` pairs."""
+    if not robot.floating:
+        raise ValueError(f"stance_map: robot {robot.name!r} has a fixed base; stance feet only map a floating base")
+    J = torch.cat([point_jacobian(robot, kin, link, point)[..., :3, :] for link, point in feet], -2)
+    Jb, Jj = J[..., :6], J[..., 6:]
+    L = torch.linalg.cholesky(Jb.transpose(-1, -2) @ Jb)
+    return -torch.cholesky_solve(Jb.transpose(-1, -2) @ Jj, L)
+
+
+# The last stance maps by (stance, kinematics): several coordinates and the gravity compensation on
+# one Stance share one computation per state. Outside the modules, so no kernel digest reads it.
+_STANCE_MAPS: dict[tuple[int, int], tuple[weakref.ref, Tensor]] = {}
+
+
+class Stance(nn.Module):
+    """The stance feet of a floating-base robot: ``{name: (link, point in the link frame)}`` or a
+    sequence of ``(link, point)``, three or more not on one line. :meth:`map` is
+    :func:`stance_map` at a state, computed once per state however many coordinates share it."""
+
+    def __init__(self, feet):
+        super().__init__()
+        pairs = list(feet.values()) if isinstance(feet, Mapping) else list(feet)
+        if len(pairs) < 3:
+            raise ValueError(f"Stance: needs three or more stance feet (not on one line), got {len(pairs)}")
+        self.feet = [str(link) for link, _ in pairs]
+        for k, (_, point) in enumerate(pairs):
+            _as_buffer(self, f"foot{k}", point, (3,))
+
+    def points(self, like: Tensor | None = None) -> list[tuple[str, Tensor]]:
+        """``[(link, point)]``, the points in the dtype/device of ``like``."""
+        return [(link, getattr(self, f"foot{k}") if like is None else getattr(self, f"foot{k}").to(like))
+                for k, link in enumerate(self.feet)]
+
+    def check(self, robot: RigidBodyModel) -> None:
+        if not robot.floating:
+            raise ValueError(f"Stance: robot {robot.name!r} has a fixed base; stance feet only map a floating base")
+        missing = [link for link in self.feet if link not in robot.link_names]
+        if missing:
+            raise ValueError(f"Stance: the robot has no foot links {missing}; links are {robot.link_names}")
+
+    def map(self, s: MechanismState) -> Tensor:
+        """``P`` (..., 6, nj) at the state ``s`` (:func:`stance_map`)."""
+        key = (id(self), id(s.kin))
+        hit = _STANCE_MAPS.get(key)
+        if hit is not None and hit[0]() is s.kin:
+            return hit[1]
+        P = stance_map(s.robot, s.kin, self.points(s.q))
+        if len(_STANCE_MAPS) >= 16:
+            _STANCE_MAPS.clear()
+        _STANCE_MAPS[key] = (weakref.ref(s.kin), P)
+        return P
+
+
+class StanceMapped(Coordinate):
+    """A coordinate of a floating-base robot whose force is realised through the stance feet
+    (Pratt's virtual model control of a torso: ``τ = J_{foot→torso}ᵀ F``).
+
+    ``z`` and ``ż`` are those of ``coordinate`` (e.g. the torso height or tilt, anchored to the
+    world); ``J_r = [0 | J_j + J_b P]`` is its Jacobian with the feet held still
+    (:func:`stance_map`), so its base columns are zero and the joint motors realise ``−J_rᵀ F``.
+    ``z_t = ż − J_r q̇ − J_c q̇_c`` is the rate the mapping misses — zero while the feet do not
+    slip; the power ``F·z_t`` of a component here is the leftover the energy audit reports
+    (:meth:`torchvm.controller.Controller.leftover_power`).
+
+    ``stance``: a :class:`Stance` (share one among coordinates: its map is computed once per state)
+    or the feet it takes.
+    """
+
+    def __init__(self, coordinate: Coordinate, stance):
+        super().__init__()
+        if coordinate.uses_structure:
+            raise ValueError("StanceMapped: the coordinate must be on the robot alone")
+        self.c = coordinate
+        self.dim = coordinate.dim
+        self.uses_robot = True
+        self.stance = stance if isinstance(stance, Stance) else Stance(stance)
+
+    def check(self, robot, structure):
+        try:
+            self.stance.check(robot)
+        except ValueError as e:
+            raise ValueError(f"StanceMapped: {e}") from None
+        self.c.check(robot, structure)
+
+    def evaluate(self, s: MechanismState) -> CoordinateValue:
+        v = self.c.evaluate(s)
+        P = self.stance.map(s)
+        Jj = v.J_r[..., 6:] + v.J_r[..., :6] @ P
+        J = torch.cat((torch.zeros_like(v.J_r[..., :6]), Jj), -1)
+        z_t = v.zd - (J @ s.qd.unsqueeze(-1)).squeeze(-1)
+        if v.J_c.shape[-1]:
+            z_t = z_t - (v.J_c @ s.qcd.unsqueeze(-1)).squeeze(-1)
+        return CoordinateValue(v.z, v.zd, J, v.J_c, z_t)

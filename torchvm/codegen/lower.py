@@ -120,7 +120,7 @@ class _Rules:
         dims = self._dims(a, dim)
         moved = np.moveaxis(a, dims, list(range(a.ndim - len(dims), a.ndim)))
         lead = moved.shape[: a.ndim - len(dims)]
-        flat = moved.reshape(lead + (-1,))
+        flat = moved.reshape(lead + (math.prod(moved.shape[len(lead) :]),))  # explicit: lead may hold a 0
         out = np.empty(lead, dtype=object)
         for idx in np.ndindex(*lead):
             out[idx] = combine(list(flat[idx]))

@@ -7,6 +7,7 @@ generalized force it applies to the mechanism along ``z`` is ``-F``, realised on
 ``u = -J_z(q)^T F``.
 """
 
+from .contact import GroundContact
 from .dampers import Damper, LinearDamper, LocalisedDamper, TanhDamper
 from .end_stops import EndStopDamper, EndStopSpring, end_stops
 from .inerters import Inerter, LinearInerter
@@ -45,6 +46,7 @@ from .weights import WeightParameter, is_weight, weight_entries
 
 __all__ = [
     "ContactSpring",
+    "GroundContact",
     "PositiveParameter",
     "positive",
     "as_positive_parameter",

@@ -10,7 +10,7 @@ runs through the same stages, with Pinocchio's free-flyer conventions; :func:`in
 :func:`difference` move on its configuration space.
 """
 
-from .configuration import check_quaternion, difference, integrate, neutral, quaternion_rotation
+from .configuration import check_quaternion, configuration_rate, difference, integrate, neutral, quaternion_rotation
 from .dynamics import (
     DEFAULT_GRAVITY,
     BodyInertias,
@@ -45,6 +45,7 @@ __all__ = [
     "build_model",
     "bundled_urdf",
     "check_quaternion",
+    "configuration_rate",
     "difference",
     "integrate",
     "neutral",

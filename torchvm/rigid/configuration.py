@@ -8,6 +8,8 @@ fixed-base model both are plain vectors (``integrate`` adds, ``difference`` subt
   base frame, ``M₁ = M₀ · exp₆(v)``, as ``pinocchio.integrate``; the joints add.
 * :func:`difference` ``(q₀, q₁) -> v`` with ``q₀ ⊕ v = q₁``: ``log₆(M₀⁻¹ M₁)``, as
   ``pinocchio.difference``.
+* :func:`configuration_rate` ``(q, v) -> dq/dt``: the ODE of the configuration a closed loop
+  integrates (the quaternion moves tangent to its sphere).
 * :func:`quaternion_rotation`: the rotation matrix of a quaternion (normalised first, so any
   non-zero quaternion gives a rotation).
 
@@ -23,7 +25,8 @@ from torch import Tensor
 
 from .model import RigidBodyModel
 
-__all__ = ["quaternion_rotation", "quaternion_multiply", "integrate", "difference", "neutral", "check_quaternion"]
+__all__ = ["quaternion_rotation", "quaternion_multiply", "integrate", "difference", "neutral", "check_quaternion",
+           "configuration_rate"]
 
 # Below this rotation angle (rad) the series replace the closed forms (their error is ~θ⁶ ≈ 1e-18).
 _SMALL = 1e-3
@@ -174,3 +177,25 @@ def neutral(model: RigidBodyModel, dtype: torch.dtype = torch.float64) -> Tensor
     if model.floating:
         q[6] = 1.0
     return q
+
+
+def configuration_rate(model: RigidBodyModel, q: Tensor, v: Tensor, stabilise: float = 0.0) -> Tensor:
+    """``dq/dt`` (..., nq) of the configuration ``q`` (..., nq) moving with the velocity ``v``
+    (..., nv): the base position moves with ``R v_lin``, the quaternion with ``½ q ⊗ (ω, 0)`` —
+    tangent to the sphere of ``q``'s norm, which the exact flow keeps — and the joints with their
+    velocities. ``stabilise`` ``κ`` [1/s] adds ``−κ (‖q‖² − 1) q``, which pulls a quaternion that an
+    integrator's error moved off the unit sphere back to it. A fixed base gives ``v``."""
+    _split(model, q, "q")
+    if v.shape[-1:] != (model.nv,):
+        raise ValueError(f"v must have shape (..., {model.nv}) for model {model.name!r}, got {tuple(v.shape)}")
+    if not model.floating:
+        return v
+    batch = torch.broadcast_shapes(q.shape[:-1], v.shape[:-1])
+    quat = q[..., 3:7].expand(*batch, 4)
+    R = quaternion_rotation(quat)
+    pdot = (R @ v[..., :3].unsqueeze(-1)).squeeze(-1)
+    omega = torch.cat((v[..., 3:6], torch.zeros_like(v[..., :1])), -1)
+    qdot = 0.5 * quaternion_multiply(quat, omega.expand(*batch, 4))
+    if stabilise:
+        qdot = qdot - stabilise * ((quat * quat).sum(-1, keepdim=True) - 1.0) * quat
+    return torch.cat((pdot, qdot, v[..., 6:].expand(*batch, model.nj)), -1)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import torch
 from torch import Tensor
@@ -52,7 +53,7 @@ class BodyKinematics:
     ``a`` through ``p`` gives ``[a; p × a]``, a prismatic one ``[0; a]``).
 
     For a floating-base model also the base pose ``base_R_bl`` (3, 3, B), ``base_p_bl`` (3, B)
-    (views :attr:`base_R`, :attr:`base_p`); ``None`` for a fixed base.
+    (views :attr:`base_R`, :attr:`base_p`); ``None`` for a fixed base. The views are made once.
     """
 
     R_bl: Tensor
@@ -62,15 +63,15 @@ class BodyKinematics:
     base_R_bl: Tensor | None = None
     base_p_bl: Tensor | None = None
 
-    @property
+    @cached_property
     def R(self) -> Tensor:
         return from_batch_last(self.R_bl, self.batch)
 
-    @property
+    @cached_property
     def p(self) -> Tensor:
         return from_batch_last(self.p_bl, self.batch)
 
-    @property
+    @cached_property
     def S(self) -> Tensor:
         return from_batch_last(self.S_bl, self.batch)
 
@@ -79,11 +80,11 @@ class BodyKinematics:
         """A tensor with the dtype and device of the kinematics."""
         return self.p_bl
 
-    @property
+    @cached_property
     def base_R(self) -> Tensor:
         return from_batch_last(self.base_R_bl, self.batch)
 
-    @property
+    @cached_property
     def base_p(self) -> Tensor:
         return from_batch_last(self.base_p_bl, self.batch)
 
