@@ -128,9 +128,12 @@ class RobotInterface:
     def check(self, robot) -> None:
         """Raise ``ValueError`` if this target cannot drive ``robot`` (another number of joints, or
         another kinematic chain than the bundled ``model``)."""
-        if self.effort is not None and len(self.effort) != robot.nq:
+        if self.effort is not None and len(self.effort) != robot.nj:
             raise ValueError(f"target {self.name!r} drives {len(self.effort)} joints; the controller's robot "
-                             f"{robot.name!r} has {robot.nq}")
+                             f"{robot.name!r} has {robot.nj}")
+        if robot.floating and self.gravity == "robot":
+            raise ValueError(f"target {self.name!r}: robot {robot.name!r} has a floating base, which no robot-side "
+                             "gravity compensation holds; use gravity='controller'")
         if self.model is not None:
             _check_chain(robot, self.model, self.name)
 
@@ -219,7 +222,10 @@ class ControllerRuntime:
             :meth:`reset` and at every step.
         compiled: run the compiled step (default) or the eager one.
 
-    Attributes: ``interface``, ``rate``, ``dt``, ``effort`` (n_r,) (the smaller of the URDF's and
+    A floating-base robot's controller (``torchvm.load_robot(..., floating_base=True)``) measures
+    Pinocchio's ``q`` (nq) and ``v`` (nv) and sends the joint torques (nj) (``n_u``).
+
+    Attributes: ``interface``, ``rate``, ``dt``, ``effort`` (n_u,) (the smaller of the URDF's and
     the interface's), ``max_dtau`` (the largest torque change per step, ``inf`` without a limit),
     ``clamped``/``clamp_events`` (effort), ``rate_limited``/``rate_limit_events`` (rate),
     ``steps``, ``energy`` (the stored energy at the last measured state [J]).
@@ -235,6 +241,7 @@ class ControllerRuntime:
         self.rate, self.dt = float(interface.rate), 1.0 / interface.rate
         self.robot, self.structure = controller.robot, controller.structure
         self.n_r, self.n_c = self.robot.nq, (self.structure.nq if self.structure is not None else 0)
+        self.n_v, self.n_u = self.robot.nv, self.robot.nj  # velocities, torques: n_r but for a floating base
         self._qc0 = self._initial(qc0, "qc0")
         self._qcd0 = self._initial(qcd0, "qcd0")
         effort = self.robot.effort.detach().double().numpy().copy()
@@ -245,10 +252,10 @@ class ControllerRuntime:
         self.max_dtau = math.inf if limit is None else limit * self.dt
         self.compiled = compiled
         self._kernel = self._compile() if compiled else None
-        self.clamped = np.zeros(self.n_r, dtype=bool)
-        self.rate_limited = np.zeros(self.n_r, dtype=bool)
+        self.clamped = np.zeros(self.n_u, dtype=bool)
+        self.rate_limited = np.zeros(self.n_u, dtype=bool)
         self.clamp_events = self.rate_limit_events = self.steps = 0
-        self._safe = np.zeros(self.n_r)
+        self._safe = np.zeros(self.n_u)
         self.energy = math.nan
         self._qc = self._qcd = None
 
@@ -313,6 +320,7 @@ class ControllerRuntime:
         s = self._state(q, qd, qc, qcd, r, rd)
         u_r, u_c, u_vm = self.controller.forces(s)
         tau = u_r if self.interface.gravity == "controller" else u_vm
+        tau = tau[..., self.n_v - self.n_u :]  # a floating base: the joints' rows
         energy = self._energy(s).reshape(-1, 1)
         if not self.n_c:
             return tau, qc, qcd, energy
@@ -324,7 +332,7 @@ class ControllerRuntime:
     @property
     def sizes(self) -> list[int]:
         """Row sizes of :meth:`control_step`'s inputs ``(q, q̇, q_c, q̇_c, r, ṙ)``."""
-        return [self.n_r, self.n_r, self.n_c, self.n_c, 3, 3]
+        return [self.n_r, self.n_v, self.n_c, self.n_c, 3, 3]
 
     def trace(self) -> RowTrace:
         """The scalar program of :meth:`control_step` (the compiled kernel's own trace when there is
@@ -387,7 +395,7 @@ class ControllerRuntime:
 
     def stored_energy(self, q, qd, qc=None, qcd=None) -> float:
         """Energy stored in the springs plus the virtual structure's kinetic energy [J]."""
-        q, qd = (torch.from_numpy(self._vector(x, self.n_r, name)) for x, name in ((q, "q"), (qd, "qd")))
+        q, qd = torch.from_numpy(self._vector(q, self.n_r, "q")), torch.from_numpy(self._vector(qd, self.n_v, "qd"))
         qc = self._qc0 if qc is None else torch.from_numpy(self._vector(qc, self.n_c, "qc"))
         qcd = self._qcd0 if qcd is None else torch.from_numpy(self._vector(qcd, self.n_c, "qcd"))
         with torch.no_grad():
@@ -407,7 +415,7 @@ class ControllerRuntime:
                              f"{self.max_energy:g} J (move the robot closer to the controller's start pose)")
         self._qc = self._qc0.numpy().copy() if qc is None else self._vector(qc, self.n_c, "qc").copy()
         self._qcd = self._qcd0.numpy().copy() if qcd is None else self._vector(qcd, self.n_c, "qcd").copy()
-        self._safe = np.zeros(self.n_r) if tau is None else self._vector(tau, self.n_r, "tau").copy()
+        self._safe = np.zeros(self.n_u) if tau is None else self._vector(tau, self.n_u, "tau").copy()
         self.energy = energy
         self.clamped[:] = self.rate_limited[:] = False
         self.clamp_events = self.rate_limit_events = self.steps = 0
@@ -450,7 +458,7 @@ class ControllerRuntime:
         ``ValueError`` for a wrong size."""
         if self._qc is None:
             raise RuntimeError("call reset(q, qd) before the first step")
-        q, qd = self._vector(q, self.n_r, "q"), self._vector(qd, self.n_r, "qd")
+        q, qd = self._vector(q, self.n_r, "q"), self._vector(qd, self.n_v, "qd")
         r = np.zeros(3) if reference is None else self._vector(reference, 3, "reference")
         rd = np.zeros(3) if reference_rate is None else self._vector(reference_rate, 3, "reference_rate")
         if not (np.isfinite(q).all() and np.isfinite(qd).all() and np.isfinite(r).all() and np.isfinite(rd).all()):

@@ -75,8 +75,10 @@ def _builtins() -> None:
     from .systems import PDCart
     from .systems.cart import pd_cart_closed_loop
     from .systems.laparoscopy import laparoscopy_system, table3_signals
+    from .systems.quadruped import quadruped_pushes, quadruped_system
 
-    SYSTEMS.update(pd_cart=pd_cart_closed_loop, pd_cart_closed_form=PDCart, laparoscopy=laparoscopy_system)
+    SYSTEMS.update(pd_cart=pd_cart_closed_loop, pd_cart_closed_form=PDCart, laparoscopy=laparoscopy_system,
+                   quadruped=quadruped_system)
 
     def dtype_of(system):
         return next(system.parameters()).dtype
@@ -99,7 +101,8 @@ def _builtins() -> None:
             raise ValueError(f"scenarios.count: laparoscopy_table3 has the 7 scenarios of paper Table III, got {count}")
         return table3_signals(system.channels, system.n_w, dtype_of(system))
 
-    SCENARIOS.update(sine_bank=bank, sum_of_sines=sums, random_sines=random, laparoscopy_table3=table3)
+    SCENARIOS.update(sine_bank=bank, sum_of_sines=sums, random_sines=random, laparoscopy_table3=table3,
+                     quadruped_pushes=quadruped_pushes)
 
 
 _builtins()

@@ -122,13 +122,14 @@ class GroundParameters:
     """The ground (:func:`~torchvm.ground.ground_contact`): Hunt–Crossley ``k δⁿ + λ δⁿ δ̇`` with
     ``k`` [N/mⁿ], ``λ`` [N·s/mⁿ⁺¹], ``n``; Coulomb ``μ`` regularised below ``ε`` [m/s]. The
     defaults sink solo12's feet 1 mm under its weight (a contact frequency of ~20 Hz under the
-    whole robot) and let RK4 run at 0.25 ms (``μ/ε`` sets the stiffest mode)."""
+    whole robot); the friction's viscous slope ``μN/ε`` on a foot's 21 g of tangential inertia is
+    the stiffest mode, which RK4 resolves at 0.2 ms with ``ε = 0.05`` m/s."""
 
     stiffness: float = 2.0e5
     damping: float = 5.0e5
     friction: float = 0.8
     exponent: float = 1.5
-    slip_velocity: float = 0.02
+    slip_velocity: float = 0.05
 
 
 def standing_state(robot: RigidBodyModel, ground: GroundParameters = GroundParameters()) -> Tensor:
