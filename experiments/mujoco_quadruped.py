@@ -279,7 +279,7 @@ def main(run: Path | None, out: Path, quick: bool) -> dict:
                      f"{math.degrees(a['peak_tilt']):.3g} / {math.degrees(c['peak_tilt']):.3g} | "
                      f"{a['settling']:.3g} / {c['settling']:.3g} |")
     out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "mujoco.md", "\n".join(lines) + "\n")
+    write_atomic(out / "mujoco.md", ("\n".join(lines) + "\n").encode())
     _figure(out, tm, qm, qt, loop, sc.labels[b])
     return result
 

@@ -143,7 +143,7 @@ def main(out: Path, quick: bool) -> dict:
     horizon = Integrator(method=integrator.method, dt=integrator.dt, horizon=max(integrator.horizon, 0.1 if quick else 1.5))
     params = config.system.params
     directions, durations = int(params.get("directions", 8)), tuple(params.get("durations", (0.05, 0.2)))
-    results = {"machine": machine(), "run": str(d), "certificate": doc.get("certificate"), "stop_reason": doc.get("stop_reason")}
+    results = {"machine": machine(), "run": d.name, "certificate": doc.get("certificate"), "stop_reason": doc.get("stop_reason")}
     for label, values in (("untuned", untuned), ("tuned", tuned)):
         survival = largest_push(dict(params), values, horizon, sweep, directions, durations)
         loop = qp.quadruped_system(**params)
@@ -186,12 +186,12 @@ def write(out: Path, results: dict, quick: bool) -> None:
               f"max |residual| = {float(np.max(np.abs(t['metrics']['residual']))):.3g} J, "
               f"leftover ∫P in [{float(np.min(t['metrics']['leftover'])):.3g}, {float(np.max(t['metrics']['leftover'])):.3g}] J.", ""]
     out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "table.md", "\n".join(lines) + "\n")
+    write_atomic(out / "table.md", ("\n".join(lines) + "\n").encode())
     plain = json.loads(json.dumps(results, default=lambda x: x.tolist() if hasattr(x, "tolist") else str(x)))
     for label in ("untuned", "tuned"):
         for key in ("times", "height", "tilt", "drift"):
             plain[label]["metrics"].pop(key, None)
-    write_atomic(out / "results.json", json.dumps(plain, indent=1))
+    write_atomic(out / "results.json", json.dumps(plain, indent=1).encode())
     # the worst training scenario of the untuned controller, both controllers
     worst = int(np.argmax(u["metrics"]["peak_height"] / 0.01 + u["metrics"]["peak_tilt"] / 0.05))
     fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)

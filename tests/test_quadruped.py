@@ -94,11 +94,14 @@ def test_fast_path_equals_eager_on_the_quadruped(loop, capsys):
 
     from dataclasses import replace
 
-    sig = qp.quadruped_pushes(loop, 3)
+    sig = qp.quadruped_pushes(loop, 6)
     integ = Integrator(dt=2e-4, horizon=5e-3)
     eager = costs_and_grads(loop, sig, METRIC, replace(integ, fast=False), False)
     fast = costs_and_grads(loop, sig, METRIC, replace(integ, fast=True), False)
     assert "fast path does not apply" not in capsys.readouterr().err
+    cost_err = float(((fast[0] - eager[0]).abs() / eager[0].abs()).max())
+    grad_err = max(float((a - b).abs().max() / b.abs().max()) for a, b in zip(fast[1], eager[1]))
+    print(f"quadruped fast vs eager: costs {cost_err:.2g}, gradients {grad_err:.2g} (relative)")
     torch.testing.assert_close(fast[0], eager[0], rtol=1e-9, atol=0)
     for g_fast, g_eager in zip(fast[1], eager[1]):
         torch.testing.assert_close(g_fast, g_eager, rtol=1e-8, atol=1e-8 * float(g_eager.abs().max()))

@@ -10,7 +10,10 @@ One step = rollout of all scenarios + gradient + Adam update, exactly as the tun
 * the PD cart (Sec. VI.A), framework-built and hand-written, at T = 10 s, dt = 4 ms, with 7, 50
   and 500 sampled sinusoids;
 * the PD cart with a learned force (``tests/user_systems.py``: an MLP 2-64-64-1, tanh; every
-  weight tuned, 4 419 parameters), same horizon and signals.
+  weight tuned, 4 419 parameters), same horizon and signals;
+* the quadruped (``torchvm.systems.quadruped``: solo12 on a floating base with four ground
+  contacts, 10 parameters) at T = 1 s, dt = 0.2 ms: ``count`` pushes of 2 N·s over 50 ms in as many
+  directions (``--cases quadruped --counts 20``).
 
 Every case runs in its own process (so its peak memory is its own): the fast path once with an
 empty kernel cache (the first step includes tracing and compiling) and once with the cache
@@ -49,6 +52,11 @@ def build(case: str, count: int, device: str):
 
     from torchvm.signals import sine_bank, sum_of_sines
 
+    if case == "quadruped":
+        from torchvm.systems.quadruped import quadruped_pushes, quadruped_system
+
+        system = quadruped_system(impulses=[2.0], directions=count, durations=[0.05], holes=[])
+        return system.to(device), quadruped_pushes(system, count).to(device=device)
     if case == "laparoscopy":
         from torchvm.systems.laparoscopy import RANGES, laparoscopy_system, table3_signals
 
@@ -131,9 +139,9 @@ def main(argv=None) -> str:
     ]
     warm_cache = tempfile.mkdtemp(prefix="torchvm-bench-")
     for case in args.cases:
-        horizon, dt = (5.0, 2e-3) if case == "laparoscopy" else (10.0, 4e-3)
+        horizon, dt = {"laparoscopy": (5.0, 2e-3), "quadruped": (1.0, 2e-4)}.get(case, (10.0, 4e-3))
         if args.quick:
-            horizon = 0.5 if case == "laparoscopy" else 1.0
+            horizon = {"laparoscopy": 0.5, "quadruped": 0.05}.get(case, 1.0)
         for count in counts:
             base = dict(case=case, count=count, threads=args.threads, device=args.device, dt=dt, gradient=args.gradient)
             rows = []
