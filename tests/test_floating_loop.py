@@ -230,3 +230,14 @@ def test_bad_input_is_named(solo):
         GroundContact(1e5, 1e5, 0.5, exponent=0.5)
     with pytest.raises(ValueError, match="Push: duration must be finite and > 0"):
         Push(RobotPoint(quadruped.TORSO), (1.0, 0.0, 0.0), 0.0, 0.0)
+    from torchvm.deploy import ControllerRuntime, RobotInterface
+    from torchvm.export import export
+
+    with pytest.raises(ValueError, match="has a floating base, which no robot-side gravity compensation holds"):
+        ControllerRuntime(ctrl, RobotInterface("robot"), compiled=False)
+    runtime = ControllerRuntime(ctrl, "simulator", compiled=False)
+    assert (runtime.n_r, runtime.n_v, runtime.n_u) == (solo.nq, solo.nv, solo.nj)
+    with pytest.raises(ValueError, match="export: the C step .* serves fixed-base robots"):
+        export(runtime, "unused")
+    stops = torchvm.end_stops(solo, 0.05, 10.0, 1.0)  # every moving joint of a floating robot
+    assert stops["end_stop_spring"][0].dim == solo.nj

@@ -441,16 +441,14 @@ class Distance(Coordinate):
             raise ValueError(f"Distance: both coordinates must be points (size 3), got {a.dim} and {b.dim}")
         if not math.isfinite(rest):
             raise ValueError(f"Distance: rest must be finite, got {rest}")
-        self.a, self.b, self.rest = a, b, float(rest)
-        self.uses_robot = a.uses_robot or b.uses_robot
-        self.uses_structure = a.uses_structure or b.uses_structure
+        self.line, self.rest = Difference(a, b), float(rest)
+        self.uses_robot, self.uses_structure = self.line.uses_robot, self.line.uses_structure
 
     def check(self, robot, structure):
-        self.a.check(robot, structure)
-        self.b.check(robot, structure)
+        self.line.check(robot, structure)
 
     def evaluate(self, s: MechanismState) -> CoordinateValue:
-        d = CoordinateValue(*(x - y for x, y in zip(self.a.evaluate(s), self.b.evaluate(s))))
+        d = self.line.evaluate(s)
         r2 = (d.z * d.z).sum(-1, keepdim=True)
         nonzero = r2 > 0
         r = torch.where(nonzero, torch.sqrt(torch.where(nonzero, r2, torch.ones_like(r2))), torch.zeros_like(r2))

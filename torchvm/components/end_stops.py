@@ -118,7 +118,7 @@ def end_stops(robot, margin: float, stiffness: ValueLike | PositiveParameter, da
 
     if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0 < margin < math.inf:
         raise ValueError(f"end_stops: margin must be a finite number > 0 [rad or m], got {margin!r}")
-    coordinate = RobotJoints(list(range(robot.nq)) if joints is None else list(joints))
+    coordinate = RobotJoints(list(range(robot.nj)) if joints is None else list(joints))
     index = [robot.joint_names.index(j) if isinstance(j, str) and j in robot.joint_names else j for j in coordinate.joints]
     coordinate.check(robot, None)
     lower, upper = robot.lower[index].double(), robot.upper[index].double()

@@ -98,6 +98,9 @@ def flange_load(robot, model: str = "panda", flange: str = "link8") -> dict:
 def export(runtime: ControllerRuntime, out: str | Path, info: dict | None = None) -> dict[str, Path]:
     """Write the C99 control step of ``runtime`` (its interface, limits, energy bound, initial
     structure state) into the folder ``out``; returns ``{file name: path}``."""
+    if runtime.robot.floating:
+        raise ValueError(f"export: the C step (tvm_step(q, qd), nq of each) serves fixed-base robots; robot "
+                         f"{runtime.robot.name!r} has a floating base — run its ControllerRuntime instead")
     if runtime.n_r > 31:
         raise ValueError(f"export: at most 31 joints (the fault bit masks), the robot {runtime.robot.name!r} has {runtime.n_r}")
     out = Path(out)

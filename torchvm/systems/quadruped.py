@@ -347,17 +347,13 @@ class QuadrupedConfig:
     initial: Mapping[str, float] = None  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
-        known = {f.name for f in fields(GroundParameters)}
-        for name, v in (self.ground or {}).items():
-            if name not in known:
-                raise ValueError(f"quadruped.ground.{name}: unknown option (options: {', '.join(sorted(known))})")
-            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"quadruped.ground.{name}: must be a finite number > 0, got {v!r}")
-        for name, v in (self.initial or {}).items():
-            if name not in PARAMETERS:
-                raise ValueError(f"quadruped.initial.{name}: unknown parameter (parameters: {', '.join(PARAMETERS)})")
-            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"quadruped.initial.{name}: must be a finite number > 0, got {v!r}")
+        for field, known, what in (("ground", sorted(f.name for f in fields(GroundParameters)), "option"),
+                                   ("initial", list(PARAMETERS), "parameter")):
+            for name, v in (getattr(self, field) or {}).items():
+                if name not in known:
+                    raise ValueError(f"quadruped.{field}.{name}: unknown {what} ({what}s: {', '.join(known)})")
+                if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                    raise ValueError(f"quadruped.{field}.{name}: must be a finite number > 0, got {v!r}")
         for name in ("height_weight", "tilt_weight", "start"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
