@@ -237,6 +237,8 @@ def test_bad_input_is_named(solo):
         ControllerRuntime(ctrl, RobotInterface("robot"), compiled=False)
     runtime = ControllerRuntime(ctrl, "simulator", compiled=False)
     assert (runtime.n_r, runtime.n_v, runtime.n_u) == (solo.nq, solo.nv, solo.nj)
+    with pytest.raises(ValueError, match=r"refusing to start: q: the base quaternion .* must have unit norm"):
+        runtime.reset(bad.numpy(), torch.zeros(solo.nv).numpy())
     with pytest.raises(ValueError, match="export: the C step .* serves fixed-base robots"):
         export(runtime, "unused")
     stops = torchvm.end_stops(solo, 0.05, 10.0, 1.0)  # every moving joint of a floating robot

@@ -65,6 +65,7 @@ from .codegen.expr import Unsupported
 from .codegen.rows import RowTrace, compile_rows, trace_rows
 from .controller import Controller
 from .coordinates import mechanism_state
+from .rigid.configuration import check_quaternion
 from .rigid.dynamics import forward_dynamics, kinetic_energy
 from .system import scenario_buffers, select_scenarios
 
@@ -405,8 +406,9 @@ class ControllerRuntime:
     def reset(self, q, qd, qc=None, qcd=None, tau=None) -> None:
         """Start (again) from the measured ``(q, q̇)`` with the virtual structure at ``(q_c, q̇_c)``
         (default: its initial state) and ``tau`` as the last torque sent (default zero: what the
-        rate limit starts from). Raises ``ValueError`` for a wrong size or a non-finite value, or
-        if the stored energy exceeds the bound."""
+        rate limit starts from). Raises ``ValueError`` for a wrong size or a non-finite value, a
+        floating base's non-unit quaternion, or if the stored energy exceeds the bound."""
+        check_quaternion(self.robot, torch.as_tensor(self._vector(q, self.n_r, "q")), "refusing to start: q")
         energy = self.stored_energy(q, qd, qc, qcd)
         if not math.isfinite(energy):
             raise ValueError(f"refusing to start: the stored energy at q = {np.asarray(q).tolist()} is not finite")
