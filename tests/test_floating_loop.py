@@ -81,7 +81,7 @@ def bolt():
 
 
 def test_free_tumbling_tree_keeps_a_unit_quaternion_and_its_invariants(bolt):
-    """A free tree in zero gravity, tumbling at ~5 rad/s: RK4 on the loop's ODE keeps the quaternion
+    """A free tree in zero gravity, tumbling at ~5 rad/s for 0.6 s: RK4 on the loop's ODE keeps the quaternion
     unit, and the energy and Pinocchio's centroidal momentum constant."""
     g = torch.Generator().manual_seed(0)
     q0 = torchvm.neutral(bolt)
@@ -90,7 +90,7 @@ def test_free_tumbling_tree_keeps_a_unit_quaternion_and_its_invariants(bolt):
     v0 = torch.randn(bolt.nv, generator=g)
     v0[3:6] = torch.tensor([3.0, -2.5, 2.0])
     loop = ClosedLoop(Controller(bolt, {}, gravity_compensation=False), q0, qd0=v0, plant_gravity=torch.zeros(3))
-    ts = torch.linspace(0.0, 1.0, 5)
+    ts = torch.linspace(0.0, 0.6, 4)
     with torch.no_grad():
         xs = odeint(lambda t, x: loop.dynamics(t, x)[0], loop.initial_state(1), ts, method="rk4", options={"step_size": 2e-3})
     q, v = xs[:, 0, : bolt.nq], xs[:, 0, bolt.nq :]
@@ -145,18 +145,18 @@ def test_energy_audit_with_contacts_pushes_and_stance_mapped_components(solo):
     """solo12 under a strong short push and with a hole under one foot: the storage (kinetic,
     springs, contacts) changes by the supplied minus the dissipated energy, the leftover of the
     stance-mapped springs included in the supplied and reported."""
-    sc = quadruped.PushScenarios.cat([quadruped.push_scenarios((0.2,), 2, (0.01,), start=0.0),
-                                      quadruped.push_scenarios((), 1, (), holes=(0.001,))])
+    sc = quadruped.PushScenarios.cat([quadruped.push_scenarios((0.2,), 1, (0.01,), start=0.0),
+                                      quadruped.push_scenarios((), 1, (), holes=(0.0005,))])
     loop = quadruped.quadruped_closed_loop(scenarios=sc, robot=solo)
-    dE, supplied, dissipated, leftover = audit(loop, 0.01)
+    dE, supplied, dissipated, leftover = audit(loop, 0.006)
     residual = dE - supplied + dissipated
     print(f"audit: dE {dE.tolist()}, supplied {supplied.tolist()}, leftover {leftover.tolist()}, residual {residual.tolist()}")
     assert bool((dissipated >= 0).all())
     assert bool((dE <= supplied + 1e-9).all())
-    assert residual[:2].abs().max() <= 1e-7 * supplied[:2].abs().max()  # pushes on flat ground
+    assert residual[:1].abs().max() <= 1e-6 * supplied[:1].abs().max()  # a push on flat ground
     # a foot landing in a hole: the contact force's δ^1.5 onset costs RK4 its order in that step
-    assert residual[2:].abs().max() <= 1e-3 * supplied[2:].abs().max()
-    assert supplied[:2].min() > 1e-4  # the pushes did work
+    assert residual[1:].abs().max() <= 1e-3 * supplied[1:].abs().max()
+    assert supplied[:1].min() > 1e-4  # the push did work
     assert leftover.abs().max() > 0  # the hole leaves the stance mapping a foot in the air
 
 

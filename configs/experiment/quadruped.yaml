@@ -34,7 +34,7 @@ integrator:
   horizon: 1.0
 tuner:
   method: sqp
-  steps: 40
+  steps: 100         # SQP iterations at most (it stops at its certificate: 41 here)
   tolerance: 1.0e-4
   starts: 1
   checkpoint_every: 1
