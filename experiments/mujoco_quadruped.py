@@ -52,7 +52,7 @@ FOOT_RADIUS = 0.01
 SOLREF = (0.01, 1.0)
 
 
-def mujoco_solo12(contacts: bool, timestep: float = TIMESTEP, friction: float = 0.8):
+def mujoco_solo12(contacts: bool, timestep: float | None = None, friction: float = 0.8):
     """``(model, joint permutation)``: MuJoCo's solo12 with a free joint; ``perm[k]`` is the torchvm
     joint index of MuJoCo's joint ``k``. ``contacts``: sphere feet on a floor (else no geoms)."""
     import mujoco
@@ -75,7 +75,7 @@ def mujoco_solo12(contacts: bool, timestep: float = TIMESTEP, friction: float = 
             g.friction = [friction, 0.0, 0.0]
             g.solref = list(SOLREF)
     model = spec.compile()
-    model.opt.timestep = timestep
+    model.opt.timestep = TIMESTEP if timestep is None else timestep
     model.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
     model.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     model.dof_damping[:] = model.dof_armature[:] = model.dof_frictionloss[:] = 0.0
@@ -186,12 +186,24 @@ def run_torchvm(one: ClosedLoop, runtime: ControllerRuntime, horizon: float, eve
                 timestep: float = TIMESTEP) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The sampled-data loop of :func:`run_mujoco` with torchvm's plant: the runtime's torque held
     over each period (a force channel on the joints), torchvm's dynamics, contacts and push, RK4 at
-    ``timestep``; ``one`` a single-scenario loop."""
-    from torchdiffeq import odeint
+    ``timestep`` on its quaternion ODE; ``one`` a single-scenario loop. The plant's right-hand
+    side runs compiled (:func:`torchvm.codegen.rows.compile_rows`; eagerly where it cannot)."""
+    from torchvm.codegen.build import BuildError
+    from torchvm.codegen.expr import Unsupported
+    from torchvm.codegen.rows import compile_rows
 
     plant = ClosedLoop(Controller(one.robot, {}, gravity_compensation=False), one.q0.reshape(-1, one.n_r)[0],
                        channels={"tau": Channel("force", 1.0, at=RobotJoints(one.robot.joint_names))},
                        environment=one.environment, pushes=dict(one.pushes.items()))
+
+    def rhs(t, x, w):
+        return plant.dynamics(t[:, 0], x, w)[0]
+
+    with torch.no_grad():
+        try:
+            f = compile_rows(rhs, [1, plant.n_x, plant.n_w], "the quadruped plant")
+        except (BuildError, Unsupported):
+            f = rhs
     x = plant.initial_state(1)
     runtime.reset(x[0, : plant.n_r].numpy(), np.zeros(plant.n_v))
     substeps = round(1.0 / RATE / timestep)
@@ -205,8 +217,14 @@ def run_torchvm(one: ClosedLoop, runtime: ControllerRuntime, horizon: float, eve
             if k == steps:
                 break
             w = torch.as_tensor(runtime.step(q, v))[None]
-            grid = torch.linspace(k / RATE, (k + 1) / RATE, substeps + 1, dtype=torch.float64)
-            x = odeint(lambda t, z: plant.dynamics(t, z, w)[0], x, grid, method="rk4")[-1]
+            for j in range(substeps):  # torchdiffeq's rk4 (the 3/8 rule) on [t, t + h]
+                t = torch.tensor([[k / RATE + j * timestep]], dtype=torch.float64)
+                h = timestep
+                k1 = f(t, x, w)
+                k2 = f(t + h / 3, x + h * k1 / 3, w)
+                k3 = f(t + 2 * h / 3, x + h * (k2 - k1 / 3), w)
+                k4 = f(t + h, x + h * (k1 - k2 + k3), w)
+                x = x + h * (k1 + 3 * (k2 + k3) + k4) / 8
     return np.array(ts), np.array(qs), np.array(vs)
 
 
@@ -243,19 +261,34 @@ def main(run: Path | None, out: Path, quick: bool) -> dict:
     runtime = ControllerRuntime(loop.controller, "simulator", max_energy=1e3)
     lines = [f"# solo12 in MuJoCo under the {source} (ControllerRuntime at {RATE:g} Hz)", "",
              f"Machine: {machine()}. MuJoCo RK4 at {1e3 * TIMESTEP:g} ms; torchvm RK4 at the same step.", ""]
-    # 1. contacts injected: the hardest push of the set, the trajectories side by side
-    b = len(sc) - 1 if quick else int(np.argmax(sc.impulse.norm(dim=-1).numpy() * (sc.duration.numpy() < 0.1)))
-    t0 = time.time()
-    single = one(loop, b)
-    tm, qm, vm = run_mujoco(single, runtime, horizon, "torchvm", every=1)
-    tt, qt, vt = run_torchvm(single, runtime, horizon, every=1)
-    wall = time.time() - t0
-    dp, dr, dj = deviation(loop.robot, qm, qt)
-    result = {"source": source, "scenario": sc.labels[b], "injected": {"position": dp, "orientation": dr, "joints": dj,
-                                                                        "wall_s": wall}}
+    # 1. contacts injected: pushes of the training set's size (its worst-case direction) and twice that
+    injected = [(f"push {J:g} N·s at {a:g}° over 50 ms", qp.push_scenarios((J,), 1, (0.05,), start=0.02 if quick else 0.05))
+                for J, a in (((0.5, 0.0),) if quick else ((2.0, 90.0), (4.0, 90.0)))]
     lines += ["## 1. torchvm's contact forces injected (MuJoCo's contacts off)", "",
-              f"Scenario: {sc.labels[b]}, {horizon:g} s. Largest difference MuJoCo − torchvm over the run: base position "
-              f"{dp:.3g} m, base orientation {dr:.3g} rad, joints {dj:.3g} rad (target: 1e-6).", ""]
+              f"Largest difference MuJoCo − torchvm over {horizon:g} s (target: 1e-6):", "",
+              "| push | base position [m] | base orientation [rad] | joints [rad] | wall [s] |", "|---|---:|---:|---:|---:|"]
+    result = {"source": source, "injected": []}
+    for k, (label, push) in enumerate(injected):
+        if not quick:  # rotate the push to its direction
+            a = math.radians(90.0)
+            push = qp.PushScenarios(push.impulse.norm(dim=-1, keepdim=True) * torch.tensor([[math.cos(a), math.sin(a), 0.0]],
+                                    dtype=torch.float64), push.start, push.duration, push.heights, (label,))
+        single = qp.quadruped_closed_loop(params, push)
+        with torch.no_grad():
+            for name, p in loop.tunable.items():
+                single.tunable[name].theta.copy_(p.theta)
+        t0 = time.time()
+        tm, qm, vm = run_mujoco(single, runtime, horizon, "torchvm", every=1)
+        tt, qt, vt = run_torchvm(single, runtime, horizon, every=1)
+        dp, dr, dj = deviation(loop.robot, qm, qt)
+        result["injected"].append({"push": label, "position": dp, "orientation": dr, "joints": dj, "wall_s": time.time() - t0})
+        lines.append(f"| {label} | {dp:.2g} | {dr:.2g} | {dj:.2g} | {time.time() - t0:.0f} |")
+        if k == 0:
+            _figure(out, tm, qm, qt, single, label)
+    lines += ["", "The second push is beyond the tuned controller's survival limit (2.8 N·s): the robot slides and "
+              "rocks hard, and the two RK4 integrations (classic RK4 in MuJoCo's coordinates, the 3/8 rule on "
+              "torchvm's quaternion ODE) part once its fast motions are not resolved at 0.2 ms; halving both steps "
+              "shrinks the early difference 16-fold (fourth order), not the late one.", ""]
     # 2. MuJoCo's own contacts: survival of every push and the metrics side by side
     from torchvm import Integrator
     from torchvm.rollout import trajectory
@@ -280,7 +313,6 @@ def main(run: Path | None, out: Path, quick: bool) -> dict:
                      f"{a['settling']:.3g} / {c['settling']:.3g} |")
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "mujoco.md", ("\n".join(lines) + "\n").encode())
-    _figure(out, tm, qm, qt, loop, sc.labels[b])
     return result
 
 

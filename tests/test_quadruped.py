@@ -125,6 +125,6 @@ def test_mujoco_cross_check_quick(tmp_path):
     from experiments import mujoco_quadruped
 
     result = mujoco_quadruped.main(None, tmp_path, quick=True)
-    injected = result["injected"]
-    assert max(injected["position"], injected["orientation"], injected["joints"]) <= 1e-6
+    for injected in result["injected"]:
+        assert max(injected["position"], injected["orientation"], injected["joints"]) <= 1e-6
     assert result["own_contacts"]["agree"] == result["own_contacts"]["of"]
