@@ -40,7 +40,7 @@ import torch
 
 from experiments.common import machine
 from torchvm import ClosedLoop, Channel, Controller, RobotJoints, difference, quaternion_rotation
-from torchvm.deploy import ControllerRuntime, load_system
+from torchvm.deploy import ControllerFault, ControllerRuntime, load_system
 from torchvm.io import write_atomic
 from torchvm.systems import quadruped as qp
 
@@ -142,10 +142,11 @@ class Injected:
 
 
 def run_mujoco(loop: ClosedLoop, runtime: ControllerRuntime, horizon: float, contacts: str,
-               every: int = 10) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(times, q (K, nq), v (K, nv))`` every ``every`` control periods of MuJoCo's solo12 under
-    ``runtime``, for the single scenario of ``loop`` (:func:`one`); ``contacts``: ``"torchvm"``
-    (injected, MuJoCo's off) or ``"mujoco"``."""
+               every: int = 10) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, str] | None]:
+    """``(times, q (K, nq), v (K, nv), fault)`` every ``every`` control periods of MuJoCo's solo12
+    under ``runtime``, for the single scenario of ``loop`` (:func:`one`); ``contacts``:
+    ``"torchvm"`` (injected, MuJoCo's off) or ``"mujoco"``. ``fault``: ``(time, name)`` of the
+    :class:`~torchvm.deploy.ControllerFault` that ended the run early (the loop diverged), else None."""
     import mujoco
 
     model, perm = mujoco_solo12(contacts == "mujoco")
@@ -158,21 +159,25 @@ def run_mujoco(loop: ClosedLoop, runtime: ControllerRuntime, horizon: float, con
         runtime.reset(q0, np.zeros(loop.n_v))
         substeps = round(1.0 / RATE / model.opt.timestep)
         steps = round(horizon * RATE)
-        ts, qs, vs = [], [], []
+        ts, qs, vs, fault = [], [], [], None
         for k in range(steps + 1):
             q, v = from_mujoco(data.qpos, data.qvel, perm)
             if k % every == 0:
                 ts.append(k / RATE), qs.append(q), vs.append(v)
             if k == steps:
                 break
-            tau = runtime.step(q, v)
+            try:
+                tau = runtime.step(q, v)
+            except ControllerFault as exc:  # the loop diverged: its stored energy ran away
+                fault = (k / RATE, exc.name)
+                break
             data.qfrc_applied[:] = 0.0
             data.qfrc_applied[6:] = tau[perm]
             for _ in range(substeps):
                 mujoco.mj_step(model, data)
     finally:
         mujoco.set_mjcb_passive(None)
-    return np.array(ts), np.array(qs), np.array(vs)
+    return np.array(ts), np.array(qs), np.array(vs), fault
 
 
 def one(loop: ClosedLoop, scenario: int) -> ClosedLoop:
@@ -183,10 +188,10 @@ def one(loop: ClosedLoop, scenario: int) -> ClosedLoop:
 
 
 def run_torchvm(one: ClosedLoop, runtime: ControllerRuntime, horizon: float, every: int = 10,
-                timestep: float = TIMESTEP) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The sampled-data loop of :func:`run_mujoco` with torchvm's plant: the runtime's torque held
-    over each period (a force channel on the joints), torchvm's dynamics, contacts and push, RK4 at
-    ``timestep`` on its quaternion ODE; ``one`` a single-scenario loop. The plant's right-hand
+                timestep: float = TIMESTEP) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, str] | None]:
+    """The sampled-data loop of :func:`run_mujoco` (and its return) with torchvm's plant: the
+    runtime's torque held over each period (a force channel on the joints), torchvm's dynamics,
+    contacts and push, RK4 at ``timestep`` on its quaternion ODE; ``one`` a single-scenario loop. The plant's right-hand
     side runs compiled (:func:`torchvm.codegen.rows.compile_rows`; eagerly where it cannot)."""
     from torchvm.codegen.build import BuildError
     from torchvm.codegen.expr import Unsupported
@@ -208,7 +213,7 @@ def run_torchvm(one: ClosedLoop, runtime: ControllerRuntime, horizon: float, eve
     runtime.reset(x[0, : plant.n_r].numpy(), np.zeros(plant.n_v))
     substeps = round(1.0 / RATE / timestep)
     steps = round(horizon * RATE)
-    ts, qs, vs = [], [], []
+    ts, qs, vs, fault = [], [], [], None
     with torch.no_grad():
         for k in range(steps + 1):
             q, v = x[0, : plant.n_r].numpy(), x[0, plant.n_r :].numpy()
@@ -216,7 +221,11 @@ def run_torchvm(one: ClosedLoop, runtime: ControllerRuntime, horizon: float, eve
                 ts.append(k / RATE), qs.append(q.copy()), vs.append(v.copy())
             if k == steps:
                 break
-            w = torch.as_tensor(runtime.step(q, v))[None]
+            try:
+                w = torch.as_tensor(runtime.step(q, v))[None]
+            except ControllerFault as exc:
+                fault = (k / RATE, exc.name)
+                break
             for j in range(substeps):  # torchdiffeq's rk4 (the 3/8 rule) on [t, t + h]
                 t = torch.tensor([[k / RATE + j * timestep]], dtype=torch.float64)
                 h = timestep
@@ -225,7 +234,7 @@ def run_torchvm(one: ClosedLoop, runtime: ControllerRuntime, horizon: float, eve
                 k3 = f(t + 2 * h / 3, x + h * (k2 - k1 / 3), w)
                 k4 = f(t + h, x + h * (k1 - k2 + k3), w)
                 x = x + h * (k1 + 3 * (k2 + k3) + k4) / 8
-    return np.array(ts), np.array(qs), np.array(vs)
+    return np.array(ts), np.array(qs), np.array(vs), fault
 
 
 def deviation(robot, qa: np.ndarray, qb: np.ndarray) -> tuple[float, float, float]:
@@ -258,7 +267,7 @@ def main(run: Path | None, out: Path, quick: bool) -> dict:
             for name, p in tuned.tunable.items():
                 loop.tunable[name].theta.copy_(p.theta)
         source = f"tuned run {run.name}"
-    runtime = ControllerRuntime(loop.controller, "simulator", max_energy=1e3)
+    runtime = ControllerRuntime(loop.controller, "simulator", max_energy=1e9)  # no safety stop: the runs are compared as they go
     lines = [f"# solo12 in MuJoCo under the {source} (ControllerRuntime at {RATE:g} Hz)", "",
              f"Machine: {machine()}. MuJoCo RK4 at {1e3 * TIMESTEP:g} ms; torchvm RK4 at the same step.", ""]
     # 1. contacts injected: pushes of the training set's size (its worst-case direction) and twice that
@@ -278,13 +287,17 @@ def main(run: Path | None, out: Path, quick: bool) -> dict:
             for name, p in loop.tunable.items():
                 single.tunable[name].theta.copy_(p.theta)
         t0 = time.time()
-        tm, qm, vm = run_mujoco(single, runtime, horizon, "torchvm", every=1)
-        tt, qt, vt = run_torchvm(single, runtime, horizon, every=1)
-        dp, dr, dj = deviation(loop.robot, qm, qt)
-        result["injected"].append({"push": label, "position": dp, "orientation": dr, "joints": dj, "wall_s": time.time() - t0})
-        lines.append(f"| {label} | {dp:.2g} | {dr:.2g} | {dj:.2g} | {time.time() - t0:.0f} |")
+        tm, qm, _, fault_m = run_mujoco(single, runtime, horizon, "torchvm", every=1)
+        tt, qt, _, fault_t = run_torchvm(single, runtime, horizon, every=1)
+        n = min(len(tm), len(tt))
+        dp, dr, dj = deviation(loop.robot, qm[:n], qt[:n])
+        faults = "; ".join(f"{who} diverged at {f[0]:.3f} s" for who, f in (("MuJoCo", fault_m), ("torchvm", fault_t)) if f)
+        result["injected"].append({"push": label, "position": dp, "orientation": dr, "joints": dj, "wall_s": time.time() - t0,
+                                   "until": float(tm[n - 1]), "faults": faults})
+        until = f" (until {tm[n - 1]:.3f} s: {faults})" if faults else ""
+        lines.append(f"| {label}{until} | {dp:.2g} | {dr:.2g} | {dj:.2g} | {time.time() - t0:.0f} |")
         if k == 0:
-            _figure(out, tm, qm, qt, single, label)
+            _figure(out, tm[:n], qm[:n], qt[:n], single, label)
     lines += ["", "The second push is beyond the tuned controller's survival limit (2.8 N·s): the robot slides and "
               "rocks hard, and the two RK4 integrations (classic RK4 in MuJoCo's coordinates, the 3/8 rule on "
               "torchvm's quaternion ODE) part once its fast motions are not resolved at 0.2 ms; halving both steps "
@@ -297,7 +310,10 @@ def main(run: Path | None, out: Path, quick: bool) -> dict:
     rows, agree = [], 0
     for k in range(len(sc)):
         end = float(sc.start[k] + sc.duration[k])
-        a = metrics_of(loop.robot, loop.q0.numpy(), *run_mujoco(one(loop, k), runtime, horizon, "mujoco"), end)
+        tm, qm, vm, fault = run_mujoco(one(loop, k), runtime, horizon, "mujoco")
+        a = metrics_of(loop.robot, loop.q0.numpy(), tm, qm, vm, end)
+        if fault:  # diverged: not survived
+            a["survived"] = False
         c = metrics_of(loop.robot, loop.q0.numpy(), ts.numpy(), xs[:, k, : loop.n_r].numpy(), xs[:, k, loop.n_r :].numpy(), end)
         agree += a["survived"] == c["survived"]
         rows.append((sc.labels[k], a, c))
