@@ -1,7 +1,7 @@
 """torchvm: optimal virtual model control of robots in PyTorch.
 
-The public API in one place; see README.md for a worked example and docs/INTERFACES.md for the
-contracts between the layers.
+The public API in one place; see the documentation site (docs/, its tutorials and API reference)
+for worked examples, and docs/INTERFACES.md for the contracts between the layers.
 """
 
 from .closed_loop import Channel, ClosedLoop, Output, Push
@@ -21,9 +21,8 @@ from .components import (
     TanhDamper,
     TanhSpring,
     WeightParameter,
-    end_stops,
 )
-from .controller import Controller
+from .controller import Controller, end_stops
 from .coordinates import (
     AxisPointNearest,
     Difference,
@@ -72,7 +71,7 @@ from .rigid import (
     read_urdf,
     rnea,
 )
-from .errors import CheckpointError, WeightFileError
+from .errors import CheckpointError, RunFileError, WeightFileError
 from .ground import ground_contact
 from .rollout import DivergenceError, Integrator, rollout_costs
 from .signals import Sines
@@ -88,7 +87,7 @@ __all__ = [
     "EndStopDamper", "EndStopSpring", "Inertial", "Integrator",
     "Joint", "LearnedDamper", "LearnedSpring", "LinearDamper", "LinearInerter", "LinearSpring", "LocalisedDamper", "Metric",
     "Output", "PositiveParameter", "PowerSpring", "Projection", "RCMError", "Reference", "RigidBodyModel", "RobotJoints",
-    "RobotPoint", "Sines", "StructureJoints", "StructurePoint", "TanhDamper", "TanhSpring", "UrdfError",
+    "RobotPoint", "RunFileError", "Sines", "StructureJoints", "StructurePoint", "TanhDamper", "TanhSpring", "UrdfError",
     "UrdfWarning", "WeightFileError", "WeightParameter", "WorldPoint", "body_kinematics", "build_model", "check_system",
     "crba", "difference", "end_stops", "integrate", "neutral", "quaternion_rotation", "forward_dynamics",
     "forward_kinematics", "gravity_torque", "kinetic_energy", "link_pose", "load_robot", "point_jacobian",

@@ -52,6 +52,7 @@ __all__ = [
     "DEFAULT_GRAVITY",
 ]
 
+#: Gravity in the root frame [m/s²] where none is given (as Pinocchio's default).
 DEFAULT_GRAVITY = (0.0, 0.0, -9.81)
 
 
@@ -320,9 +321,11 @@ def forward_dynamics(
     gravity: Tensor | None = None,
     f_ext: Tensor | None = None,
     inertias: BodyInertias | None = None,
+    armature: Tensor | None = None,
 ) -> Tensor:
-    """Joint accelerations q̈ (..., n) solving ``M(q) q̈ = τ − h(q, q̇)`` by Cholesky, where
-    ``h = rnea(q, q̇, 0)`` includes gravity and the external wrenches.
+    """Joint accelerations q̈ (..., n) solving ``(M(q) + diag(armature)) q̈ = τ − h(q, q̇)`` by
+    Cholesky, where ``h = rnea(q, q̇, 0)`` includes gravity and the external wrenches; ``armature``
+    (nj,): the joints' reflected rotor inertias (default none; a floating base has none).
 
     Floating base: ``v̇`` (..., nv) as ``pinocchio.aba`` with a free flyer, from the blocked CRBA
     ``[[M_bb, M_bj], [M_jb, M_jj]]`` (the base block is the composite inertia of the whole robot
@@ -340,18 +343,30 @@ def forward_dynamics(
     g = _gravity(gravity, kin.like)
     args = list(kin_args) + [to_batch_last(x, batch, k) for x, k in ((qd, 1), (tau, 1), (g, 1))]
     args.append(None if f_ext is None else to_batch_last(f_ext, batch, 2))
+    if armature is not None and tuple(armature.shape) != (model.nj,):
+        raise ValueError(f"armature must have shape ({model.nj},) (one per moving joint), got {tuple(armature.shape)}")
+    base = 6 if model.floating else 0
+
+    def with_armature(M: Tensor) -> Tensor:
+        """``M`` (nv, nv, B) plus ``diag(armature)`` on its joint block."""
+        if armature is None:
+            return M
+        diag = torch.cat((armature.new_zeros(base), armature)).to(M)
+        return M + (torch.eye(model.nv, dtype=M.dtype, device=M.device) * diag[:, None])[..., None]
+
     if model.floating:
         def run(R0, p0, R, p, S, v, tau, g, f_ext):
             inertia = _FloatingInertia(inertias, R0, p0, R, p)
             h = _floating_rnea_bl(model, inertia, R0, p0, p, S, v, None, g, f_ext)
-            return _spd_solve_bl(_floating_crba_bl(model, inertia, R0, p0, S), tau - h)
+            return _spd_solve_bl(with_armature(_floating_crba_bl(model, inertia, R0, p0, S)), tau - h)
 
         return batch_last_call(run, batch, args)
 
     def run(R, p, S, qd, tau, g, f_ext):
         inertia = _WorldInertia(inertias, R, p)
         h = _rnea_bl(model, inertia, p, S, qd, None, g, f_ext)
-        return _spd_solve_bl(_crba_bl(model, inertia, S), tau - h)
+        M = _crba_bl(model, inertia, S)
+        return _spd_solve_bl(with_armature(M), tau - h)
 
     return batch_last_call(run, batch, args)
 
