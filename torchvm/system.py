@@ -16,6 +16,7 @@ import torch
 from torch import Tensor, nn
 
 from .components import PositiveParameter, WeightParameter
+from .scenario_buffers import register_scenario_buffer, scenario_buffers
 
 __all__ = ["ClosedLoopSystem", "check_system", "register_scenario_buffer", "scenario_buffers", "select_scenarios",
            "join_scenarios"]
@@ -49,31 +50,6 @@ class ClosedLoopSystem(Protocol):
 
     def dynamics(self, t: Tensor, x: Tensor, w: Tensor, w_dot: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """``(ẋ (batch, n_x), y (batch, n_y))`` for raw inputs ``w`` (batch, n_w)."""
-
-
-def register_scenario_buffer(module: nn.Module, name: str, value: Tensor) -> None:
-    """Register ``value`` (B, ...) as a buffer of ``module`` holding one row per scenario (e.g. a
-    per-scenario target point); the rollout then needs exactly B scenarios, and the fast path
-    feeds each scenario its own row (:func:`scenario_buffers`)."""
-    module.register_buffer(name, value)
-    if not hasattr(module, "_scenario_buffers"):
-        module._scenario_buffers = set()
-    module._scenario_buffers.add(name)
-
-
-def scenario_buffers(system: nn.Module) -> dict[str, Tensor]:
-    """The per-scenario buffers of ``system`` and its submodules by full name, each (B, ...).
-
-    Raises ``ValueError`` if they disagree on the number of scenarios B."""
-    out = {}
-    for prefix, module in system.named_modules():
-        for name in sorted(getattr(module, "_scenario_buffers", ())):
-            out[f"{prefix}.{name}" if prefix else name] = getattr(module, name)
-    rows = {t.shape[0] for t in out.values()}
-    if len(rows) > 1:
-        raise ValueError(f"per-scenario buffers disagree on the number of scenarios: "
-                         + ", ".join(f"{n} has {t.shape[0]}" for n, t in out.items()))
-    return out
 
 
 def select_scenarios(system: nn.Module, rows) -> nn.Module:

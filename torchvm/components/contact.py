@@ -26,6 +26,7 @@ import math
 import torch
 from torch import Tensor
 
+from ..scenario_buffers import register_scenario_buffer
 from .dampers import Damper
 from .positive import DAMPING_SCALE, STIFFNESS_SCALE, PositiveParameter, ValueLike, as_positive_parameter, require_scalar
 from .springs import Spring
@@ -77,8 +78,6 @@ class GroundContact(Spring, Damper):
         if h.ndim > 1 or not bool(torch.isfinite(h).all()):
             raise ValueError(f"GroundContact: height must be a finite number or one per scenario (B,), got {h.tolist()}")
         if h.ndim == 1:
-            from ..system import register_scenario_buffer  # the system module imports the components
-
             register_scenario_buffer(self, "height", h)
         else:
             self.register_buffer("height", h)
