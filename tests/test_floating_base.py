@@ -244,6 +244,22 @@ def test_batches_match_per_state(tree):
     assert point_jacobian(m, q2, m.link_names[-1]).shape == (2, 3, 6, m.nv)
 
 
+def test_armature_on_the_joints_equals_pinocchio(tree):
+    """``forward_dynamics(armature=)`` (one entry per moving joint) as ``pinocchio.aba`` with
+    ``model.armature = [0 (base), armature]``; a wrong shape is named."""
+    m = tree.model
+    armature = torch.linspace(0.1, 0.5, m.nj, dtype=torch.float64)
+    pin_model = tree.pin.copy()
+    pin_model.armature = np.concatenate((np.zeros(6), armature.numpy()))
+    data = pin_model.createData()
+    acc = forward_dynamics(m, tree.q, tree.v, tree.tau, armature=armature)
+    for s in range(3):
+        ref = pin.aba(pin_model, data, tree.pin_q(tree.q[s]), tree.v[s].numpy(), tree.tau[s].numpy())
+        assert relative(acc[s], torch.tensor(ref)) <= 1e-10
+    with pytest.raises(ValueError, match=r"armature must have shape \(%d,\)" % m.nj):
+        forward_dynamics(m, tree.q, tree.v, tree.tau, armature=torch.zeros(m.nv))
+
+
 def test_gradients_by_gradcheck(tree):
     m = tree.model
     q, v, tau = tree.q[:1].clone(), tree.v[:1].clone(), tree.tau[:1].clone()

@@ -230,6 +230,13 @@ def test_bad_input_is_named(solo):
         GroundContact(1e5, 1e5, 0.5, exponent=0.5)
     with pytest.raises(ValueError, match="Push: duration must be finite and > 0"):
         Push(RobotPoint(quadruped.TORSO), (1.0, 0.0, 0.0), 0.0, 0.0)
+    from torchvm.plant import nominal_plant
+
+    with pytest.raises(ValueError, match=r"Plant.robot: robot .* has a floating base"):
+        nominal_plant(solo)
+    fixed = torchvm.load_robot(quadruped.robot_file(quadruped.URDF))
+    with pytest.raises(ValueError, match=r"plant: robot .* has a floating base; a plant model"):
+        ClosedLoop(ctrl, q0, plant=nominal_plant(fixed))
     from torchvm.deploy import ControllerRuntime, RobotInterface
     from torchvm.export import export
 

@@ -99,6 +99,9 @@ class Plant:
     sigmoid: Tensor | None = None
 
     def __post_init__(self) -> None:
+        if self.robot.floating:
+            raise ValueError(f"Plant.robot: robot {self.robot.name!r} has a floating base; a plant (friction, armature, "
+                             "actuators) is supported for fixed-base robots only")
         n = self.robot.nq
         arm = torch.as_tensor(self.arm, dtype=torch.float64)
         if arm.shape != (n, 10):
