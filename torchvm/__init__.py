@@ -4,11 +4,12 @@ The public API in one place; see the documentation site (docs/, its tutorials an
 for worked examples, and docs/INTERFACES.md for the contracts between the layers.
 """
 
-from .closed_loop import Channel, ClosedLoop, Output
+from .closed_loop import Channel, ClosedLoop, Output, Push
 from .components import (
     ContactSpring,
     EndStopDamper,
     EndStopSpring,
+    GroundContact,
     LearnedDamper,
     LearnedSpring,
     LinearDamper,
@@ -25,14 +26,20 @@ from .controller import Controller, end_stops
 from .coordinates import (
     AxisPointNearest,
     Difference,
+    Distance,
     Projection,
     RCMError,
     Reference,
     RobotJoints,
     RobotPoint,
+    Stack,
+    Stance,
+    StanceMapped,
     StructureJoints,
     StructurePoint,
+    Tilt,
     WorldPoint,
+    stance_map,
 )
 from .metrics import Metric
 from .rigid import (
@@ -46,7 +53,12 @@ from .rigid import (
     UrdfWarning,
     body_kinematics,
     build_model,
+    configuration_rate,
     crba,
+    difference,
+    integrate,
+    neutral,
+    quaternion_rotation,
     forward_dynamics,
     forward_kinematics,
     gravity_torque,
@@ -60,6 +72,7 @@ from .rigid import (
     rnea,
 )
 from .errors import CheckpointError, RunFileError, WeightFileError
+from .ground import ground_contact
 from .rollout import DivergenceError, Integrator, rollout_costs
 from .signals import Sines
 from .structures import Body, rigid_tree
@@ -68,14 +81,15 @@ from .system import ClosedLoopSystem, check_system
 __version__ = "0.2.0"
 
 __all__ = [
-    "AxisPointNearest", "Body", "BodyInertias", "BodyKinematics", "Channel", "ClosedLoop", "ClosedLoopSystem",
+    "AxisPointNearest", "Body", "Distance", "GroundContact", "Push", "Stack", "Stance", "StanceMapped", "Tilt", "configuration_rate",
+    "ground_contact", "stance_map", "BodyInertias", "BodyKinematics", "Channel", "ClosedLoop", "ClosedLoopSystem",
     "CheckpointError", "ContactSpring", "Controller", "DEFAULT_GRAVITY", "Difference", "DivergenceError",
     "EndStopDamper", "EndStopSpring", "Inertial", "Integrator",
     "Joint", "LearnedDamper", "LearnedSpring", "LinearDamper", "LinearInerter", "LinearSpring", "LocalisedDamper", "Metric",
     "Output", "PositiveParameter", "PowerSpring", "Projection", "RCMError", "Reference", "RigidBodyModel", "RobotJoints",
     "RobotPoint", "RunFileError", "Sines", "StructureJoints", "StructurePoint", "TanhDamper", "TanhSpring", "UrdfError",
     "UrdfWarning", "WeightFileError", "WeightParameter", "WorldPoint", "body_kinematics", "build_model", "check_system",
-    "crba", "end_stops", "forward_dynamics",
+    "crba", "difference", "end_stops", "integrate", "neutral", "quaternion_rotation", "forward_dynamics",
     "forward_kinematics", "gravity_torque", "kinetic_energy", "link_pose", "load_robot", "point_jacobian",
     "point_position", "potential_energy", "read_urdf", "rigid_tree", "rnea", "rollout_costs",
 ]
