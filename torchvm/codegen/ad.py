@@ -9,7 +9,7 @@ one value are summed as autograd sums them. Derivatives are built with every fol
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 
 from .expr import Node, Program, topological
 from .ops import OPS
@@ -24,19 +24,24 @@ def _accumulate(p: Program, table: dict, node, contribution) -> None:
     table[node.idx] = contribution if old is None else p.apply("add", old, contribution)
 
 
-def vjp(outputs: Sequence, cotangents: Sequence, wrt: Sequence[Node], program: Program) -> list:
+def vjp(outputs: Sequence, cotangents: Sequence, wrt: Sequence[Node], program: Program,
+        stop: Collection[int] = ()) -> list:
     """``[Σ_k cotangents[k] · ∂outputs[k]/∂w for w in wrt]`` (reverse mode); ``0.0`` where a ``w``
     does not reach the outputs.
 
     ``outputs`` and ``cotangents`` are values (nodes or constants) of ``program``; ``wrt`` are
-    input nodes."""
+    input nodes, or nodes of ``stop``: the nodes whose index is in ``stop`` are leaves (their
+    cotangent is not propagated to their operands: e.g. values computed once, before the time loop,
+    :mod:`torchvm.codegen.hoist`)."""
     p = program
     adjoint: dict[int, object] = {}
     arrays: dict[int, list] = {}  # the cotangents of a gemm's outputs
     with p.exactly():
         for out, seed in zip(outputs, cotangents):
             _accumulate(p, adjoint, out, seed)
-        for node in reversed(topological(list(outputs))):
+        for node in reversed(topological(list(outputs), stop)):
+            if node.idx in stop:
+                continue
             if node.op == "elem":
                 g = adjoint.get(node.idx)
                 if g is not None:

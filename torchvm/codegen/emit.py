@@ -20,11 +20,12 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Hashable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from .expr import Node, Program, affine, topological
+from .expr import Node, topological
+from .loops import Group, find_groups
 from .ops import OPS, VMATH
 
 __all__ = ["Source", "Output", "literal", "write_function", "head", "head99"]
@@ -136,23 +137,73 @@ class Output:
     accumulate: bool = False
 
 
+def _strided(positions: Sequence[int], rows: int, cols: int) -> tuple[int, int, int] | None:
+    """``(base, row stride, col stride)`` if ``positions`` (row-major (rows, cols)) are
+    ``base + i·s0 + l·s1``, else ``None``."""
+    base = positions[0]
+    s1 = positions[1] - base if cols > 1 else 0
+    s0 = positions[cols] - base if rows > 1 else 0
+    for i in range(rows):
+        for l in range(cols):
+            if positions[i * cols + l] != base + i * s0 + l * s1:
+                return None
+    return base, s0, s1
+
+
+def _at(offset: int, stride: int, var: str = "r") -> str:
+    """``offset + stride·var`` as C."""
+    term = "" if stride == 0 else var if stride == 1 else f"{stride} * {var}"
+    if not term:
+        return str(offset)
+    return term if offset == 0 else f"{offset} + {term}"
+
+
 class _Writer:
     """The statements of one function (see :func:`write_function`)."""
 
     def __init__(self, src: Source, arrays: Mapping[str, str], scalars: Mapping[object, str], prefix: str,
-                 uniform: Mapping[str, str], c99: bool = False):
+                 uniform: Mapping[str, str], c99: bool, located: Mapping[int, tuple[str, int]]):
         self.src, self.arrays, self.scalars, self.prefix, self.uniform = src, arrays, scalars, prefix, uniform
-        self.c99 = c99
+        self.c99, self.located = c99, located
         self.names: dict[int, str] = {}
         self.workspace = 0
+        self._free: list[tuple[int, int]] = []  # released workspace blocks (offset, size)
         self.fused: dict[int, tuple[str, int]] = {}  # outer products adding into an output array
+        self.array_names: dict[Hashable, str] = {}
+        self.member: dict[int, tuple[int, int]] = {}
+        self.blocks: dict[Hashable, tuple[int, int]] = {}  # the workspace block (offset, size) of an array
+
+    # ------------------------------------------------------------------ workspace and names
+    def _alloc(self, size: int) -> int:
+        for i, (off, n) in enumerate(self._free):
+            if n >= size:
+                self._free[i : i + 1] = [(off + size, n - size)] if n > size else []
+                return off
+        off = self.workspace
+        self.workspace += size
+        return off
+
+    def _release(self, off: int, size: int) -> None:
+        self._free.append((off, size))
+        self._free.sort()
+        merged: list[tuple[int, int]] = []
+        for o, n in self._free:
+            if merged and merged[-1][0] + merged[-1][1] == o:
+                merged[-1] = (merged[-1][0], merged[-1][1] + n)
+            else:
+                merged.append((o, n))
+        self._free = merged
+
+    @staticmethod
+    def _scratch(off: int, kind: str = "v") -> str:
+        return f"((M*)(ws + {off}))" if kind == "m" else f"(ws + {off})"
 
     def ref(self, a) -> str:
-        return self.names[a.idx] if isinstance(a, Node) else literal(a)
-
-    def _scratch(self, name: str, size: int) -> str:
-        self.src.line(f"V* const {name} = ws + {self.workspace};")
-        self.workspace += size
+        if not isinstance(a, Node):
+            return literal(a)
+        name = self.names.get(a.idx)
+        if name is None and a.op == "elem":  # an output of a dense product, in its array
+            return f"{self.array(('gemm', a.args[0].idx))}[{a.params[0]}]"
         return name
 
     def _input_ref(self, name) -> str:
@@ -161,16 +212,42 @@ class _Writer:
         kind, i = name
         return f"{self.arrays[kind]}[{i}]"
 
-    def node(self, n: Node) -> None:
-        if n.op == "in":
+    def position(self, n: Node) -> tuple[Hashable, int] | None:
+        """Where a value that is not computed here lies: ``(array key, index)``, or ``None``."""
+        if n.idx in self.located:
+            kind, i = self.located[n.idx]
+            return ("in", kind), i
+        if n.op == "in" and n.params[0] not in self.scalars and isinstance(n.params[0], tuple):
+            kind, i = n.params[0]
+            return (("in", kind), i) if kind in self.arrays else None
+        if n.op == "elem" and n.args[0].idx not in self.fused:
+            return ("gemm", n.args[0].idx), n.params[0]
+        return None
+
+    def where(self, n) -> tuple[Hashable, int] | None:
+        """Where a value lies in an array (an input, a dense product, a group), if it does."""
+        if not isinstance(n, Node):
+            return None
+        found = self.member.get(n.idx)
+        return (("group", found[0]), found[1]) if found is not None else self.position(n)
+
+    def array(self, key: Hashable) -> str:
+        if key[0] == "in":
+            return self.arrays[key[1]]
+        return self.array_names[key]
+
+    # ------------------------------------------------------------------------- statements
+    def leaf(self, n: Node) -> None:
+        if n.idx in self.located:
+            kind, i = self.located[n.idx]
+            self.names[n.idx] = f"{self.arrays[kind]}[{i}]"
+        elif n.op == "in":
             self.names[n.idx] = self._input_ref(n.params[0])
-            return
-        if n.op == "elem":
-            self.names[n.idx] = f"{self.names[n.args[0].idx]}[{n.params[0]}]"
-            return
+
+    def node(self, n: Node) -> None:
         op = OPS[n.op]
         if op.statement is not None:
-            self.names[n.idx] = op.statement(self, n)
+            op.statement(self, n)
             return
         name = f"{self.prefix}{n.idx}"
         self.names[n.idx] = name
@@ -178,51 +255,76 @@ class _Writer:
         c = op.c99 if self.c99 and op.c99 is not None else op.c
         self.src.line(f"const {kind} {name} = {c([self.ref(a) for a in n.args], n.params)};")
 
+    def group(self, gid: int, g: Group) -> None:
+        """One loop computing every member of the group into its workspace array."""
+        off = self._alloc(g.size)
+        array = self._scratch(off, g.kind)
+        self.array_names[("group", gid)] = array
+        self.blocks[("group", gid)] = (off, g.size)
+        operands = []
+        for j, slot in enumerate(g.slots):
+            if slot.array is not None:
+                operands.append(f"{self.array(slot.array)}[{_at(slot.offset, slot.stride)}]")
+            elif slot.table is not None:
+                table = f"{self.prefix}g{gid}_{j}"
+                if isinstance(slot.table[0], bool):
+                    self.src.line(f"static const int {table}[{g.size}] = {{ {', '.join(str(int(c)) for c in slot.table)} }};")
+                    operands.append(f"({table}[r] ? MTRUE : MFALSE)")
+                else:
+                    self.src.line(f"static const double {table}[{g.size}] = {{ {', '.join(repr(float(c)) for c in slot.table)} }};")
+                    operands.append(f"C({table}[r])")
+            else:
+                operands.append(self.ref(slot.value))
+        op = OPS[g.op]
+        c = op.c99 if self.c99 and op.c99 is not None else op.c
+        self.src.line(f"for (int r = 0; r < {g.size}; r++) {array}[r] = {c(operands, g.params)};")
+        for r, m in enumerate(g.members):
+            self.names[m.idx] = f"{array}[{r}]"
+
     def _operand(self, entries: Sequence, rows: int, cols: int, label: str):
-        """How a loop reads a (rows, cols) operand: ``(f, u, name)`` with ``f(i, l) -> C++`` for loop
-        variables named i, l, and ``u`` the same from the uniform copy ``name`` of an input array
-        (``None, None`` where there is none)."""
+        """How a loop reads a (rows, cols) operand: ``(f, u, name, copy)`` with ``f(i, l) -> C++`` for
+        loop variables named i, l, ``u`` the same from the uniform copy ``name`` of an input array
+        (``None, None`` where there is none), and ``copy`` the workspace block of a copied operand."""
         if not any(isinstance(e, Node) for e in entries):
             table = f"{label}_c"
             values = ", ".join(repr(float(e)) for e in entries)
             self.src.line(f"static const double {table}[{len(entries)}] = {{ {values} }};")
-            return (lambda i, l: f"C({table}[{i} * {cols} + {l}])"), None, None
-        strides = affine(entries, rows, cols)
-        if strides is not None and strides[0] in self.arrays:
-            kind, base, s0, s1 = strides
-            array, uniform = self.arrays[kind], self.uniform.get(kind)
-            at = lambda i, l: f"{base} + {i} * {s0} + {l} * {s1}"  # noqa: E731
-            return (lambda i, l: f"{array}[{at(i, l)}]"), (None if uniform is None else lambda i, l: f"C({uniform}[{at(i, l)}])"), uniform
-        array = self._scratch(f"{label}_m", len(entries))
+            return (lambda i, l: f"C({table}[{i} * {cols} + {l}])"), None, None, None
+        found = [self.where(e) for e in entries]
+        if all(f is not None and f[0] == found[0][0] for f in found):
+            strides = _strided([f[1] for f in found], rows, cols)
+            if strides is not None:
+                key, (base, s0, s1) = found[0][0], strides
+                array = self.array(key)
+                uniform = self.uniform.get(key[1]) if key[0] == "in" else None
+                at = lambda i, l: f"{base} + {i} * {s0} + {l} * {s1}"  # noqa: E731
+                return ((lambda i, l: f"{array}[{at(i, l)}]"),
+                        (None if uniform is None else lambda i, l: f"C({uniform}[{at(i, l)}])"), uniform, None)
+        off = self._alloc(len(entries))
+        array = self._scratch(off)
         for r, e in enumerate(entries):
             self.src.line(f"{array}[{r}] = {self.ref(e)};")
-        return (lambda i, l: f"{array}[{i} * {cols} + {l}]"), None, None
-
-    def _array_of(self, n: Node) -> tuple[str, int] | None:
-        """``(C array, index)`` a value reads from, if it reads one in place."""
-        if n.op == "in" and n.params[0] not in self.scalars:
-            kind, i = n.params[0]
-            return self.arrays[kind], i
-        if n.op == "elem":
-            return self.names[n.args[0].idx], n.params[0]
-        return None
+        return (lambda i, l: f"{array}[{i} * {cols} + {l}]"), None, None, (off, len(entries))
 
     def gemm(self, n: Node) -> str:
         """A dense product (:meth:`_gemm_loops`). An outer product (k = 1) that only feeds an
-        accumulating output adds into it. An
-        operand read from an input array with a uniform copy (the parameters, when every scenario
-        of the block has the same) is read from that copy when there is one: one double per entry
-        instead of one per lane, so a weight matrix stays in the L1 cache."""
+        accumulating output adds into it. An operand read from an input array with a uniform copy
+        (the parameters, when every scenario of the block has the same) is read from that copy when
+        there is one: one double per entry instead of one per lane, so a weight matrix stays in the
+        L1 cache."""
         m, k, nn = n.params
         label = f"{self.prefix}{n.idx}"
         self.src.line(f"// dense product ({m} x {k}) @ ({k} x {nn})")
-        a, ua, na = self._operand(n.args[: m * k], m, k, label + "a")
-        b, ub, nb = self._operand(n.args[m * k :], k, nn, label + "b")
+        a, ua, na, ca = self._operand(n.args[: m * k], m, k, label + "a")
+        b, ub, nb, cb = self._operand(n.args[m * k :], k, nn, label + "b")
         if n.idx in self.fused:
             array, offset = self.fused[n.idx]
             out = f"({array} + {offset})"
         else:
-            out = self._scratch(label, m * nn)
+            off = self._alloc(m * nn)
+            out = self._scratch(off)
+            self.array_names[("gemm", n.idx)] = out
+            self.blocks[("gemm", n.idx)] = (off, m * nn)
         variants = [(a, b)]
         if ua is not None or ub is not None:
             variants.insert(0, (ua or a, ub or b))
@@ -231,6 +333,9 @@ class _Writer:
             head = "" if len(variants) == 1 else (f"if ({uniform})" if v == 0 else "else")
             with (self.src.block(head) if head else contextlib.nullcontext()):
                 self._gemm_loops(fa, fb, m, k, nn, out, n.idx in self.fused)
+        for copy in (ca, cb):
+            if copy is not None:
+                self._release(*copy)
         return out
 
     def _gemm_loops(self, a, b, m: int, k: int, nn: int, out: str, accumulate: bool) -> None:
@@ -257,22 +362,27 @@ class _Writer:
                         src.line(f"for (int l = 1; l < {k}; l++) c += {a('i', 'l')} * {b('l', 'j')};")
                     src.line(f"{out}[i * {nn} + j] {assign} c;")
 
+    def _located(self, v) -> tuple[str, int] | None:
+        """``(C array, index)`` a value is read from, if it lies in an array."""
+        w = self.where(v)
+        return None if w is None else (self.array(w[0]), w[1])
+
     def outputs(self, outputs: Sequence[Output]) -> None:
         i = 0
         while i < len(outputs):
             o = outputs[i]
             run = 1
-            source = self._array_of(o.value) if isinstance(o.value, Node) and o.value.op == "elem" else None
+            source = self._located(o.value)
             if source is not None:
                 while i + run < len(outputs):
                     nxt = outputs[i + run]
-                    s = self._array_of(nxt.value) if isinstance(nxt.value, Node) and nxt.value.op == "elem" else None
-                    if (nxt.array, nxt.index, nxt.accumulate) != (o.array, o.index + run, o.accumulate) or s != (source[0], source[1] + run):
+                    if (nxt.array, nxt.index, nxt.accumulate) != (o.array, o.index + run, o.accumulate) or \
+                            self._located(nxt.value) != (source[0], source[1] + run):
                         break
                     run += 1
             if run >= _LOOP_MIN:
                 assign = "+=" if o.accumulate else "="
-                self.src.line(f"for (int r = 0; r < {run}; r++) {o.array}[{o.index} + r] {assign} {source[0]}[{source[1]} + r];")
+                self.src.line(f"for (int r = 0; r < {run}; r++) {o.array}[{o.index} + r] {assign} {source[0]}[{_at(source[1], 1)}];")
             else:
                 for o in outputs[i : i + run]:
                     if o.accumulate:
@@ -281,6 +391,37 @@ class _Writer:
                     else:
                         self.src.line(f"{o.array}[{o.index}] = {self.ref(o.value)};")
             i += run
+
+    def checks(self, checks: Sequence[Node], finite: str) -> None:
+        """``finite = every value of checks finite``, as one sum: ``x − x`` is 0 for a finite ``x`` and
+        NaN otherwise, so the sum of them is 0 exactly when all are finite (two operations a value; runs
+        of an array as loops)."""
+        if not checks:
+            self.src.line(f"{finite} = MTRUE;")
+            return
+        self.src.line("V chk = C(0.0);")
+        runs: dict[str, list[int]] = {}
+        scalar = []
+        for c in checks:
+            at = self._located(c)
+            if at is None:
+                scalar.append(self.ref(c))
+            else:
+                runs.setdefault(at[0], []).append(at[1])
+        for array, idx in runs.items():
+            idx = sorted(set(idx))
+            start = 0
+            for j in range(1, len(idx) + 1):
+                if j == len(idx) or idx[j] != idx[j - 1] + 1:
+                    lo, hi = idx[start], idx[j - 1] + 1
+                    if hi - lo >= _LOOP_MIN:
+                        self.src.line(f"for (int r = {lo}; r < {hi}; r++) chk += {array}[r] - {array}[r];")
+                    else:
+                        scalar += [f"{array}[{r}]" for r in range(lo, hi)]
+                    start = j
+        for r in range(0, len(scalar), 8):
+            self.src.line("chk += " + " + ".join(f"({x} - {x})" for x in scalar[r : r + 8]) + ";")
+        self.src.line(f"{finite} = (chk == C(0.0));")
 
 
 def _checked(needed: Sequence[Node], computed: set[int]) -> list[Node]:
@@ -320,32 +461,162 @@ def _checked(needed: Sequence[Node], computed: set[int]) -> list[Node]:
     return checks
 
 
+#: The statements of one part of a long function (a loop counts as 3, a dense product as 10): the
+#: parts are separate functions, so the compiler's register allocation stays near linear in the
+#: length of the program; values read by a later part pass through the workspace.
+PART = 1500
+
+
+def _units(writer: _Writer, order: Sequence[Node], groups: Sequence[Group]) -> list[tuple[str, object]]:
+    """The statements to write, in an order that respects every dependency: ``("n", node)`` (a
+    scalar node or a dense product) and ``("g", group id)``, by a depth-first walk that follows the
+    program's own order."""
+
+    def unit(a):
+        if not isinstance(a, Node) or a.idx in writer.located or a.op == "in":
+            return None
+        if a.op == "elem":
+            return ("n", a.args[0].idx)
+        found = writer.member.get(a.idx)
+        return ("g", found[0]) if found is not None else ("n", a.idx)
+
+    nodes = {n.idx: n for n in order}
+
+    def deps(u):
+        members = groups[u[1]].members if u[0] == "g" else [nodes[u[1]]]
+        return [d for m in members for a in m.args for d in (unit(a),) if d is not None]
+
+    done: set = set()
+    out: list[tuple[str, object]] = []
+    for n in order:
+        start = unit(n)
+        if start is None or start in done:
+            continue
+        stack = [(start, False)]
+        while stack:
+            u, ready = stack.pop()
+            if u in done:
+                continue
+            if ready:
+                done.add(u)
+                out.append(u)
+                continue
+            stack.append((u, True))
+            stack.extend((d, False) for d in deps(u) if d not in done)
+    return out
+
+
 def write_function(src: Source, signature: str, outputs: Sequence[Output], arrays: Mapping[str, str],
                    scalars: Mapping[object, str] | None = None, finite: str | None = None, prefix: str = "t",
-                   uniform: Mapping[str, str] | None = None, c99: bool = False) -> int:
+                   uniform: Mapping[str, str] | None = None, c99: bool = False,
+                   located: Mapping[int, tuple[str, int]] | None = None, assumed: Sequence[Node] | None = None) -> int:
     """Write ``static void <signature> { ... }`` computing ``outputs``; returns the workspace
-    (``V ws[]``, a parameter of the signature when used) it needs, in vectors.
+    (``V ws[]``, a parameter of the signature) it needs, in vectors.
 
     Inputs ``(kind, i)`` of the program are read as ``arrays[kind][i]``; ``scalars`` maps whole
-    input names to C++ expressions. With ``finite`` (a C++ mask lvalue), the values the program
-    assumed finite are checked into it (see the module docstring). ``uniform`` maps input kinds to
-    a ``const double*`` that, where not null, holds the one value all lanes share (dense products
-    read it then). ``c99``: write plain C99 on ``double`` (after :func:`head99`) instead."""
+    input names to C++ expressions; ``located`` maps nodes computed elsewhere (before the time loop,
+    :mod:`torchvm.codegen.hoist`) to ``(kind, i)``, read as ``arrays[kind][i]`` (the program is not
+    walked through them). With ``finite`` (a C++ mask lvalue), the values the program assumed finite
+    (``assumed``: the values to be checked; default: every assumption of the program) are checked
+    into it (see the module docstring). ``uniform`` maps input kinds to a ``const double*`` that,
+    where not null, holds the one value all lanes share (dense products read it then). ``c99``:
+    write plain C99 on ``double`` (after :func:`head99`) instead, as one function."""
     scalars = dict(scalars or {})
+    located = dict(located or {})
     values = [o.value for o in outputs]
     program = next((v.program for v in values if isinstance(v, Node)), None)
-    assumed = [s for z in program.assumed.values() for s in program.finite_sources(z)] if (finite and program is not None) else []
-    checks = _checked(assumed, {n.idx for n in topological(values)}) if assumed else []
-    writer = _Writer(src, arrays, scalars, prefix, dict(uniform or {}), c99)
-    order = topological(values + checks)
+    if assumed is None:
+        assumed = [s for z in program.assumed.values() for s in program.finite_sources(z)] if (finite and program is not None) else []
+    stop = set(located)
+    checks = _checked(list(assumed), {n.idx for n in topological(values, stop)}) if (finite and assumed) else []
+    writer = _Writer(src, arrays, scalars, prefix, dict(uniform or {}), c99, located)
+    order = topological(values + checks, stop)
     outputs = _fuse_outer_products(writer, outputs, order)
-    with src.block(f"static void {signature}"):
-        for n in order:
-            writer.node(n)
-        if finite:
-            tests = [f"(({writer.ref(c)} - {writer.ref(c)}) == C(0.0))" for c in checks]
-            src.line(f"{finite} = {' & '.join(tests) if tests else 'MTRUE'};")
-        writer.outputs(outputs)
+    for n in order:
+        writer.leaf(n)
+    groups, writer.member = find_groups(order, writer.position)
+    units = _units(writer, order, groups)
+    nodes = {n.idx: n for n in order}
+    name, params = signature.split("(", 1)
+    params = params.rsplit(")", 1)[0]
+    # parts: consecutive units of about PART statements each; the last one writes checks and outputs
+    part, cost, parts = [], 0, []
+    for u in units:
+        part.append(u)
+        cost += 3 if u[0] == "g" else 10 if nodes[u[1]].op == "gemm" else 1
+        if cost >= PART and not c99:
+            parts.append(part)
+            part, cost = [], 0
+    parts.append(part)
+    index = {u: (p, i) for p, us in enumerate(parts) for i, u in enumerate(us)}
+    # where each scalar and array is used last: scalars read by a later part are carried
+    last = len(parts) - 1
+
+    def dep_units(u):
+        members = groups[u[1]].members if u[0] == "g" else [nodes[u[1]]]
+        return [a for m in members for a in m.args if isinstance(a, Node)]
+
+    carried: dict[int, str] = {}
+    last_use: dict[tuple, tuple[int, int]] = {}
+    def use(a, where):
+        if a.idx in writer.located or a.op == "in":
+            return
+        if a.op == "elem":
+            key = ("gemm", a.args[0].idx)
+        elif a.idx in writer.member:
+            key = ("group", writer.member[a.idx][0])
+        else:
+            if a.op != "gemm" and index[("n", a.idx)][0] < where[0]:
+                carried[a.idx] = ""
+            return
+        if last_use.get(key, (-1, -1)) < where:
+            last_use[key] = where
+
+    for u in units:
+        for a in dep_units(u):
+            use(a, index[u])
+    end = (last, len(parts[last]))
+    for v in values + checks:
+        if isinstance(v, Node):
+            use(v, end)
+    for key in list(carried):
+        carried[key] = f"ws[{writer._alloc(1)}]" if nodes[key].kind == "v" else f"((M*)ws)[{writer._alloc(1)}]"
+    releases: dict[tuple[int, int], list[tuple]] = {}
+    for key, where in last_use.items():
+        releases.setdefault(where, []).append(key)
+
+    def emit(p):
+        if p > 0:  # values of earlier parts come through the workspace
+            for idx, slot in carried.items():
+                if index[("n", idx)][0] < p:
+                    writer.names[idx] = slot
+        for i, u in enumerate(parts[p]):
+            if u[0] == "g":
+                writer.group(u[1], groups[u[1]])
+            else:
+                n = nodes[u[1]]
+                writer.node(n)
+                if u[1] in carried:
+                    writer.src.line(f"{carried[u[1]]} = {writer.names[u[1]]};")
+            for key in releases.get((p, i), ()):
+                if key in writer.blocks:
+                    writer._release(*writer.blocks.pop(key))
+        if p == last:
+            if finite:
+                writer.checks(checks, finite)
+            writer.outputs(outputs)
+
+    if len(parts) == 1:
+        with src.block(f"static void {signature}"):
+            emit(0)
+    else:
+        args = ", ".join(q.strip().split()[-1].lstrip("*") for q in params.split(","))
+        for p in range(len(parts)):
+            with src.block(f"static __attribute__((noinline)) void {name}_p{p}({params})"):
+                emit(p)
+        with src.block(f"static void {signature}"):
+            for p in range(len(parts)):
+                src.line(f"{name}_p{p}({args});")
     return writer.workspace
 
 
@@ -372,4 +643,3 @@ def _fuse_outer_products(writer: _Writer, outputs: Sequence[Output], order: Sequ
         out.append(o)
         i += 1
     return out
-

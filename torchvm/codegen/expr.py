@@ -21,7 +21,7 @@ larger than its ``limit`` raises :class:`TooLarge`.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Collection, Iterator, Sequence
 
 import numpy as np
 
@@ -258,8 +258,9 @@ def affine(entries: Sequence, rows: int, cols: int):
     return kind, base, s0, s1
 
 
-def topological(outputs) -> list[Node]:
-    """The nodes the ``outputs`` (nodes or constants) depend on, each after its operands."""
+def topological(outputs, stop: Collection[int] = ()) -> list[Node]:
+    """The nodes the ``outputs`` (nodes or constants) depend on, each after its operands; the
+    nodes whose index is in ``stop`` are included but not walked through (leaves)."""
     order, seen = [], set()
     stack = [(o, False) for o in outputs if isinstance(o, Node)]
     while stack:
@@ -271,5 +272,6 @@ def topological(outputs) -> list[Node]:
             continue
         seen.add(node.idx)
         stack.append((node, True))
-        stack.extend((a, False) for a in node.args if isinstance(a, Node) and a.idx not in seen)
+        if node.idx not in stop:
+            stack.extend((a, False) for a in node.args if isinstance(a, Node) and a.idx not in seen)
     return order

@@ -35,6 +35,7 @@ from ..codegen import ad
 from ..codegen.build import BuildError, Target, build, cache_dir, target
 from ..codegen.emit import Output, Source, head, write_function
 from ..codegen.expr import Unsupported
+from ..codegen.hoist import Hoisting, parameter_only
 from .program import RhsProgram, Unavailable
 
 __all__ = ["SCHEMES", "Kernel", "compile_kernel"]
@@ -47,10 +48,11 @@ SCHEMES = {
 }
 
 DRIVER = Path(__file__).with_name("rollout.cpp")
-_SIGNATURE = "double t_, const V* z, const V* th, const double* thu, const V* sg, const V* rc"
-_ARRAYS = {"z": "z", "theta": "th", "sig": "sg", "rc": "rc", "lam": "lam", "S": "S"}
+_SIGNATURE = ("double t_, const V* z, const V* th, const double* thu, const V* pr, const double* pru, const V* sg, "
+              "const V* rc")
+_ARRAYS = {"z": "z", "theta": "th", "pre": "pr", "sig": "sg", "rc": "rc", "lam": "lam", "S": "S", "gpre": "gp"}
 _SCALARS = {("t", 0): "C(t_)"}
-_UNIFORM = {"theta": "thu"}  # the parameters, when all scenarios of a block share them
+_UNIFORM = {"theta": "thu", "pre": "pru"}  # the parameters (and what they alone give), when all scenarios of a block share them
 
 
 def _check_outputs(rhs: RhsProgram) -> list[Output]:
@@ -62,24 +64,58 @@ def assumption_check(rhs: RhsProgram) -> int | None:
     return len(rhs.checks) if rhs.program.assumed else None
 
 
-def _write_rhs(src: Source, rhs: RhsProgram) -> int:
+def hoisting(rhs: RhsProgram) -> Hoisting:
+    """The parameter-only part of the right-hand side (computed once per block, :mod:`torchvm.codegen.hoist`)."""
+    return parameter_only(list(rhs.zdot) + [c for c, _ in rhs.checks], ("theta",))
+
+
+def _sources(rhs: RhsProgram, hoist: Hoisting) -> tuple[list, list]:
+    """The values whose finiteness the folding assumed: ``(parameter-only ones, the others)``."""
+    p = rhs.program
+    found = [s for z in p.assumed.values() for s in p.finite_sources(z)]
+    return [s for s in found if s.idx in hoist.static], [s for s in found if s.idx not in hoist.static]
+
+
+def _located(hoist: Hoisting) -> dict[int, tuple[str, int]]:
+    return {n.idx: ("pre", k) for k, n in enumerate(hoist.frontier)}
+
+
+def _write_pre(src: Source, rhs: RhsProgram, hoist: Hoisting) -> int:
+    outputs = [Output("pr", k, n) for k, n in enumerate(hoist.frontier)]
+    return write_function(src, "pre(const V* th, const double* thu, V* pr, M* ok, V* ws)", outputs, _ARRAYS,
+                          finite="*ok", uniform=_UNIFORM, assumed=_sources(rhs, hoist)[0], prefix="p")
+
+
+def _write_pre_vjp(src: Source, rhs: RhsProgram, hoist: Hoisting) -> int:
+    p = rhs.program
+    cotangents = [p.input(("gpre", k)) for k in range(len(hoist.frontier))]
+    grads = ad.vjp(list(hoist.frontier), cotangents, rhs.inputs("theta", rhs.n_theta), p) if hoist.frontier else []
+    outputs = [Output("gth", i, g, accumulate=True) for i, g in enumerate(grads)]
+    return write_function(src, "pre_vjp(const V* th, const double* thu, const V* gp, V* gth, V* ws)", outputs, _ARRAYS,
+                          uniform=_UNIFORM, prefix="q")
+
+
+def _write_rhs(src: Source, rhs: RhsProgram, hoist: Hoisting) -> int:
     outputs = [Output("out", i, v) for i, v in enumerate(rhs.zdot)] + _check_outputs(rhs)
     check = assumption_check(rhs)
     return write_function(src, f"rhs({_SIGNATURE}, V* out, M* ok, V* ws)", outputs, _ARRAYS, _SCALARS,
-                          finite=None if check is None else f"ok[{check}]", uniform=_UNIFORM)
+                          finite=None if check is None else f"ok[{check}]", uniform=_UNIFORM, located=_located(hoist),
+                          assumed=_sources(rhs, hoist)[1])
 
 
-def _write_vjp(src: Source, rhs: RhsProgram) -> int:
+def _write_vjp(src: Source, rhs: RhsProgram, hoist: Hoisting) -> int:
     p = rhs.program
     lam = [p.input(("lam", i)) for i in range(rhs.n_z)]
-    wrt = rhs.inputs("z", rhs.n_z) + rhs.inputs("theta", rhs.n_theta) + rhs.inputs("sig", rhs.n_sig)
-    grads = ad.vjp(rhs.zdot, lam, wrt, p)
-    nz, nt = rhs.n_z, rhs.n_theta
+    frontier = list(hoist.frontier)
+    wrt = rhs.inputs("z", rhs.n_z) + rhs.inputs("theta", rhs.n_theta) + rhs.inputs("sig", rhs.n_sig) + frontier
+    grads = ad.vjp(rhs.zdot, lam, wrt, p, stop=hoist.static)
+    nz, nt, ns = rhs.n_z, rhs.n_theta, rhs.n_sig
     outputs = [Output("gz", i, g) for i, g in enumerate(grads[:nz])]
     outputs += [Output("gth", i, g, accumulate=True) for i, g in enumerate(grads[nz : nz + nt])]
-    outputs += [Output("gsg", i, g, accumulate=True) for i, g in enumerate(grads[nz + nt :])]
-    return write_function(src, f"rhs_vjp({_SIGNATURE}, const V* lam, V* gz, V* gth, V* gsg, V* ws)", outputs,
-                          _ARRAYS, _SCALARS, prefix="u", uniform=_UNIFORM)
+    outputs += [Output("gsg", i, g, accumulate=True) for i, g in enumerate(grads[nz + nt : nz + nt + ns])]
+    outputs += [Output("gp", k, g, accumulate=True) for k, g in enumerate(grads[nz + nt + ns :])]
+    return write_function(src, f"rhs_vjp({_SIGNATURE}, const V* lam, V* gz, V* gth, V* gsg, V* gp, V* ws)", outputs,
+                          _ARRAYS, _SCALARS, prefix="u", uniform=_UNIFORM, located=_located(hoist))
 
 
 def _write_jvp(src: Source, rhs: RhsProgram) -> int:
@@ -96,15 +132,24 @@ def _write_jvp(src: Source, rhs: RhsProgram) -> int:
 
 
 def kernel_source(rhs: RhsProgram, method: str, sensitivity: bool, tgt: Target) -> str:
-    """The C++ source of the rollout library: the generated right-hand side and its vector-Jacobian
-    product (or, with ``sensitivity``, its Jacobian-vector products), then the driver."""
+    """The C++ source of the rollout library: the parameter-only part of the right-hand side (once
+    per block) and the rest, with its vector-Jacobian products (or, with ``sensitivity``, the whole
+    right-hand side with its Jacobian-vector products), then the driver."""
     c, a, b = SCHEMES[method]
+    hoist = Hoisting(frozenset(), ()) if sensitivity else hoisting(rhs)
     functions = Source()
-    workspace = max(_write_rhs(functions, rhs), (_write_jvp if sensitivity else _write_vjp)(functions, rhs))
+    parts = [_write_pre(functions, rhs, hoist), _write_rhs(functions, rhs, hoist)]
+    if sensitivity:
+        parts.append(_write_jvp(functions, rhs))
+    else:
+        parts += [_write_vjp(functions, rhs, hoist), _write_pre_vjp(functions, rhs, hoist)]
+    workspace = max(parts)
     src = head(tgt.lanes, tgt.mvec_prefix)
     n_checks = len(rhs.checks) + (assumption_check(rhs) is not None)
-    src.line(f"constexpr int NX = {rhs.n_x}, NZ = {rhs.n_z}, NP = {rhs.n_theta}, NS = {rhs.n_sig}, NR = {rhs.n_rc}, "
-             f"NC = {n_checks}, NSTAGE = {len(c)}, WS = {workspace};")
+    check = assumption_check(rhs)
+    src.line(f"constexpr int NX = {rhs.n_x}, NZ = {rhs.n_z}, NP = {rhs.n_theta}, NQ = {len(hoist.frontier)}, "
+             f"NS = {rhs.n_sig}, NR = {rhs.n_rc}, NC = {n_checks}, NA = {-1 if check is None else check}, "
+             f"NSTAGE = {len(c)}, WS = {workspace};")
     src.line(f"static const double CT[NSTAGE] = {{ {', '.join(map(repr, c))} }};")
     rows = ", ".join("{" + ", ".join(repr(float(x)) for x in (list(r) + [0.0] * (len(c) - len(r)))) + "}" for r in a)
     src.line(f"static const double A[NSTAGE][NSTAGE] = {{ {rows} }};")

@@ -6,14 +6,19 @@
 //
 // Spliced after the generated part, which defines
 //   NX, NZ, NP, NS, NR: system states, augmented states, parameters, signal and per-scenario numbers;
+//   NQ: the values that depend on the parameters alone (torchvm.codegen.hoist), computed once per block;
 //   NC: conditions checked on every right-hand-side call (run-time checks, then the assumption
-//       check of the folding, see torchvm.codegen.emit); NSTAGE, CT, A, BW: the scheme's tableau;
-//   WS: the vectors of workspace the generated functions need;
-//   rhs(t, z, th, thu, sg, rc, out, ok, ws) and rhs_vjp(t, z, th, thu, sg, rc, lam, gz, gth, gsg, ws),
-//   or with TVM_SENSITIVITY rhs_jvp(t, z, th, thu, sg, rc, S, out, Sdot, ok, ws); thu is the
-//   parameter row all lanes of the block share, or null where they differ.
+//       check of the folding, see torchvm.codegen.emit), NA the index of that last one (-1: none);
+//   NSTAGE, CT, A, BW: the scheme's tableau; WS: the vectors of workspace the generated functions need;
+//   pre(th, thu, pr, ok, ws): the NQ parameter-only values pr (and *ok: their assumptions held);
+//   rhs(t, z, th, thu, pr, pru, sg, rc, out, ok, ws) and
+//   rhs_vjp(t, z, th, thu, pr, pru, sg, rc, lam, gz, gth, gsg, gp, ws), accumulating the cotangents gp
+//   of pr, which pre_vjp(th, thu, gp, gth, ws) chains back into gth once per block;
+//   or with TVM_SENSITIVITY rhs_jvp(t, z, th, thu, pr, pru, sg, rc, S, out, Sdot, ok, ws) (NQ = 0);
+//   thu (pru) is the parameter row (the parameter-only values) all lanes of the block share, or null
+//   where they differ.
 
-constexpr int NP1 = NP > 0 ? NP : 1, NR1 = NR > 0 ? NR : 1, NC1 = NC > 0 ? NC : 1;
+constexpr int NP1 = NP > 0 ? NP : 1, NQ1 = NQ > 0 ? NQ : 1, NR1 = NR > 0 ? NR : 1, NC1 = NC > 0 ? NC : 1;
 
 namespace {
 
@@ -105,6 +110,17 @@ inline const double* start_block(int64_t B, int64_t b0, const double* z0, const 
   return uniform_row(th, B, b0);
 }
 
+// The block's parameter-only values (pr, and their uniform copy pru where the block shares its parameters:
+// returned, else null); the lanes whose assumptions failed are marked in okacc.
+inline const double* precompute(const V* thv, const double* thu, V* pr, double* pru, M* okacc, V* ws) {
+  M okp = MTRUE;
+  pre(thv, thu, pr, &okp, ws);
+  if (NA >= 0) okacc[NA] &= okp;
+  if (!thu) return nullptr;
+  for (int k = 0; k < NQ; k++) pru[k] = pr[k][0];
+  return pru;
+}
+
 // Consecutive arrays carved out of one heap allocation.
 struct Arena {
   std::vector<V> mem;
@@ -125,22 +141,24 @@ extern "C" void tvm_forward(int64_t B, int64_t N, const double* grid, const doub
   const int64_t nblk = (B + LANES - 1) / LANES;
   #pragma omp parallel num_threads(threads)
   {
-    Arena arena(NZ + NP1 + NS + NR1 + NSTAGE * NZ + NZ + WS + 1);
-    V *z = arena.take(NZ), *thv = arena.take(NP1), *sgv = arena.take(NS), *rcv = arena.take(NR1);
+    Arena arena(NZ + NP1 + NQ1 + NS + NR1 + NSTAGE * NZ + NZ + WS + 1);
+    V *z = arena.take(NZ), *thv = arena.take(NP1), *prv = arena.take(NQ1), *sgv = arena.take(NS), *rcv = arena.take(NR1);
     V *k = arena.take(NSTAGE * NZ), *y = arena.take(NZ), *ws = arena.take(WS + 1);
     std::vector<M> ok(NC1), okacc(NC1);
+    std::vector<double> pruv(NQ1);
     #pragma omp for schedule(dynamic, 1)
     for (int64_t blk = 0; blk < nblk; blk++) {
       const int64_t b0 = blk * LANES;
       int64_t failv[LANES];
       const double* thu = start_block(B, b0, z0, th, sg, rc, z, thv, sgv, rcv, failv, okacc.data());
+      const double* pru = precompute(thv, thu, prv, pruv.data(), okacc.data(), ws);
       for (int64_t s = 0; s <= N; s++) {
         if (states) std::memcpy(states + (s * nblk + blk) * NZ * LANES, z, sizeof(V) * NZ);
         if (check(z, bound, s, B, b0, failv) || s == N) break;
         const double t0 = grid[s], t1 = grid[s + 1], dt = t1 - t0;
         for (int i = 0; i < NSTAGE; i++) {
           stage_input(i, dt, z, k, NZ, y);
-          rhs(stage_time(i, t0, t1, dt), y, thv, thu, sgv, rcv, k + i * NZ, ok.data(), ws);
+          rhs(stage_time(i, t0, t1, dt), y, thv, thu, prv, pru, sgv, rcv, k + i * NZ, ok.data(), ws);
           for (int c = 0; c < NC; c++) okacc[c] &= ok[c];
         }
         step(dt, k, NZ, z);
@@ -159,11 +177,13 @@ extern "C" void tvm_backward(int64_t B, int64_t N, const double* grid, const dou
   const int64_t nblk = (B + LANES - 1) / LANES;
   #pragma omp parallel num_threads(threads)
   {
-    Arena arena(NZ + NP1 + NS + NR1 + 3 * NSTAGE * NZ + NP1 + NS + NZ + WS + 1);
-    V *lam = arena.take(NZ), *thv = arena.take(NP1), *sgv = arena.take(NS), *rcv = arena.take(NR1);
+    Arena arena(NZ + NP1 + 2 * NQ1 + NS + NR1 + 3 * NSTAGE * NZ + NP1 + NS + NZ + WS + 1);
+    V *lam = arena.take(NZ), *thv = arena.take(NP1), *prv = arena.take(NQ1), *sgv = arena.take(NS), *rcv = arena.take(NR1);
     V *Y = arena.take(NSTAGE * NZ), *k = arena.take(NSTAGE * NZ), *kbar = arena.take(NSTAGE * NZ);
-    V *gthv = arena.take(NP1), *gsgv = arena.take(NS), *ybar = arena.take(NZ), *ws = arena.take(WS + 1);
-    std::vector<M> ok(NC1);
+    V *gthv = arena.take(NP1), *gprv = arena.take(NQ1), *gsgv = arena.take(NS), *ybar = arena.take(NZ);
+    V *ws = arena.take(WS + 1);
+    std::vector<M> ok(NC1), okacc(NC1);
+    std::vector<double> pruv(NQ1);
     #pragma omp for schedule(dynamic, 1)
     for (int64_t blk = 0; blk < nblk; blk++) {
       const int64_t b0 = blk * LANES;
@@ -172,19 +192,21 @@ extern "C" void tvm_backward(int64_t B, int64_t N, const double* grid, const dou
       load(sg, B, b0, NS, sgv);
       load(rc, B, b0, NR, rcv);
       const double* thu = uniform_row(th, B, b0);
+      const double* pru = precompute(thv, thu, prv, pruv.data(), okacc.data(), ws);
       for (int j = 0; j < NP; j++) gthv[j] = C(0.0);
+      for (int j = 0; j < NQ; j++) gprv[j] = C(0.0);
       for (int j = 0; j < NS; j++) gsgv[j] = C(0.0);
       for (int64_t s = N - 1; s >= 0; s--) {
         const V* z = reinterpret_cast<const V*>(states + (s * nblk + blk) * NZ * LANES);
         const double t0 = grid[s], t1 = grid[s + 1], dt = t1 - t0;
         for (int i = 0; i < NSTAGE; i++) {  // the stages again (the last one's output is not needed)
           stage_input(i, dt, z, k, NZ, Y + i * NZ);
-          if (i < NSTAGE - 1) rhs(stage_time(i, t0, t1, dt), Y + i * NZ, thv, thu, sgv, rcv, k + i * NZ, ok.data(), ws);
+          if (i < NSTAGE - 1) rhs(stage_time(i, t0, t1, dt), Y + i * NZ, thv, thu, prv, pru, sgv, rcv, k + i * NZ, ok.data(), ws);
         }
         for (int i = 0; i < NSTAGE; i++)
           for (int j = 0; j < NZ; j++) kbar[i * NZ + j] = (dt * BW[i]) * lam[j];
         for (int i = NSTAGE - 1; i >= 0; i--) {
-          rhs_vjp(stage_time(i, t0, t1, dt), Y + i * NZ, thv, thu, sgv, rcv, kbar + i * NZ, ybar, gthv, gsgv, ws);
+          rhs_vjp(stage_time(i, t0, t1, dt), Y + i * NZ, thv, thu, prv, pru, sgv, rcv, kbar + i * NZ, ybar, gthv, gsgv, gprv, ws);
           for (int j = 0; j < NZ; j++) {
             lam[j] += ybar[j];
             for (int m = 0; m < i; m++)
@@ -192,6 +214,7 @@ extern "C" void tvm_backward(int64_t B, int64_t N, const double* grid, const dou
           }
         }
       }
+      if (NQ > 0) pre_vjp(thv, thu, gprv, gthv, ws);
       store(lam0, B, b0, NZ, lam);
       store(gth, B, b0, NP, gthv);
       store(gsg, B, b0, NS, gsgv);
@@ -208,8 +231,8 @@ extern "C" void tvm_forward_sensitivity(int64_t B, int64_t N, const double* grid
   constexpr int NZP = NZ * NP;
   #pragma omp parallel num_threads(threads)
   {
-    Arena arena(NZ + NP1 + NS + NR1 + NSTAGE * NZ + NZ + (NSTAGE + 2) * NZP + WS + 1);
-    V *z = arena.take(NZ), *thv = arena.take(NP1), *sgv = arena.take(NS), *rcv = arena.take(NR1);
+    Arena arena(NZ + NP1 + NQ1 + NS + NR1 + NSTAGE * NZ + NZ + (NSTAGE + 2) * NZP + WS + 1);
+    V *z = arena.take(NZ), *thv = arena.take(NP1), *prv = arena.take(NQ1), *sgv = arena.take(NS), *rcv = arena.take(NR1);
     V *k = arena.take(NSTAGE * NZ), *y = arena.take(NZ), *S = arena.take(NZP), *kS = arena.take(NSTAGE * NZP);
     V *yS = arena.take(NZP), *ws = arena.take(WS + 1);
     std::vector<M> ok(NC1), okacc(NC1);
@@ -225,7 +248,7 @@ extern "C" void tvm_forward_sensitivity(int64_t B, int64_t N, const double* grid
         for (int i = 0; i < NSTAGE; i++) {
           stage_input(i, dt, z, k, NZ, y);
           stage_input(i, dt, S, kS, NZP, yS);
-          rhs_jvp(stage_time(i, t0, t1, dt), y, thv, thu, sgv, rcv, yS, k + i * NZ, kS + i * NZP, ok.data(), ws);
+          rhs_jvp(stage_time(i, t0, t1, dt), y, thv, thu, prv, nullptr, sgv, rcv, yS, k + i * NZ, kS + i * NZP, ok.data(), ws);
           for (int c = 0; c < NC; c++) okacc[c] &= ok[c];
         }
         step(dt, k, NZ, z);
