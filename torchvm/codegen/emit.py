@@ -20,12 +20,13 @@ from __future__ import annotations
 
 import contextlib
 import math
+from collections import defaultdict
 from collections.abc import Hashable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from .expr import Node, topological
-from .loops import Group, find_groups
+from .loops import Chain, Cluster, Group, find_chains, find_groups, fuse
 from .ops import OPS, VMATH
 
 __all__ = ["Source", "Output", "literal", "write_function", "head", "head99"]
@@ -87,7 +88,7 @@ def head(lanes: int, mvec_prefix: str | None, programs: Sequence[Program] = ()) 
         src.line(f"#define TVM_MVEC_PREFIX {mvec_prefix}")
     src.verbatim(PRELUDE.read_text())
     for f in VMATH:
-        src.line(f"TVM_VMATH({f})")
+        src.line("TVM_VMATH_TANH" if f == "tanh" else f"TVM_VMATH({f})")
     seen = set()
     for op in OPS.values():
         for part in op.helper.split("\n") if op.helper else []:
@@ -255,31 +256,62 @@ class _Writer:
         c = op.c99 if self.c99 and op.c99 is not None else op.c
         self.src.line(f"const {kind} {name} = {c([self.ref(a) for a in n.args], n.params)};")
 
-    def group(self, gid: int, g: Group) -> None:
-        """One loop computing every member of the group into its workspace array."""
-        off = self._alloc(g.size)
-        array = self._scratch(off, g.kind)
-        self.array_names[("group", gid)] = array
-        self.blocks[("group", gid)] = (off, g.size)
-        operands = []
-        for j, slot in enumerate(g.slots):
-            if slot.array is not None:
-                operands.append(f"{self.array(slot.array)}[{_at(slot.offset, slot.stride)}]")
-            elif slot.table is not None:
-                table = f"{self.prefix}g{gid}_{j}"
-                if isinstance(slot.table[0], bool):
-                    self.src.line(f"static const int {table}[{g.size}] = {{ {', '.join(str(int(c)) for c in slot.table)} }};")
-                    operands.append(f"({table}[r] ? MTRUE : MFALSE)")
-                else:
-                    self.src.line(f"static const double {table}[{g.size}] = {{ {', '.join(repr(float(c)) for c in slot.table)} }};")
-                    operands.append(f"C({table}[r])")
-            else:
-                operands.append(self.ref(slot.value))
-        op = OPS[g.op]
+    def _slot(self, g: Group, gid: int, j: int, local: Mapping[int, str]) -> str:
+        """The C++ reading operand ``j`` of member ``r`` of group ``gid`` (``local``: the loop-local
+        values of the groups fused into the same loop)."""
+        slot = g.slots[j]
+        if slot.array is not None:
+            if slot.array[0] == "group" and slot.array[1] in local:
+                return local[slot.array[1]]
+            return f"{self.array(slot.array)}[{_at(slot.offset, slot.stride)}]"
+        if slot.table is not None:
+            table = f"{self.prefix}g{gid}_{j}"
+            if isinstance(slot.table[0], bool):
+                self.src.line(f"static const int {table}[{g.size}] = {{ {', '.join(str(int(c)) for c in slot.table)} }};")
+                return f"({table}[r] ? MTRUE : MFALSE)"
+            self.src.line(f"static const double {table}[{g.size}] = {{ {', '.join(repr(float(c)) for c in slot.table)} }};")
+            return f"C({table}[r])"
+        return self.ref(slot.value)
+
+    def _expr(self, op_name: str, operands: list[str], params: tuple) -> str:
+        op = OPS[op_name]
         c = op.c99 if self.c99 and op.c99 is not None else op.c
-        self.src.line(f"for (int r = 0; r < {g.size}; r++) {array}[r] = {c(operands, g.params)};")
-        for r, m in enumerate(g.members):
+        return c(operands, params)
+
+    def cluster(self, cluster: Cluster, groups: Sequence[Group]) -> None:
+        """One loop computing the groups of a cluster: the root's members into its workspace array,
+        the others as loop-local values."""
+        root = groups[cluster.root]
+        off = self._alloc(root.size)
+        array = self._scratch(off, root.kind)
+        self.array_names[("group", cluster.root)] = array
+        self.blocks[("group", cluster.root)] = (off, root.size)
+        local = {g: f"{self.prefix}l{g}" for g in cluster.members[:-1]}
+        operands = {g: [self._slot(groups[g], g, j, local) for j in range(len(groups[g].slots))] for g in cluster.members}
+        if len(cluster.members) == 1:
+            self.src.line(f"for (int r = 0; r < {root.size}; r++) {array}[r] = {self._expr(root.op, operands[cluster.root], root.params)};")
+        else:
+            with self.src.block(f"for (int r = 0; r < {root.size}; r++)"):
+                for g in cluster.members[:-1]:
+                    grp = groups[g]
+                    kind = "M" if grp.kind == "m" else "V"
+                    self.src.line(f"const {kind} {local[g]} = {self._expr(grp.op, operands[g], grp.params)};")
+                self.src.line(f"{array}[r] = {self._expr(root.op, operands[cluster.root], root.params)};")
+        for r, m in enumerate(root.members):
             self.names[m.idx] = f"{array}[{r}]"
+
+    def chain(self, chain: Chain) -> None:
+        """A fold as a loop over its array operands; the last value gets a name."""
+        last = chain.nodes[-1]
+        kind = "M" if last.kind == "m" else "V"
+        acc = f"{self.prefix}a{last.idx}"
+        other = f"{self.array(chain.array)}[{_at(chain.offset, chain.stride)}]"
+        operands = [acc, other] if chain.side == 0 else [other, acc]
+        self.src.line(f"{kind} {acc} = {self.ref(chain.start)};")
+        self.src.line(f"for (int r = 0; r < {len(chain.nodes)}; r++) {acc} = {self._expr(chain.op, operands, chain.params)};")
+        name = f"{self.prefix}{last.idx}"
+        self.src.line(f"const {kind} {name} = {acc};")
+        self.names[last.idx] = name
 
     def _operand(self, entries: Sequence, rows: int, cols: int, label: str):
         """How a loop reads a (rows, cols) operand: ``(f, u, name, copy)`` with ``f(i, l) -> C++`` for
@@ -467,45 +499,6 @@ def _checked(needed: Sequence[Node], computed: set[int]) -> list[Node]:
 PART = 1500
 
 
-def _units(writer: _Writer, order: Sequence[Node], groups: Sequence[Group]) -> list[tuple[str, object]]:
-    """The statements to write, in an order that respects every dependency: ``("n", node)`` (a
-    scalar node or a dense product) and ``("g", group id)``, by a depth-first walk that follows the
-    program's own order."""
-
-    def unit(a):
-        if not isinstance(a, Node) or a.idx in writer.located or a.op == "in":
-            return None
-        if a.op == "elem":
-            return ("n", a.args[0].idx)
-        found = writer.member.get(a.idx)
-        return ("g", found[0]) if found is not None else ("n", a.idx)
-
-    nodes = {n.idx: n for n in order}
-
-    def deps(u):
-        members = groups[u[1]].members if u[0] == "g" else [nodes[u[1]]]
-        return [d for m in members for a in m.args for d in (unit(a),) if d is not None]
-
-    done: set = set()
-    out: list[tuple[str, object]] = []
-    for n in order:
-        start = unit(n)
-        if start is None or start in done:
-            continue
-        stack = [(start, False)]
-        while stack:
-            u, ready = stack.pop()
-            if u in done:
-                continue
-            if ready:
-                done.add(u)
-                out.append(u)
-                continue
-            stack.append((u, True))
-            stack.extend((d, False) for d in deps(u) if d not in done)
-    return out
-
-
 def write_function(src: Source, signature: str, outputs: Sequence[Output], arrays: Mapping[str, str],
                    scalars: Mapping[object, str] | None = None, finite: str | None = None, prefix: str = "t",
                    uniform: Mapping[str, str] | None = None, c99: bool = False,
@@ -532,92 +525,178 @@ def write_function(src: Source, signature: str, outputs: Sequence[Output], array
     writer = _Writer(src, arrays, scalars, prefix, dict(uniform or {}), c99, located)
     order = topological(values + checks, stop)
     outputs = _fuse_outer_products(writer, outputs, order)
-    for n in order:
-        writer.leaf(n)
-    groups, writer.member = find_groups(order, writer.position)
-    units = _units(writer, order, groups)
-    nodes = {n.idx: n for n in order}
+    plan = _Plan(writer, order, [v for v in values + checks if isinstance(v, Node)], c99)
     name, params = signature.split("(", 1)
     params = params.rsplit(")", 1)[0]
-    # parts: consecutive units of about PART statements each; the last one writes checks and outputs
-    part, cost, parts = [], 0, []
-    for u in units:
-        part.append(u)
-        cost += 3 if u[0] == "g" else 10 if nodes[u[1]].op == "gemm" else 1
-        if cost >= PART and not c99:
-            parts.append(part)
-            part, cost = [], 0
-    parts.append(part)
-    index = {u: (p, i) for p, us in enumerate(parts) for i, u in enumerate(us)}
-    # where each scalar and array is used last: scalars read by a later part are carried
-    last = len(parts) - 1
 
-    def dep_units(u):
-        members = groups[u[1]].members if u[0] == "g" else [nodes[u[1]]]
-        return [a for m in members for a in m.args if isinstance(a, Node)]
-
-    carried: dict[int, str] = {}
-    last_use: dict[tuple, tuple[int, int]] = {}
-    def use(a, where):
-        if a.idx in writer.located or a.op == "in":
-            return
-        if a.op == "elem":
-            key = ("gemm", a.args[0].idx)
-        elif a.idx in writer.member:
-            key = ("group", writer.member[a.idx][0])
-        else:
-            if a.op != "gemm" and index[("n", a.idx)][0] < where[0]:
-                carried[a.idx] = ""
-            return
-        if last_use.get(key, (-1, -1)) < where:
-            last_use[key] = where
-
-    for u in units:
-        for a in dep_units(u):
-            use(a, index[u])
-    end = (last, len(parts[last]))
-    for v in values + checks:
-        if isinstance(v, Node):
-            use(v, end)
-    for key in list(carried):
-        carried[key] = f"ws[{writer._alloc(1)}]" if nodes[key].kind == "v" else f"((M*)ws)[{writer._alloc(1)}]"
-    releases: dict[tuple[int, int], list[tuple]] = {}
-    for key, where in last_use.items():
-        releases.setdefault(where, []).append(key)
-
-    def emit(p):
-        if p > 0:  # values of earlier parts come through the workspace
-            for idx, slot in carried.items():
-                if index[("n", idx)][0] < p:
-                    writer.names[idx] = slot
-        for i, u in enumerate(parts[p]):
-            if u[0] == "g":
-                writer.group(u[1], groups[u[1]])
-            else:
-                n = nodes[u[1]]
-                writer.node(n)
-                if u[1] in carried:
-                    writer.src.line(f"{carried[u[1]]} = {writer.names[u[1]]};")
-            for key in releases.get((p, i), ()):
-                if key in writer.blocks:
-                    writer._release(*writer.blocks.pop(key))
-        if p == last:
+    def body(p: int) -> None:
+        plan.emit(p)
+        if p == len(plan.parts) - 1:
             if finite:
                 writer.checks(checks, finite)
             writer.outputs(outputs)
 
-    if len(parts) == 1:
+    if len(plan.parts) == 1:
         with src.block(f"static void {signature}"):
-            emit(0)
+            body(0)
     else:
         args = ", ".join(q.strip().split()[-1].lstrip("*") for q in params.split(","))
-        for p in range(len(parts)):
+        for p in range(len(plan.parts)):
             with src.block(f"static __attribute__((noinline)) void {name}_p{p}({params})"):
-                emit(p)
+                body(p)
         with src.block(f"static void {signature}"):
-            for p in range(len(parts)):
+            for p in range(len(plan.parts)):
                 src.line(f"{name}_p{p}({args});")
     return writer.workspace
+
+
+#: The statements of one part of a long function (a loop counts as a few): the parts are separate
+#: functions, so the compiler's register allocation stays near linear in the length of the program;
+#: values read by a later part pass through the workspace.
+PART = 1500
+
+
+class _Plan:
+    """What one function computes, as *units* in an order that respects every dependency: scalar
+    statements and dense products ``("n", node index)``, loops of fused groups ``("c", cluster)``
+    (:func:`~torchvm.codegen.loops.fuse`) and folds ``("r", chain)``; split into parts of about
+    :data:`PART` statements; with the workspace block of each array released after its last reader,
+    and the scalars read by a later part carried through the workspace."""
+
+    def __init__(self, writer: _Writer, order: Sequence[Node], results: Sequence[Node], c99: bool):
+        self.writer = w = writer
+        self.nodes = {n.idx: n for n in order}
+        for n in order:
+            w.leaf(n)
+        self.groups, w.member = find_groups(order, w.position)
+        readers: dict[int, int] = defaultdict(int)
+        for n in order:
+            if n.idx not in w.located:
+                for a in n.args:
+                    if isinstance(a, Node):
+                        readers[a.idx] += 1
+        for v in results:
+            readers[v.idx] += 1
+        computed_elsewhere = {n.idx for n in order if n.op in ("in", "elem", "gemm") or n.idx in w.located}
+        self.chains = find_chains(order, w.where, readers, set(w.member) | computed_elsewhere)
+        self.chain_of = {n.idx: c for c, ch in enumerate(self.chains) for n in ch.nodes}
+        stored = {w.member[v.idx][0] for v in results if v.idx in w.member}
+        for n in order:
+            if n.idx not in w.member and n.idx not in w.located:
+                stored |= {w.member[a.idx][0] for a in n.args if isinstance(a, Node) and a.idx in w.member}
+        self.clusters, self.cluster_of = fuse(self.groups, stored)
+        units = self._order(order)
+        self.parts: list[list[tuple[str, int]]] = [[]]
+        cost = 0
+        for u in units:
+            self.parts[-1].append(u)
+            cost += 1 if u[0] == "n" and self.nodes[u[1]].op != "gemm" else 10 if u[0] == "n" else \
+                2 + len(self.clusters[u[1]].members) if u[0] == "c" else 2
+            if cost >= PART and not c99:
+                self.parts.append([])
+                cost = 0
+        if not self.parts[-1] and len(self.parts) > 1:
+            self.parts.pop()
+        self.index = {u: (p, i) for p, us in enumerate(self.parts) for i, u in enumerate(us)}
+        self._lifetimes(results)
+
+    def unit(self, a) -> tuple[str, int] | None:
+        """The unit that computes the value ``a`` (``None``: an input, a constant, a located value)."""
+        if not isinstance(a, Node) or a.idx in self.writer.located or a.op == "in":
+            return None
+        if a.op == "elem":
+            return ("n", a.args[0].idx)
+        if a.idx in self.writer.member:
+            return ("c", self.cluster_of[self.writer.member[a.idx][0]])
+        if a.idx in self.chain_of:
+            return ("r", self.chain_of[a.idx])
+        return ("n", a.idx)
+
+    def members(self, u: tuple[str, int]) -> list[Node]:
+        if u[0] == "c":
+            return [m for g in self.clusters[u[1]].members for m in self.groups[g].members]
+        if u[0] == "r":
+            return self.chains[u[1]].nodes
+        return [self.nodes[u[1]]]
+
+    def reads(self, u: tuple[str, int]) -> list[Node]:
+        """The values unit ``u`` reads that other units compute or that lie in arrays."""
+        return [a for m in self.members(u) for a in m.args if isinstance(a, Node)]
+
+    def _order(self, order: Sequence[Node]) -> list[tuple[str, int]]:
+        """A depth-first walk over the units that follows the program's own order."""
+        done: set = set()
+        out: list[tuple[str, int]] = []
+        for n in order:
+            start = self.unit(n)
+            if start is None or start in done:
+                continue
+            stack = [(start, False)]
+            while stack:
+                u, ready = stack.pop()
+                if u in done:
+                    continue
+                if ready:
+                    done.add(u)
+                    out.append(u)
+                    continue
+                stack.append((u, True))
+                stack.extend((d, False) for a in self.reads(u) for d in (self.unit(a),) if d is not None and d != u and d not in done)
+        return out
+
+    def _lifetimes(self, results: Sequence[Node]) -> None:
+        w = self.writer
+        self.carried: dict[int, str] = {}
+        last: dict[tuple, tuple[int, int]] = {}
+
+        def use(a: Node, at: tuple[int, int]) -> None:
+            if a.idx in w.located or a.op == "in":
+                return
+            if a.op == "elem":
+                key = ("gemm", a.args[0].idx)
+            elif a.idx in w.member:
+                key = ("group", w.member[a.idx][0])
+            else:
+                u = self.unit(a)
+                if u[0] != "n" or a.op != "gemm":
+                    if self.index[u][0] < at[0]:
+                        self.carried[a.idx] = ""
+                return
+            if last.get(key, (-1, -1)) < at:
+                last[key] = at
+
+        for u, at in self.index.items():
+            for a in self.reads(u):
+                if self.unit(a) != u:
+                    use(a, at)
+        end = (len(self.parts) - 1, len(self.parts[-1]))
+        for v in results:
+            use(v, end)
+        for idx in list(self.carried):
+            self.carried[idx] = f"ws[{w._alloc(1)}]" if self.nodes[idx].kind == "v" else f"((M*)ws)[{w._alloc(1)}]"
+        self.releases: dict[tuple[int, int], list[tuple]] = defaultdict(list)
+        for key, at in last.items():
+            self.releases[at].append(key)
+
+    def emit(self, p: int) -> None:
+        w = self.writer
+        if p > 0:  # values of earlier parts come through the workspace
+            for idx, slot in self.carried.items():
+                if self.index[self.unit(self.nodes[idx])][0] < p:
+                    w.names[idx] = slot
+        for i, u in enumerate(self.parts[p]):
+            if u[0] == "c":
+                w.cluster(self.clusters[u[1]], self.groups)
+            elif u[0] == "r":
+                w.chain(self.chains[u[1]])
+            else:
+                w.node(self.nodes[u[1]])
+            for m in ([self.chains[u[1]].nodes[-1]] if u[0] == "r" else [self.nodes[u[1]]] if u[0] == "n" else []):
+                if m.idx in self.carried:
+                    w.src.line(f"{self.carried[m.idx]} = {w.names[m.idx]};")
+            for key in self.releases.get((p, i), ()):
+                if key in w.blocks:
+                    w._release(*w.blocks.pop(key))
 
 
 def _fuse_outer_products(writer: _Writer, outputs: Sequence[Output], order: Sequence[Node]) -> list[Output]:

@@ -19,13 +19,13 @@ lower levels and the groups and the remaining scalar nodes form an acyclic graph
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Callable, Hashable, Sequence
+from collections.abc import Callable, Collection, Hashable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 from .expr import Node
 from .ops import OPS
 
-__all__ = ["Slot", "Group", "find_groups", "RUN_MIN"]
+__all__ = ["Slot", "Group", "Cluster", "Chain", "find_groups", "fuse", "find_chains", "RUN_MIN"]
 
 #: The fewest members a group has (shorter runs stay statements).
 RUN_MIN = 4
@@ -140,3 +140,115 @@ def _affine_runs(entries: list[tuple[Node, list]], run_min: int) -> list[list[tu
         else:
             i += 1
     return runs
+
+
+@dataclass
+class Cluster:
+    """Groups computed in one loop: ``members`` (group ids, in dependency order) whose values all but
+    the last one's (the ``root``'s) are read only by later members of the cluster, each at its own
+    index, so they are loop-local values and only the root is stored."""
+
+    members: list[int]
+
+    @property
+    def root(self) -> int:
+        return self.members[-1]
+
+
+def fuse(groups: Sequence[Group], stored: Collection[int]) -> tuple[list[Cluster], dict[int, int]]:
+    """The clusters of ``groups`` (ids in dependency order) and ``{group id: cluster id}``.
+
+    A group joins the cluster of its readers when it is not in ``stored`` (read otherwise than by
+    groups: by statements, dense products, outputs), every reader reads its member ``r`` for member
+    ``r`` of the same size, and all its readers are in one cluster. Such a cluster has one exit, its
+    root, so computing it in one loop keeps every dependency."""
+    readers: dict[int, set[int]] = defaultdict(set)
+    outside = set(stored)
+    for h, grp in enumerate(groups):
+        for slot in grp.slots:
+            if slot.array is not None and slot.array[0] == "group":
+                g = slot.array[1]
+                if slot.offset == 0 and slot.stride == 1 and groups[g].size == grp.size:
+                    readers[g].add(h)
+                else:
+                    outside.add(g)
+    cluster_of: dict[int, int] = {}
+    clusters: list[Cluster] = []
+    for g in reversed(range(len(groups))):
+        joined = {cluster_of[h] for h in readers.get(g, ())}
+        if g not in outside and len(joined) == 1:
+            c = joined.pop()
+            clusters[c].members.insert(0, g)
+        else:
+            c = len(clusters)
+            clusters.append(Cluster([g]))
+        cluster_of[g] = c
+    for c in clusters:
+        c.members.sort()
+    return clusters, cluster_of
+
+
+@dataclass
+class Chain:
+    """A left fold ``acc = op(acc, array[offset + stride·r])`` (``side``: the operand the accumulator
+    is) over ``nodes``: ``nodes[0]`` reads the ``start`` value, each next node the one before; only
+    the last one is read elsewhere."""
+
+    op: str
+    params: tuple
+    side: int
+    start: object
+    array: Hashable
+    offset: int
+    stride: int
+    nodes: list[Node]
+
+
+def find_chains(order: Sequence[Node], where: Callable[[Node], tuple[Hashable, int] | None],
+                readers: Mapping[int, int], excluded: Collection[int], run_min: int = RUN_MIN) -> list[Chain]:
+    """Left folds among the scalar nodes of ``order`` (not in ``excluded``): binary nodes of one
+    operation whose one operand is the previous node of the fold (read by nothing else, ``readers``
+    counts every read) and whose other operand lies in one array at strided positions."""
+    link: dict[int, tuple[Node, int]] = {}  # previous node -> (next node, side of the accumulator)
+    for n in order:
+        if n.idx in excluded or len(n.args) != 2 or not _candidate(n):
+            continue
+        for side in (0, 1):
+            prev, other = n.args[side], n.args[1 - side]
+            if (isinstance(prev, Node) and prev.idx not in excluded and prev.op == n.op and prev.params == n.params
+                    and readers.get(prev.idx, 0) == 1 and where(prev) is None and where(other) is not None):
+                link[prev.idx] = (n, side)
+                break
+    heads = set(link) - {nxt.idx for nxt, _ in link.values()}
+    chains = []
+    nodes_by = {n.idx: n for n in order}
+    for h in sorted(heads):
+        run, side, cur = [], None, nodes_by[h]
+        while cur.idx in link:
+            nxt, s = link[cur.idx]
+            if side is not None and s != side:
+                break
+            side = s
+            run.append(nxt)
+            cur = nxt
+        # split into pieces whose other operands are strided in one array
+        i = 0
+        while i < len(run):
+            first = where(run[i].args[1 - side])
+            j = i + 1
+            stride = None
+            while j < len(run):
+                w = where(run[j].args[1 - side])
+                if w[0] != first[0]:
+                    break
+                step = w[1] - where(run[j - 1].args[1 - side])[1]
+                if stride is None:
+                    stride = step
+                elif step != stride:
+                    break
+                j += 1
+            if j - i >= run_min:
+                start = run[i].args[side]
+                chains.append(Chain(run[i].op, run[i].params, side, start, first[0], first[1], stride or 0, run[i:j]))
+            i = j
+    return chains

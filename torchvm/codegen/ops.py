@@ -257,6 +257,11 @@ def _logic_simplify(identity: bool):
     return simplify
 
 
+def _abs_simplify(p, args, prm):
+    (x,) = args  # |−x| = |x| bit for bit (the sign bit cleared), NaN included
+    return p.apply("abs", x.args[0]) if x.op == "neg" else None
+
+
 def _not_simplify(p, args, prm):
     return args[0].args[0] if args[0].op == "not" else None
 
@@ -546,7 +551,7 @@ _OPS: list[Op] = [
     _unary("asin", _ieee(np.arcsin), lambda p, n, x: p.apply("rsqrt", p.apply("add", p.apply("mul", p.apply("neg", x), x), 1.0)), "1"),
     _unary("acos", _ieee(np.arccos),
            lambda p, n, x: p.apply("neg", p.apply("rsqrt", p.apply("add", p.apply("mul", p.apply("neg", x), x), 1.0))), "1"),
-    replace(_unary("abs", abs, lambda p, n, x: p.apply("sign", x), "1", helper=_ABS), helper99=_ABS99),
+    replace(_unary("abs", abs, lambda p, n, x: p.apply("sign", x), "1", helper=_ABS), helper99=_ABS99, simplify=_abs_simplify),
     Op("sign", "v", "v", lambda a: float((0.0 < a) - (a < 0.0)), _call("v_sign"), lambda p, n, g: (None,),
        lambda p, n, t: None, propagates="0", helper=_SIGN, aten=(aten.sign.default,), torch=torch.sign),
     Op("sigmoid", "v", "v", _ieee(lambda x: 1.0 / (1.0 + np.exp(-x))), lambda a, prm: f"(C(1.0) / (C(1.0) + v_exp(-{a[0]})))",

@@ -19,9 +19,17 @@ typedef long long M __attribute__((vector_size(LANES * 8)));  // a condition per
 #define TVM_VMATH(f) \
   extern "C" V TVM_CAT(TVM_MVEC_PREFIX, f)(V); \
   static inline V v_##f(V x) { return TVM_CAT(TVM_MVEC_PREFIX, f)(x); }
+// tanh x = e / (e + 2) with e = expm1(2x) (within 3 ulp; about half the cost of libmvec's tanh); above
+// x = 20 it is 1 to the last bit, so x is taken as 20 there (expm1 would overflow)
+#define TVM_VMATH_TANH \
+  extern "C" V TVM_CAT(TVM_MVEC_PREFIX, expm1)(V); \
+  static inline V v_tanh(V x) { \
+    const V e = TVM_CAT(TVM_MVEC_PREFIX, expm1)(C(2.0) * (x > C(20.0) ? C(20.0) : x)); \
+    return e / (e + C(2.0)); }
 #else
 #define TVM_VMATH(f) \
   static inline V v_##f(V x) { V r; for (int i = 0; i < LANES; i++) r[i] = std::f(x[i]); return r; }
+#define TVM_VMATH_TANH TVM_VMATH(tanh)
 #endif
 
 static inline V v_sqrt(V x) { V r; for (int i = 0; i < LANES; i++) r[i] = __builtin_sqrt(x[i]); return r; }
