@@ -34,8 +34,9 @@ from torch import Tensor
 from ..codegen import ad
 from ..codegen.build import BuildError, Target, build, cache_dir, target
 from ..codegen.emit import Output, Source, head, write_function
-from ..codegen.expr import Unsupported
+from ..codegen.expr import Unsupported, topological
 from ..codegen.hoist import Hoisting, parameter_only
+from ..codegen.ops import VMATH
 from .program import RhsProgram, Unavailable
 
 __all__ = ["SCHEMES", "Kernel", "compile_kernel"]
@@ -50,7 +51,7 @@ SCHEMES = {
 DRIVER = Path(__file__).with_name("rollout.cpp")
 _SIGNATURE = ("double t_, const V* z, const V* th, const double* thu, const V* pr, const double* pru, const V* sg, "
               "const V* rc")
-_ARRAYS = {"z": "z", "theta": "th", "pre": "pr", "sig": "sg", "rc": "rc", "lam": "lam", "S": "S", "gpre": "gp"}
+_ARRAYS = {"z": "z", "theta": "th", "pre": "pr", "tape": "tp", "sig": "sg", "rc": "rc", "lam": "lam", "S": "S", "gpre": "gp"}
 _SCALARS = {("t", 0): "C(t_)"}
 _UNIFORM = {"theta": "thu", "pre": "pru"}  # the parameters (and what they alone give), when all scenarios of a block share them
 
@@ -95,27 +96,53 @@ def _write_pre_vjp(src: Source, rhs: RhsProgram, hoist: Hoisting) -> int:
                           uniform=_UNIFORM, prefix="q")
 
 
-def _write_rhs(src: Source, rhs: RhsProgram, hoist: Hoisting) -> int:
+#: Operations whose values the backward sweep keeps from the stage evaluations (the tape) rather
+#: than computing them again in the vector–Jacobian product: the library functions and what calls
+#: them (everything else is cheaper to recompute than to store and load).
+TAPED = frozenset(VMATH) | {"sigmoid", "softplus", "pow", "atan2", "sqrt", "rsqrt"}
+
+
+@dataclass(frozen=True)
+class Adjoint:
+    """The reverse-mode pieces of a kernel: the vector–Jacobian product's values ``grads`` (of the
+    state, the parameters, the signals, the parameter-only values) and the ``tape``: the costly
+    values of the right-hand side that its evaluations store for the product to read."""
+
+    grads: list
+    tape: tuple
+
+
+def adjoint(rhs: RhsProgram, hoist: Hoisting) -> Adjoint:
+    p = rhs.program
+    lam = [p.input(("lam", i)) for i in range(rhs.n_z)]
+    wrt = rhs.inputs("z", rhs.n_z) + rhs.inputs("theta", rhs.n_theta) + rhs.inputs("sig", rhs.n_sig) + list(hoist.frontier)
+    grads = ad.vjp(rhs.zdot, lam, wrt, p, stop=hoist.static)
+    stop = set(_located(hoist))
+    primal = {n.idx for n in topological(list(rhs.zdot) + [c for c, _ in rhs.checks], stop)}
+    needed = topological(grads, stop)
+    tape = sorted((n for n in needed if n.idx in primal and n.op in TAPED and n.idx not in stop), key=lambda n: n.idx)
+    return Adjoint(grads, tuple(tape))
+
+
+def _write_rhs(src: Source, rhs: RhsProgram, hoist: Hoisting, tape: tuple = ()) -> int:
     outputs = [Output("out", i, v) for i, v in enumerate(rhs.zdot)] + _check_outputs(rhs)
+    outputs += [Output("tp", k, n) for k, n in enumerate(tape)]
     check = assumption_check(rhs)
-    return write_function(src, f"rhs({_SIGNATURE}, V* out, M* ok, V* ws)", outputs, _ARRAYS, _SCALARS,
+    return write_function(src, f"rhs({_SIGNATURE}, V* out, M* ok, V* tp, V* ws)", outputs, _ARRAYS, _SCALARS,
                           finite=None if check is None else f"ok[{check}]", uniform=_UNIFORM, located=_located(hoist),
                           assumed=_sources(rhs, hoist)[1])
 
 
-def _write_vjp(src: Source, rhs: RhsProgram, hoist: Hoisting) -> int:
-    p = rhs.program
-    lam = [p.input(("lam", i)) for i in range(rhs.n_z)]
-    frontier = list(hoist.frontier)
-    wrt = rhs.inputs("z", rhs.n_z) + rhs.inputs("theta", rhs.n_theta) + rhs.inputs("sig", rhs.n_sig) + frontier
-    grads = ad.vjp(rhs.zdot, lam, wrt, p, stop=hoist.static)
+def _write_vjp(src: Source, rhs: RhsProgram, hoist: Hoisting, adj: Adjoint) -> int:
+    grads = adj.grads
     nz, nt, ns = rhs.n_z, rhs.n_theta, rhs.n_sig
     outputs = [Output("gz", i, g) for i, g in enumerate(grads[:nz])]
     outputs += [Output("gth", i, g, accumulate=True) for i, g in enumerate(grads[nz : nz + nt])]
     outputs += [Output("gsg", i, g, accumulate=True) for i, g in enumerate(grads[nz + nt : nz + nt + ns])]
     outputs += [Output("gp", k, g, accumulate=True) for k, g in enumerate(grads[nz + nt + ns :])]
-    return write_function(src, f"rhs_vjp({_SIGNATURE}, const V* lam, V* gz, V* gth, V* gsg, V* gp, V* ws)", outputs,
-                          _ARRAYS, _SCALARS, prefix="u", uniform=_UNIFORM, located=_located(hoist))
+    located = _located(hoist) | {n.idx: ("tape", k) for k, n in enumerate(adj.tape)}
+    return write_function(src, f"rhs_vjp({_SIGNATURE}, const V* tp, const V* lam, V* gz, V* gth, V* gsg, V* gp, V* ws)",
+                          outputs, _ARRAYS, _SCALARS, prefix="u", uniform=_UNIFORM, located=located)
 
 
 def _write_jvp(src: Source, rhs: RhsProgram) -> int:
@@ -138,17 +165,19 @@ def kernel_source(rhs: RhsProgram, method: str, sensitivity: bool, tgt: Target) 
     c, a, b = SCHEMES[method]
     hoist = Hoisting(frozenset(), ()) if sensitivity else hoisting(rhs)
     functions = Source()
-    parts = [_write_pre(functions, rhs, hoist), _write_rhs(functions, rhs, hoist)]
-    if sensitivity:
+    adj = None if sensitivity else adjoint(rhs, hoist)
+    parts = [_write_pre(functions, rhs, hoist), _write_rhs(functions, rhs, hoist, () if adj is None else adj.tape)]
+    if adj is None:
         parts.append(_write_jvp(functions, rhs))
     else:
-        parts += [_write_vjp(functions, rhs, hoist), _write_pre_vjp(functions, rhs, hoist)]
+        parts += [_write_vjp(functions, rhs, hoist, adj), _write_pre_vjp(functions, rhs, hoist)]
     workspace = max(parts)
     src = head(tgt.lanes, tgt.mvec_prefix)
     n_checks = len(rhs.checks) + (assumption_check(rhs) is not None)
     check = assumption_check(rhs)
     src.line(f"constexpr int NX = {rhs.n_x}, NZ = {rhs.n_z}, NP = {rhs.n_theta}, NQ = {len(hoist.frontier)}, "
-             f"NS = {rhs.n_sig}, NR = {rhs.n_rc}, NC = {n_checks}, NA = {-1 if check is None else check}, "
+             f"NT = {0 if adj is None else len(adj.tape)}, NS = {rhs.n_sig}, NR = {rhs.n_rc}, NC = {n_checks}, "
+             f"NA = {-1 if check is None else check}, "
              f"NSTAGE = {len(c)}, WS = {workspace};")
     src.line(f"static const double CT[NSTAGE] = {{ {', '.join(map(repr, c))} }};")
     rows = ", ".join("{" + ", ".join(repr(float(x)) for x in (list(r) + [0.0] * (len(c) - len(r)))) + "}" for r in a)

@@ -11,14 +11,15 @@
 //       check of the folding, see torchvm.codegen.emit), NA the index of that last one (-1: none);
 //   NSTAGE, CT, A, BW: the scheme's tableau; WS: the vectors of workspace the generated functions need;
 //   pre(th, thu, pr, ok, ws): the NQ parameter-only values pr (and *ok: their assumptions held);
-//   rhs(t, z, th, thu, pr, pru, sg, rc, out, ok, ws) and
-//   rhs_vjp(t, z, th, thu, pr, pru, sg, rc, lam, gz, gth, gsg, gp, ws), accumulating the cotangents gp
+//   rhs(t, z, th, thu, pr, pru, sg, rc, out, ok, tp, ws), which also writes the NT costly values of its
+//   evaluation that the vector-Jacobian product reads (the tape tp), and
+//   rhs_vjp(t, z, th, thu, pr, pru, sg, rc, tp, lam, gz, gth, gsg, gp, ws), accumulating the cotangents gp
 //   of pr, which pre_vjp(th, thu, gp, gth, ws) chains back into gth once per block;
 //   or with TVM_SENSITIVITY rhs_jvp(t, z, th, thu, pr, pru, sg, rc, S, out, Sdot, ok, ws) (NQ = 0);
 //   thu (pru) is the parameter row (the parameter-only values) all lanes of the block share, or null
 //   where they differ.
 
-constexpr int NP1 = NP > 0 ? NP : 1, NQ1 = NQ > 0 ? NQ : 1, NR1 = NR > 0 ? NR : 1, NC1 = NC > 0 ? NC : 1;
+constexpr int NP1 = NP > 0 ? NP : 1, NQ1 = NQ > 0 ? NQ : 1, NT1 = NT > 0 ? NT : 1, NR1 = NR > 0 ? NR : 1, NC1 = NC > 0 ? NC : 1;
 
 namespace {
 
@@ -141,9 +142,9 @@ extern "C" void tvm_forward(int64_t B, int64_t N, const double* grid, const doub
   const int64_t nblk = (B + LANES - 1) / LANES;
   #pragma omp parallel num_threads(threads)
   {
-    Arena arena(NZ + NP1 + NQ1 + NS + NR1 + NSTAGE * NZ + NZ + WS + 1);
+    Arena arena(NZ + NP1 + NQ1 + NS + NR1 + NSTAGE * NZ + NZ + NT1 + WS + 1);
     V *z = arena.take(NZ), *thv = arena.take(NP1), *prv = arena.take(NQ1), *sgv = arena.take(NS), *rcv = arena.take(NR1);
-    V *k = arena.take(NSTAGE * NZ), *y = arena.take(NZ), *ws = arena.take(WS + 1);
+    V *k = arena.take(NSTAGE * NZ), *y = arena.take(NZ), *tp = arena.take(NT1), *ws = arena.take(WS + 1);
     std::vector<M> ok(NC1), okacc(NC1);
     std::vector<double> pruv(NQ1);
     #pragma omp for schedule(dynamic, 1)
@@ -158,7 +159,7 @@ extern "C" void tvm_forward(int64_t B, int64_t N, const double* grid, const doub
         const double t0 = grid[s], t1 = grid[s + 1], dt = t1 - t0;
         for (int i = 0; i < NSTAGE; i++) {
           stage_input(i, dt, z, k, NZ, y);
-          rhs(stage_time(i, t0, t1, dt), y, thv, thu, prv, pru, sgv, rcv, k + i * NZ, ok.data(), ws);
+          rhs(stage_time(i, t0, t1, dt), y, thv, thu, prv, pru, sgv, rcv, k + i * NZ, ok.data(), tp, ws);
           for (int c = 0; c < NC; c++) okacc[c] &= ok[c];
         }
         step(dt, k, NZ, z);
@@ -177,11 +178,11 @@ extern "C" void tvm_backward(int64_t B, int64_t N, const double* grid, const dou
   const int64_t nblk = (B + LANES - 1) / LANES;
   #pragma omp parallel num_threads(threads)
   {
-    Arena arena(NZ + NP1 + 2 * NQ1 + NS + NR1 + 3 * NSTAGE * NZ + NP1 + NS + NZ + WS + 1);
+    Arena arena(NZ + NP1 + 2 * NQ1 + NS + NR1 + 3 * NSTAGE * NZ + NP1 + NS + NZ + NSTAGE * NT1 + WS + 1);
     V *lam = arena.take(NZ), *thv = arena.take(NP1), *prv = arena.take(NQ1), *sgv = arena.take(NS), *rcv = arena.take(NR1);
     V *Y = arena.take(NSTAGE * NZ), *k = arena.take(NSTAGE * NZ), *kbar = arena.take(NSTAGE * NZ);
     V *gthv = arena.take(NP1), *gprv = arena.take(NQ1), *gsgv = arena.take(NS), *ybar = arena.take(NZ);
-    V *ws = arena.take(WS + 1);
+    V *tape = arena.take(NSTAGE * NT1), *ws = arena.take(WS + 1);
     std::vector<M> ok(NC1), okacc(NC1);
     std::vector<double> pruv(NQ1);
     #pragma omp for schedule(dynamic, 1)
@@ -199,14 +200,16 @@ extern "C" void tvm_backward(int64_t B, int64_t N, const double* grid, const dou
       for (int64_t s = N - 1; s >= 0; s--) {
         const V* z = reinterpret_cast<const V*>(states + (s * nblk + blk) * NZ * LANES);
         const double t0 = grid[s], t1 = grid[s + 1], dt = t1 - t0;
-        for (int i = 0; i < NSTAGE; i++) {  // the stages again (the last one's output is not needed)
+        for (int i = 0; i < NSTAGE; i++) {  // the stages again, with their tapes (the last one's output is not needed)
           stage_input(i, dt, z, k, NZ, Y + i * NZ);
-          if (i < NSTAGE - 1) rhs(stage_time(i, t0, t1, dt), Y + i * NZ, thv, thu, prv, pru, sgv, rcv, k + i * NZ, ok.data(), ws);
+          if (i < NSTAGE - 1 || NT > 0)
+            rhs(stage_time(i, t0, t1, dt), Y + i * NZ, thv, thu, prv, pru, sgv, rcv, k + i * NZ, ok.data(), tape + i * NT, ws);
         }
         for (int i = 0; i < NSTAGE; i++)
           for (int j = 0; j < NZ; j++) kbar[i * NZ + j] = (dt * BW[i]) * lam[j];
         for (int i = NSTAGE - 1; i >= 0; i--) {
-          rhs_vjp(stage_time(i, t0, t1, dt), Y + i * NZ, thv, thu, prv, pru, sgv, rcv, kbar + i * NZ, ybar, gthv, gsgv, gprv, ws);
+          rhs_vjp(stage_time(i, t0, t1, dt), Y + i * NZ, thv, thu, prv, pru, sgv, rcv, tape + i * NT, kbar + i * NZ, ybar, gthv,
+                  gsgv, gprv, ws);
           for (int j = 0; j < NZ; j++) {
             lam[j] += ybar[j];
             for (int m = 0; m < i; m++)
@@ -231,7 +234,7 @@ extern "C" void tvm_forward_sensitivity(int64_t B, int64_t N, const double* grid
   constexpr int NZP = NZ * NP;
   #pragma omp parallel num_threads(threads)
   {
-    Arena arena(NZ + NP1 + NQ1 + NS + NR1 + NSTAGE * NZ + NZ + (NSTAGE + 2) * NZP + WS + 1);
+    Arena arena(NZ + NP1 + NQ1 + NS + NR1 + NSTAGE * NZ + NZ + (NSTAGE + 2) * NZP + NT1 + WS + 1);
     V *z = arena.take(NZ), *thv = arena.take(NP1), *prv = arena.take(NQ1), *sgv = arena.take(NS), *rcv = arena.take(NR1);
     V *k = arena.take(NSTAGE * NZ), *y = arena.take(NZ), *S = arena.take(NZP), *kS = arena.take(NSTAGE * NZP);
     V *yS = arena.take(NZP), *ws = arena.take(WS + 1);
