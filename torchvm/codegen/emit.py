@@ -22,14 +22,14 @@ import contextlib
 import math
 from collections import defaultdict
 from collections.abc import Hashable, Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from .expr import Node, topological
 from .loops import Chain, Cluster, Group, find_chains, find_groups, fuse
 from .ops import OPS, VMATH
 
-__all__ = ["Source", "Output", "literal", "write_function", "head", "head99"]
+__all__ = ["Source", "Output", "Deferral", "literal", "write_function", "head", "head99"]
 
 PRELUDE = Path(__file__).with_name("prelude.h")
 #: Runs of this many consecutive outputs of one dense product are written as a loop.
@@ -502,7 +502,8 @@ PART = 1500
 def write_function(src: Source, signature: str, outputs: Sequence[Output], arrays: Mapping[str, str],
                    scalars: Mapping[object, str] | None = None, finite: str | None = None, prefix: str = "t",
                    uniform: Mapping[str, str] | None = None, c99: bool = False,
-                   located: Mapping[int, tuple[str, int]] | None = None, assumed: Sequence[Node] | None = None) -> int:
+                   located: Mapping[int, tuple[str, int]] | None = None, assumed: Sequence[Node] | None = None,
+                   defer: Deferral | None = None) -> int:
     """Write ``static void <signature> { ... }`` computing ``outputs``; returns the workspace
     (``V ws[]``, a parameter of the signature) it needs, in vectors.
 
@@ -513,18 +514,22 @@ def write_function(src: Source, signature: str, outputs: Sequence[Output], array
     (``assumed``: the values to be checked; default: every assumption of the program) are checked
     into it (see the module docstring). ``uniform`` maps input kinds to a ``const double*`` that,
     where not null, holds the one value all lanes share (dense products read it then). ``c99``:
-    write plain C99 on ``double`` (after :func:`head99`) instead, as one function."""
+    write plain C99 on ``double`` (after :func:`head99`) instead, as one function. ``defer``: the
+    outer products accumulating into its targets are deferred (:class:`Deferral`, filled in)."""
     scalars = dict(scalars or {})
     located = dict(located or {})
     values = [o.value for o in outputs]
     program = next((v.program for v in values if isinstance(v, Node)), None)
     if assumed is None:
-        assumed = [s for z in program.assumed.values() for s in program.finite_sources(z)] if (finite and program is not None) else []
+        assumed = program.finite_sources(list(program.assumed.values())) if (finite and program is not None) else []
     stop = set(located)
     checks = _checked(list(assumed), {n.idx for n in topological(values, stop)}) if (finite and assumed) else []
     writer = _Writer(src, arrays, scalars, prefix, dict(uniform or {}), c99, located)
     order = topological(values + checks, stop)
-    outputs = _fuse_outer_products(writer, outputs, order)
+    outputs = _fuse_outer_products(writer, outputs, order, defer)
+    by_idx = {n.idx: n for n in order}
+    values = [o.value for o in outputs]  # without the outer products fused or deferred
+    order = topological(values + checks + [by_idx[g] for g in writer.fused], stop)
     plan = _Plan(writer, order, [v for v in values + checks if isinstance(v, Node)], c99)
     name, params = signature.split("(", 1)
     params = params.rsplit(")", 1)[0]
@@ -699,26 +704,80 @@ class _Plan:
                     w._release(*w.blocks.pop(key))
 
 
-def _fuse_outer_products(writer: _Writer, outputs: Sequence[Output], order: Sequence[Node]) -> list[Output]:
+@dataclass
+class Deferral:
+    """Weight gradients as reductions (see :func:`write_function`): the outer products ``x δᵀ`` that
+    accumulate into the arrays ``targets`` are not formed at each call; the function writes their
+    factors into its slot of the array ``array`` instead, and the caller sums a chunk of slots at
+    once (``Σ_c x_c δ_cᵀ``, a blocked product). ``products`` lists ``(target, offset, m, n, slot
+    offset)``: ``target[offset + i n + j] += Σ_c slot_c[slot offset + i] · slot_c[slot offset + m + j]``;
+    ``size``: the vectors of one slot."""
+
+    array: str
+    targets: tuple[str, ...]
+    products: list[tuple[str, int, int, int, int]] = field(default_factory=list)
+    size: int = 0
+
+
+def _outer_leaves(v, r: int) -> list | None:
+    """The outer products whose output ``r`` the sum ``v`` adds up (each ``elem(g, r)`` of a ``k = 1``
+    product, through additions only), in order; ``None`` if ``v`` is not such a sum."""
+    if not isinstance(v, Node):
+        return None
+    if v.op == "elem":
+        g = v.args[0]
+        return [g] if g.params[1] == 1 and v.params[0] == r else None
+    if v.op == "add":
+        left, right = (_outer_leaves(a, r) for a in v.args)
+        return None if left is None or right is None else left + right
+    return None
+
+
+def _tree(v) -> list[Node]:
+    return [v] + ([x for a in v.args for x in _tree(a)] if v.op == "add" else [])
+
+
+def _fuse_outer_products(writer: _Writer, outputs: Sequence[Output], order: Sequence[Node],
+                         defer: Deferral | None = None) -> list[Output]:
     """Outputs ``array[o + r] += elem(g, r)`` covering the whole of an outer product ``g`` (k = 1)
-    that nothing else reads: the product adds into the array itself (no scratch copy); the rest."""
-    used = {a.idx for n in order if n.op != "elem" for a in n.args if isinstance(a, Node)}
-    used |= {n.args[0].idx for n in order if n.op == "elem" and n.idx in used}
-    out, i = [], 0
+    that nothing else reads: the product adds into the array itself (no scratch copy). With
+    ``defer``, such blocks of its target arrays, and blocks whose every entry is a sum of outer
+    products' entries, are deferred: their factors are written into the slot instead. The rest."""
+    readers: dict[int, set[int]] = defaultdict(set)
+    for n in order:
+        for a in n.args:
+            if isinstance(a, Node):
+                readers[a.idx].add(n.idx)
+    out, extra, i = [], [], 0
     while i < len(outputs):
         o = outputs[i]
-        v = o.value
-        if (o.accumulate and isinstance(v, Node) and v.op == "elem" and v.params[0] == 0 and v.args[0].params[1] == 1
-                and v.args[0].idx not in used):
-            g = v.args[0]
-            size = g.params[0] * g.params[2]
+        leaves = _outer_leaves(o.value, 0) if o.accumulate else None
+        deferrable = defer is not None and o.array in defer.targets
+        if leaves and (deferrable or len(leaves) == 1):
+            shape = leaves[0].params
+            size = shape[0] * shape[2]
             run = outputs[i : i + size]
-            if len(run) == size and all(r.accumulate and r.array == o.array and r.index == o.index + j and isinstance(r.value, Node)
-                                        and r.value.op == "elem" and r.value.args[0] is g and r.value.params[0] == j
-                                        for j, r in enumerate(run)):
-                writer.fused[g.idx] = (o.array, o.index)
+            trees = [_tree(r.value) for r in run] if len(run) == size else []
+            ok = bool(trees) and all(g.params == shape for g in leaves) and len({g.idx for g in leaves}) == len(leaves) and all(
+                r.accumulate and r.array == o.array and r.index == o.index + j and _outer_leaves(r.value, j) == leaves
+                for j, r in enumerate(run))
+            if ok:
+                inside = {x.idx for t in trees for x in t} | {g.idx for g in leaves}
+                roots = {t[0].idx for t in trees}
+                ok = all(readers[x] <= inside for x in inside if x not in roots) and all(not readers[x] for x in roots)
+            if ok and deferrable:
+                m, _, n = shape
+                for g in leaves:
+                    base = defer.size
+                    defer.size += m + n
+                    defer.products.append((o.array, o.index, m, n, base))
+                    extra += [Output(defer.array, base + q, a) for q, a in enumerate(g.args)]
+                i += size
+                continue
+            if ok:
+                writer.fused[leaves[0].idx] = (o.array, o.index)
                 i += size
                 continue
         out.append(o)
         i += 1
-    return out
+    return out + extra

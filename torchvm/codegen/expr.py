@@ -154,9 +154,10 @@ class Program:
         self.zeros.add(node.idx)
         return node
 
-    def finite_sources(self, x: Node) -> list[Node]:
-        """The values whose finiteness makes the zero node ``x`` finite (its non-zero operands)."""
-        out, stack, seen = [], [x], set()
+    def finite_sources(self, x: Node | Sequence[Node]) -> list[Node]:
+        """The values whose finiteness makes the zero node ``x`` (or every one of the zero nodes ``x``)
+        finite: its non-zero operands, each once."""
+        out, stack, seen = [], [x] if isinstance(x, Node) else list(x), set()
         while stack:
             n = stack.pop()
             if n.idx in seen:

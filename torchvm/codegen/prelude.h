@@ -9,7 +9,13 @@
 #define LANES TVM_LANES
 typedef double V __attribute__((vector_size(LANES * 8)));  // one double per scenario of a block
 typedef long long M __attribute__((vector_size(LANES * 8)));  // a condition per scenario: -1 true, 0 false
-#define C(x) ((V){} + (x))
+// C(x): x in every lane (a plain broadcast: x + 0 would turn -0.0 into +0.0)
+static inline V tvm_splat(double x) {
+  V v;
+  for (int i = 0; i < LANES; i++) v[i] = x;
+  return v;
+}
+#define C(x) tvm_splat(x)
 #define MTRUE ((M){} - 1)
 #define MFALSE ((M){})
 

@@ -33,7 +33,7 @@ from torch import Tensor
 
 from ..codegen import ad
 from ..codegen.build import BuildError, Target, build, cache_dir, target
-from ..codegen.emit import Output, Source, head, write_function
+from ..codegen.emit import Deferral, Output, Source, head, write_function
 from ..codegen.expr import Unsupported, topological
 from ..codegen.hoist import Hoisting, parameter_only
 from ..codegen.ops import VMATH
@@ -73,7 +73,7 @@ def hoisting(rhs: RhsProgram) -> Hoisting:
 def _sources(rhs: RhsProgram, hoist: Hoisting) -> tuple[list, list]:
     """The values whose finiteness the folding assumed: ``(parameter-only ones, the others)``."""
     p = rhs.program
-    found = [s for z in p.assumed.values() for s in p.finite_sources(z)]
+    found = p.finite_sources(list(p.assumed.values()))
     return [s for s in found if s.idx in hoist.static], [s for s in found if s.idx not in hoist.static]
 
 
@@ -133,7 +133,7 @@ def _write_rhs(src: Source, rhs: RhsProgram, hoist: Hoisting, tape: tuple = ()) 
                           assumed=_sources(rhs, hoist)[1])
 
 
-def _write_vjp(src: Source, rhs: RhsProgram, hoist: Hoisting, adj: Adjoint) -> int:
+def _write_vjp(src: Source, rhs: RhsProgram, hoist: Hoisting, adj: Adjoint, defer: Deferral) -> int:
     grads = adj.grads
     nz, nt, ns = rhs.n_z, rhs.n_theta, rhs.n_sig
     outputs = [Output("gz", i, g) for i, g in enumerate(grads[:nz])]
@@ -141,8 +141,8 @@ def _write_vjp(src: Source, rhs: RhsProgram, hoist: Hoisting, adj: Adjoint) -> i
     outputs += [Output("gsg", i, g, accumulate=True) for i, g in enumerate(grads[nz + nt : nz + nt + ns])]
     outputs += [Output("gp", k, g, accumulate=True) for k, g in enumerate(grads[nz + nt + ns :])]
     located = _located(hoist) | {n.idx: ("tape", k) for k, n in enumerate(adj.tape)}
-    return write_function(src, f"rhs_vjp({_SIGNATURE}, const V* tp, const V* lam, V* gz, V* gth, V* gsg, V* gp, V* ws)",
-                          outputs, _ARRAYS, _SCALARS, prefix="u", uniform=_UNIFORM, located=located)
+    return write_function(src, f"rhs_vjp({_SIGNATURE}, const V* tp, const V* lam, V* gz, V* gth, V* gsg, V* gp, V* df, V* ws)",
+                          outputs, _ARRAYS, _SCALARS, prefix="u", uniform=_UNIFORM, located=located, defer=defer)
 
 
 def _write_jvp(src: Source, rhs: RhsProgram) -> int:
@@ -166,11 +166,12 @@ def kernel_source(rhs: RhsProgram, method: str, sensitivity: bool, tgt: Target) 
     hoist = Hoisting(frozenset(), ()) if sensitivity else hoisting(rhs)
     functions = Source()
     adj = None if sensitivity else adjoint(rhs, hoist)
+    defer = Deferral("df", ("gth", "gp"))
     parts = [_write_pre(functions, rhs, hoist), _write_rhs(functions, rhs, hoist, () if adj is None else adj.tape)]
     if adj is None:
         parts.append(_write_jvp(functions, rhs))
     else:
-        parts += [_write_vjp(functions, rhs, hoist, adj), _write_pre_vjp(functions, rhs, hoist)]
+        parts += [_write_vjp(functions, rhs, hoist, adj, defer), _write_pre_vjp(functions, rhs, hoist)]
     workspace = max(parts)
     src = head(tgt.lanes, tgt.mvec_prefix)
     n_checks = len(rhs.checks) + (assumption_check(rhs) is not None)
@@ -179,11 +180,21 @@ def kernel_source(rhs: RhsProgram, method: str, sensitivity: bool, tgt: Target) 
              f"NT = {0 if adj is None else len(adj.tape)}, NS = {rhs.n_sig}, NR = {rhs.n_rc}, NC = {n_checks}, "
              f"NA = {-1 if check is None else check}, "
              f"NSTAGE = {len(c)}, WS = {workspace};")
+    src.line(f"constexpr int ND = {len(defer.products)}, NDF = {defer.size};  // deferred outer products, one slot's vectors")
+    table = lambda k: ", ".join(str(d[k]) for d in defer.products) or "0"  # noqa: E731
+    src.line(f"static const int DF_T[] = {{ {', '.join('0' if d[0] == 'gth' else '1' for d in defer.products) or '0'} }};")
+    for k, name in ((1, "DF_O"), (2, "DF_M"), (3, "DF_N"), (4, "DF_B")):
+        src.line(f"static const int {name}[] = {{ {table(k)} }};")
     src.line(f"static const double CT[NSTAGE] = {{ {', '.join(map(repr, c))} }};")
     rows = ", ".join("{" + ", ".join(repr(float(x)) for x in (list(r) + [0.0] * (len(c) - len(r)))) + "}" for r in a)
     src.line(f"static const double A[NSTAGE][NSTAGE] = {{ {rows} }};")
     src.line(f"static const double BW[NSTAGE] = {{ {', '.join(map(repr, b))} }};")
+    # the generated functions are long straight-line code: at -O1 they compile in about half the time of
+    # -O2 and run within a few per cent of it (measured on the laparoscopy loops); the driver keeps -O2
+    src.line("#pragma GCC push_options")
+    src.line('#pragma GCC optimize ("O1")')
     src.verbatim(functions.text())
+    src.line("#pragma GCC pop_options")
     if sensitivity:
         src.line("#define TVM_SENSITIVITY")
     src.verbatim(DRIVER.read_text())

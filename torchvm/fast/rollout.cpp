@@ -13,8 +13,10 @@
 //   pre(th, thu, pr, ok, ws): the NQ parameter-only values pr (and *ok: their assumptions held);
 //   rhs(t, z, th, thu, pr, pru, sg, rc, out, ok, tp, ws), which also writes the NT costly values of its
 //   evaluation that the vector-Jacobian product reads (the tape tp), and
-//   rhs_vjp(t, z, th, thu, pr, pru, sg, rc, tp, lam, gz, gth, gsg, gp, ws), accumulating the cotangents gp
-//   of pr, which pre_vjp(th, thu, gp, gth, ws) chains back into gth once per block;
+//   rhs_vjp(t, z, th, thu, pr, pru, sg, rc, tp, lam, gz, gth, gsg, gp, df, ws), accumulating the cotangents
+//   gp of pr, which pre_vjp(th, thu, gp, gth, ws) chains back into gth once per block; the ND outer
+//   products x dᵀ that add into gth or gp (DF_T 0 / 1) at DF_O, m = DF_M, n = DF_N, it writes as factors
+//   into its slot df (x at DF_B, d after it; NDF vectors a slot), and the driver sums a chunk of slots;
 //   or with TVM_SENSITIVITY rhs_jvp(t, z, th, thu, pr, pru, sg, rc, S, out, Sdot, ok, ws) (NQ = 0);
 //   thu (pru) is the parameter row (the parameter-only values) all lanes of the block share, or null
 //   where they differ.
@@ -122,6 +124,53 @@ inline const double* precompute(const V* thv, const double* thu, V* pr, double* 
   return pru;
 }
 
+// out[i n + j] += sum_c x_c[i] d_c[j] over `count` slots of NDF vectors (x at a, d at b in a slot): the
+// deferred weight gradients of a chunk of stages as one product, in tiles of 2 x 4 register accumulators.
+inline void outer_sum(const V* df, int count, int a, int b, int m, int n, V* out) {
+  int i = 0;
+  for (; i + 2 <= m; i += 2) {
+    int j = 0;
+    for (; j + 4 <= n; j += 4) {
+      V s00 = C(0.0), s01 = C(0.0), s02 = C(0.0), s03 = C(0.0), s10 = C(0.0), s11 = C(0.0), s12 = C(0.0), s13 = C(0.0);
+      for (int c = 0; c < count; c++) {
+        const V* r = df + (size_t)c * NDF;
+        const V x0 = r[a + i], x1 = r[a + i + 1], y0 = r[b + j], y1 = r[b + j + 1], y2 = r[b + j + 2], y3 = r[b + j + 3];
+        s00 += x0 * y0; s01 += x0 * y1; s02 += x0 * y2; s03 += x0 * y3;
+        s10 += x1 * y0; s11 += x1 * y1; s12 += x1 * y2; s13 += x1 * y3;
+      }
+      V* o0 = out + i * n + j;
+      V* o1 = o0 + n;
+      o0[0] += s00; o0[1] += s01; o0[2] += s02; o0[3] += s03;
+      o1[0] += s10; o1[1] += s11; o1[2] += s12; o1[3] += s13;
+    }
+    for (; j < n; j++) {
+      V s0 = C(0.0), s1 = C(0.0);
+      for (int c = 0; c < count; c++) {
+        const V* r = df + (size_t)c * NDF;
+        s0 += r[a + i] * r[b + j];
+        s1 += r[a + i + 1] * r[b + j];
+      }
+      out[i * n + j] += s0;
+      out[(i + 1) * n + j] += s1;
+    }
+  }
+  for (; i < m; i++)
+    for (int j = 0; j < n; j++) {
+      V s = C(0.0);
+      for (int c = 0; c < count; c++) s += df[(size_t)c * NDF + a + i] * df[(size_t)c * NDF + b + j];
+      out[i * n + j] += s;
+    }
+}
+
+// The deferred outer products of `count` slots added into gth and gp.
+inline void flush(const V* df, int count, V* gth, V* gp) {
+  for (int p = 0; p < ND; p++)
+    outer_sum(df, count, DF_B[p], DF_B[p] + DF_M[p], DF_M[p], DF_N[p], (DF_T[p] ? gp : gth) + DF_O[p]);
+}
+
+// Stage calls whose deferred outer products are summed together (a chunk).
+constexpr int CHUNK = 16;
+
 // Consecutive arrays carved out of one heap allocation.
 struct Arena {
   std::vector<V> mem;
@@ -178,11 +227,11 @@ extern "C" void tvm_backward(int64_t B, int64_t N, const double* grid, const dou
   const int64_t nblk = (B + LANES - 1) / LANES;
   #pragma omp parallel num_threads(threads)
   {
-    Arena arena(NZ + NP1 + 2 * NQ1 + NS + NR1 + 3 * NSTAGE * NZ + NP1 + NS + NZ + NSTAGE * NT1 + WS + 1);
+    Arena arena(NZ + NP1 + 2 * NQ1 + NS + NR1 + 3 * NSTAGE * NZ + NP1 + NS + NZ + NSTAGE * NT1 + CHUNK * NDF + WS + 1);
     V *lam = arena.take(NZ), *thv = arena.take(NP1), *prv = arena.take(NQ1), *sgv = arena.take(NS), *rcv = arena.take(NR1);
     V *Y = arena.take(NSTAGE * NZ), *k = arena.take(NSTAGE * NZ), *kbar = arena.take(NSTAGE * NZ);
     V *gthv = arena.take(NP1), *gprv = arena.take(NQ1), *gsgv = arena.take(NS), *ybar = arena.take(NZ);
-    V *tape = arena.take(NSTAGE * NT1), *ws = arena.take(WS + 1);
+    V *tape = arena.take(NSTAGE * NT1), *df = arena.take(CHUNK * NDF), *ws = arena.take(WS + 1);
     std::vector<M> ok(NC1), okacc(NC1);
     std::vector<double> pruv(NQ1);
     #pragma omp for schedule(dynamic, 1)
@@ -197,6 +246,7 @@ extern "C" void tvm_backward(int64_t B, int64_t N, const double* grid, const dou
       for (int j = 0; j < NP; j++) gthv[j] = C(0.0);
       for (int j = 0; j < NQ; j++) gprv[j] = C(0.0);
       for (int j = 0; j < NS; j++) gsgv[j] = C(0.0);
+      int slots = 0;  // filled slots of df
       for (int64_t s = N - 1; s >= 0; s--) {
         const V* z = reinterpret_cast<const V*>(states + (s * nblk + blk) * NZ * LANES);
         const double t0 = grid[s], t1 = grid[s + 1], dt = t1 - t0;
@@ -209,7 +259,11 @@ extern "C" void tvm_backward(int64_t B, int64_t N, const double* grid, const dou
           for (int j = 0; j < NZ; j++) kbar[i * NZ + j] = (dt * BW[i]) * lam[j];
         for (int i = NSTAGE - 1; i >= 0; i--) {
           rhs_vjp(stage_time(i, t0, t1, dt), Y + i * NZ, thv, thu, prv, pru, sgv, rcv, tape + i * NT, kbar + i * NZ, ybar, gthv,
-                  gsgv, gprv, ws);
+                  gsgv, gprv, df + (size_t)slots * NDF, ws);
+          if (ND > 0 && ++slots == CHUNK) {
+            flush(df, slots, gthv, gprv);
+            slots = 0;
+          }
           for (int j = 0; j < NZ; j++) {
             lam[j] += ybar[j];
             for (int m = 0; m < i; m++)
@@ -217,6 +271,7 @@ extern "C" void tvm_backward(int64_t B, int64_t N, const double* grid, const dou
           }
         }
       }
+      if (ND > 0 && slots > 0) flush(df, slots, gthv, gprv);
       if (NQ > 0) pre_vjp(thv, thu, gprv, gthv, ws);
       store(lam0, B, b0, NZ, lam);
       store(gth, B, b0, NP, gthv);
