@@ -9,11 +9,15 @@
 #define LANES TVM_LANES
 typedef double V __attribute__((vector_size(LANES * 8)));  // one double per scenario of a block
 typedef long long M __attribute__((vector_size(LANES * 8)));  // a condition per scenario: -1 true, 0 false
-// C(x): x in every lane (a plain broadcast: x + 0 would turn -0.0 into +0.0)
+// C(x): x in every lane (a plain broadcast, one instruction: x + 0 would turn -0.0 into +0.0)
 static inline V tvm_splat(double x) {
-  V v;
-  for (int i = 0; i < LANES; i++) v[i] = x;
-  return v;
+#if LANES == 8
+  return (V){x, x, x, x, x, x, x, x};
+#elif LANES == 4
+  return (V){x, x, x, x};
+#else
+  return (V){x, x};
+#endif
 }
 #define C(x) tvm_splat(x)
 #define MTRUE ((M){} - 1)
@@ -29,7 +33,7 @@ static inline V tvm_splat(double x) {
 // x = 20 it is 1 to the last bit, so x is taken as 20 there (expm1 would overflow)
 #define TVM_VMATH_TANH \
   extern "C" V TVM_CAT(TVM_MVEC_PREFIX, expm1)(V); \
-  static inline V v_tanh(V x) { \
+  static inline __attribute__((always_inline)) V v_tanh(V x) { \
     const V e = TVM_CAT(TVM_MVEC_PREFIX, expm1)(C(2.0) * (x > C(20.0) ? C(20.0) : x)); \
     return e / (e + C(2.0)); }
 #else
