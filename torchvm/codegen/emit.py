@@ -493,12 +493,6 @@ def _checked(needed: Sequence[Node], computed: set[int]) -> list[Node]:
     return checks
 
 
-#: The statements of one part of a long function (a loop counts as 3, a dense product as 10): the
-#: parts are separate functions, so the compiler's register allocation stays near linear in the
-#: length of the program; values read by a later part pass through the workspace.
-PART = 1500
-
-
 def write_function(src: Source, signature: str, outputs: Sequence[Output], arrays: Mapping[str, str],
                    scalars: Mapping[object, str] | None = None, finite: str | None = None, prefix: str = "t",
                    uniform: Mapping[str, str] | None = None, c99: bool = False,
@@ -556,9 +550,11 @@ def write_function(src: Source, signature: str, outputs: Sequence[Output], array
 
 
 #: The statements of one part of a long function (a loop counts as a few): the parts are separate
-#: functions, so the compiler's register allocation stays near linear in the length of the program;
-#: values read by a later part pass through the workspace.
-PART = 1500
+#: functions, so the compiler's register allocation stays near linear in the length of the program
+#: (the learned laparoscopy loop: 14 s of g++ in one piece, 7 s in parts of 4 000); the values read by
+#: a later part pass through the workspace, which costs run time (the laparoscopy adjoint: about 10 %
+#: in parts of 4 000, 3 % in parts of 8 000).
+PART = 6000
 
 
 class _Plan:
@@ -591,19 +587,49 @@ class _Plan:
                 stored |= {w.member[a.idx][0] for a in n.args if isinstance(a, Node) and a.idx in w.member}
         self.clusters, self.cluster_of = fuse(self.groups, stored)
         units = self._order(order)
-        self.parts: list[list[tuple[str, int]]] = [[]]
-        cost = 0
-        for u in units:
-            self.parts[-1].append(u)
-            cost += 1 if u[0] == "n" and self.nodes[u[1]].op != "gemm" else 10 if u[0] == "n" else \
-                2 + len(self.clusters[u[1]].members) if u[0] == "c" else 2
-            if cost >= PART and not c99:
-                self.parts.append([])
-                cost = 0
-        if not self.parts[-1] and len(self.parts) > 1:
-            self.parts.pop()
+        self.parts = [units] if c99 else self._split(units, results)
         self.index = {u: (p, i) for p, us in enumerate(self.parts) for i, u in enumerate(us)}
         self._lifetimes(results)
+
+    def _split(self, units: list[tuple[str, int]], results: Sequence[Node]) -> list[list[tuple[str, int]]]:
+        """Parts of about :data:`PART` statements, each cut where the fewest scalars are live across it
+        (within a window of ±40 % of a part): they are what passes through the workspace."""
+        cost = [1 if u[0] == "n" and self.nodes[u[1]].op != "gemm" else 10 if u[0] == "n" else
+                2 + len(self.clusters[u[1]].members) if u[0] == "c" else 2 for u in units]
+        if sum(cost) < 1.4 * PART:
+            return [units]
+        at = {u: i for i, u in enumerate(units)}
+        last = list(range(len(units)))  # the last unit reading each unit's scalar
+        for i, u in enumerate(units):
+            for a in self.reads(u):
+                d = self.unit(a)
+                if d is not None and d != u and (d[0] != "n" or self.nodes[d[1]].op != "gemm"):
+                    last[at[d]] = max(last[at[d]], i)
+        for v in results:
+            d = self.unit(v)
+            if d is not None:
+                last[at[d]] = len(units)
+        delta = [0] * (len(units) + 2)
+        for i, l in enumerate(last):
+            if l > i:
+                delta[i + 1] += 1
+                delta[l + 1] -= 1
+        live, running = [], 0  # live[c]: scalars defined before unit c and read from it on
+        for c in range(len(units) + 1):
+            running += delta[c]
+            live.append(running)
+        cuts, start = [], 0
+        prefix = [0]
+        for c in cost:
+            prefix.append(prefix[-1] + c)
+        while prefix[-1] - prefix[start] > 1.4 * PART:
+            lo = next(c for c in range(start + 1, len(units)) if prefix[c] - prefix[start] >= 0.6 * PART)
+            window = [c for c in range(lo, len(units)) if prefix[c] - prefix[start] <= 1.4 * PART] or [lo]
+            cut = min(window, key=lambda c: (live[c], c))
+            cuts.append(cut)
+            start = cut
+        bounds = [0] + cuts + [len(units)]
+        return [units[a:b] for a, b in zip(bounds, bounds[1:])]
 
     def unit(self, a) -> tuple[str, int] | None:
         """The unit that computes the value ``a`` (``None``: an input, a constant, a located value)."""
@@ -662,10 +688,8 @@ class _Plan:
             elif a.idx in w.member:
                 key = ("group", w.member[a.idx][0])
             else:
-                u = self.unit(a)
-                if u[0] != "n" or a.op != "gemm":
-                    if self.index[u][0] < at[0]:
-                        self.carried[a.idx] = ""
+                if self.index[self.unit(a)][0] < at[0]:
+                    self.carried[a.idx] = ""
                 return
             if last.get(key, (-1, -1)) < at:
                 last[key] = at

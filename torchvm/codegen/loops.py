@@ -27,8 +27,9 @@ from .ops import OPS
 
 __all__ = ["Slot", "Group", "Cluster", "Chain", "find_groups", "fuse", "find_chains", "RUN_MIN"]
 
-#: The fewest members a group has (shorter runs stay statements).
-RUN_MIN = 4
+#: The fewest members a group has: shorter runs stay statements (in registers; measured on the
+#: laparoscopy loop's mechanism, loops of fewer members were slower than its straight-line code).
+RUN_MIN = 16
 
 
 @dataclass(frozen=True)

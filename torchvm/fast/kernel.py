@@ -112,7 +112,11 @@ class Adjoint:
     tape: tuple
 
 
-def adjoint(rhs: RhsProgram, hoist: Hoisting) -> Adjoint:
+#: A library function's cost in operations, for the tape's cost model (a vector call: about 25 cycles).
+CALL_COST = 25
+
+
+def adjoint(rhs: RhsProgram, hoist: Hoisting, stages: int) -> Adjoint:
     p = rhs.program
     lam = [p.input(("lam", i)) for i in range(rhs.n_z)]
     wrt = rhs.inputs("z", rhs.n_z) + rhs.inputs("theta", rhs.n_theta) + rhs.inputs("sig", rhs.n_sig) + list(hoist.frontier)
@@ -121,6 +125,11 @@ def adjoint(rhs: RhsProgram, hoist: Hoisting) -> Adjoint:
     primal = {n.idx for n in topological(list(rhs.zdot) + [c for c, _ in rhs.checks], stop)}
     needed = topological(grads, stop)
     tape = sorted((n for n in needed if n.idx in primal and n.op in TAPED and n.idx not in stop), key=lambda n: n.idx)
+    # the tape costs one more evaluation per step (the last stage's); it saves computing its values again
+    # in each stage's product: worth it where they are many (networks), not for a few sines (mechanisms)
+    costly = sum(1 for i in primal if p.nodes[i].op in TAPED)
+    if stages * (CALL_COST - 2) * len(tape) <= len(primal) + CALL_COST * costly:
+        tape = []
     return Adjoint(grads, tuple(tape))
 
 
@@ -165,7 +174,7 @@ def kernel_source(rhs: RhsProgram, method: str, sensitivity: bool, tgt: Target) 
     c, a, b = SCHEMES[method]
     hoist = Hoisting(frozenset(), ()) if sensitivity else hoisting(rhs)
     functions = Source()
-    adj = None if sensitivity else adjoint(rhs, hoist)
+    adj = None if sensitivity else adjoint(rhs, hoist, len(c))
     defer = Deferral("df", ("gth", "gp"))
     parts = [_write_pre(functions, rhs, hoist), _write_rhs(functions, rhs, hoist, () if adj is None else adj.tape)]
     if adj is None:
