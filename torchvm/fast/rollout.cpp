@@ -168,8 +168,9 @@ inline void flush(const V* df, int count, V* gth, V* gp) {
     outer_sum(df, count, DF_B[p], DF_B[p] + DF_M[p], DF_M[p], DF_N[p], (DF_T[p] ? gp : gth) + DF_O[p]);
 }
 
-// Stage calls whose deferred outer products are summed together (a chunk).
-constexpr int CHUNK = 16;
+// Stage calls whose deferred outer products are summed together (a chunk: 8 keeps the slots of a
+// 64-wide layer in the L1 cache; 16 was 9 % slower on the MLP cart).
+constexpr int CHUNK = 8;
 
 // Consecutive arrays carved out of one heap allocation.
 struct Arena {
