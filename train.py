@@ -44,6 +44,7 @@ from torchvm.config import (
     Config,
     ConfigError,
     build_fresh,
+    build_validation,
     build_metric,
     build_scenarios,
     build_system,
@@ -168,6 +169,7 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
     out = Path(distributed.broadcast_object(str(out)))  # every rank reads rank 0's checkpoint; only rank 0 writes
     robust = config.tuner.robust
     pool = build_fresh(config, robust.pool, POOL_SEED) if robust else None
+    validation = build_validation(config, config.tuner.validation) if config.tuner.validation else None
     result = tune(
         system,
         scenarios,
@@ -180,6 +182,7 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
         fingerprint=fingerprint,
         progress=config.progress and distributed.is_writer(),
         pool=pool,
+        validation=validation,
     )
     heldout = heldout_report(config, system, result) if config.tuner.heldout else None
     if not distributed.is_writer():
@@ -211,7 +214,8 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
                "steps": final["step"], "wall_s": final["elapsed_s"], "mean_cost": final.get("mean_cost"),
                "certificate": result.certificate,
                "robust": {"pool": pool[1].batch, "seed": config.seed + POOL_SEED, "added": result.pool_added} if robust else None,
-               "starts": result.starts, "heldout": heldout, "hinf": hinf, "system_info": getattr(system, "build_info", {})},
+               "starts": result.starts, "heldout": heldout, "hinf": hinf, "system_info": getattr(system, "build_info", {}),
+               "validation": result.validation},
     )
     if config.figures:
         write_figures(result, out, system, (hinf["optimum_k"], hinf["optimum_b"]) if hinf else None)

@@ -293,6 +293,12 @@ class ClosedLoop(nn.Module):
 
     forward = dynamics
 
+    def element_coordinates(self, x: Tensor, w: Tensor | None = None, w_dot: Tensor | None = None) -> dict:
+        """The coordinate (``z``, ``ż``, ...: :class:`~torchvm.coordinates.CoordinateValue`) of every
+        spring and damper at the state ``x`` (..., n_x) and input ``w``, as the controller sees it (the
+        measured state), by component name."""
+        return self.controller.coordinate_values(self._states(x, self._inputs(w, w_dot))[1])
+
     # ------------------------------------------------------------------------------------
     def storage(self, t: Tensor, x: Tensor, w: Tensor | None = None) -> Tensor:
         """Closed-loop storage ``E`` (...,): robot and virtual-structure kinetic energy plus

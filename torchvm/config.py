@@ -37,8 +37,10 @@ __all__ = [
     "check_against_system",
     "HELDOUT_SEED",
     "POOL_SEED",
+    "VALIDATION_SEED",
     "build_fresh",
     "build_heldout",
+    "build_validation",
     "training_system",
     "evaluate_heldout",
 ]
@@ -47,6 +49,8 @@ __all__ = [
 #: with ``seed + POOL_SEED + i`` (never the training draws, never each other's).
 HELDOUT_SEED = 1_000_003
 POOL_SEED = 2_000_003
+#: Validation scenarios (``tuner.validation``) are drawn with ``seed + VALIDATION_SEED + i``.
+VALIDATION_SEED = 3_000_003
 
 #: Scenario kinds whose parameters are the typed fields of :class:`ScenarioConfig`.
 GENERIC_KINDS = {"sine_bank": ("f_min", "f_max"), "sum_of_sines": ("ranges", "terms", "amplitude_max"),
@@ -349,7 +353,8 @@ def parse_config(d: Mapping[str, Any]) -> Config:
         {"kind": str, "method": str, "lr": float, "steps": int, "max": str, "temperature": float, "limits": _limits,
          "limit_weight": float, "bounds": _bounds, "checkpoint_every": int, "adversary": _adversary,
          "tolerance": float, "starts": int, "halve_every": int, "start_decades": float, "radius": float, "active_radius": _optional_float,
-         "heldout": int, "robust": _robust, "weight_decay": float, "hessian": str, "memory": int, "dense_max": int},
+         "heldout": int, "robust": _robust, "weight_decay": float, "hessian": str, "memory": int, "dense_max": int,
+         "validation": int, "validate_every": int, "validation_patience": int, "local_limits": _limits, "local_every": int},
     )
     kwargs = {k: _convert(k, d[k], kind) for k, kind in top.items() if k in d}
     if "name" not in kwargs:
@@ -472,6 +477,11 @@ def build_fresh(cfg: Config, count: int, offset: int = HELDOUT_SEED) -> tuple[nn
 def build_heldout(cfg: Config, count: int) -> tuple[nn.Module, Sines]:
     """:func:`build_fresh` with the held-out seeds."""
     return build_fresh(cfg, count, HELDOUT_SEED)
+
+
+def build_validation(cfg: Config, count: int) -> tuple[nn.Module, Sines]:
+    """:func:`build_fresh` with the validation seeds (apart from the training, held-out and pool ones)."""
+    return build_fresh(cfg, count, VALIDATION_SEED)
 
 
 def evaluate_heldout(cfg: Config, system: nn.Module, count: int) -> dict:

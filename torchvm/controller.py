@@ -172,6 +172,10 @@ class Controller(nn.Module):
         }
 
     # ------------------------------------------------------------------------------------
+    def coordinate_values(self, s: MechanismState) -> dict[str, CoordinateValue]:
+        """The coordinate of every spring and damper at the state ``s``, by component name."""
+        return self._values(s)
+
     def _values(self, s: MechanismState) -> dict[str, CoordinateValue]:
         cache: dict[int, CoordinateValue] = {}
         out = {}

@@ -45,6 +45,7 @@ from torchvm import distributed
 from torchvm.errors import CheckpointError
 from torchvm.components import PositiveParameter, WeightParameter, is_weight
 from torchvm.io import write_atomic
+from torchvm.local_limits import LocalLimits
 from torchvm.metrics import Metric
 from torchvm.minimax import MinimaxSQP, SoftLimits, SolverSettings, Start, minimax_solver
 from torchvm.rollout import (
@@ -202,6 +203,17 @@ class TunerSettings:
             :mod:`torchvm.minimax`.
         memory: the limited-memory matrix's pairs.
         dense_max: the most parameters ``"auto"`` solves with the dense matrix.
+        validation: fresh scenarios (seeds apart from the training and held-out ones:
+            :func:`torchvm.config.build_validation`) on which the tuner judges its point, forward only,
+            every ``validate_every`` iterations (and at the start and the end); it keeps the best
+            validated point and stops once ``validation_patience`` validations in a row did not improve
+            on the best (0: none).
+        validate_every, validation_patience: see ``validation``.
+        local_limits: soft limits ``{element: limit}`` on learned (or linear) elements' local stiffness
+            or damping over the visited states (:mod:`torchvm.local_limits`), with ``limit_weight``;
+            the states are sampled every ``local_every``-th grid point of the training rollouts, again
+            every ``validate_every`` iterations (the SQP then re-evaluates its point, warm).
+        local_every: see ``local_limits``.
     """
 
     kind: str = "sampled"
@@ -227,6 +239,11 @@ class TunerSettings:
     hessian: str = "auto"
     memory: int = 20
     dense_max: int = 200
+    validation: int = 0
+    validate_every: int = 5
+    validation_patience: int = 3
+    local_limits: Mapping[str, float] = field(default_factory=dict)
+    local_every: int = 50
 
     def __post_init__(self) -> None:
         if self.kind not in ("sampled", "adversarial"):
@@ -261,8 +278,14 @@ class TunerSettings:
             raise ValueError(f"tuner.halve_every: must be >= 0, got {self.halve_every}")
         if not self.start_decades > 0:
             raise ValueError(f"tuner.start_decades: must be > 0, got {self.start_decades}")
-        if self.heldout < 0:
-            raise ValueError(f"tuner.heldout: must be >= 0, got {self.heldout}")
+        for name in ("heldout", "validation"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"tuner.{name}: must be >= 0, got {getattr(self, name)}")
+        for name in ("validate_every", "validation_patience", "local_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"tuner.{name}: must be >= 1, got {getattr(self, name)}")
+        if self.validation and self.kind != "sampled":
+            raise ValueError("tuner.validation: needs a sampled run (kind 'sampled')")
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
             raise ValueError(f"tuner.weight_decay: must be a finite number >= 0, got {self.weight_decay}")
         if self.kind == "adversarial" and self.adversary is None:
@@ -301,6 +324,9 @@ class TuningResult:
             ``iterations``, ``stationarity``); the tuned point is the best.
         pool_added: the robust loop's pool scenarios added to the training set, in order (their
             signals are the last rows of ``signals``).
+        validation: with ``settings.validation``: ``{"count", "best": {"step", "worst_cost",
+            "mean_cost", "training_worst_cost"}, "last": {...}, "stopped": bool}``: the kept point (the
+            best validated) and the last one validated (``None`` without validation).
     """
 
     cost: float
@@ -310,6 +336,7 @@ class TuningResult:
     certificate: dict | None = None
     starts: list[dict] = field(default_factory=list)
     pool_added: list[int] = field(default_factory=list)
+    validation: dict | None = None
 
 
 def check_parameter_names(tunable: Mapping[str, PositiveParameter | WeightParameter], settings: TunerSettings) -> None:
@@ -529,10 +556,13 @@ class _State:
     stale: int = 0  # consecutive adversary searches that did not grow the worst case
     solver: list[dict] | None = None  # the SQP's starts (``Start.to_dict``) once it has begun
     pool_added: list[int] = field(default_factory=list)  # the robust loop's pool scenarios in the training set
+    validated: dict | None = None  # the best validated point: {"x", "step", "worst_cost", "mean_cost", "training_worst_cost"}
+    last_validated: dict | None = None
+    unimproved: int = 0  # validations in a row without a new best
 
 
 _STATE_FIELDS = ("round", "phase_step", "step", "history", "done", "stop_reason", "elapsed", "stale", "solver",
-                 "pool_added")
+                 "pool_added", "validated", "last_validated", "unimproved")
 
 
 def _values(tunable: Mapping[str, PositiveParameter | WeightParameter], thetas: Mapping[str, Tensor]) -> dict[str, float | str]:
@@ -568,7 +598,8 @@ def _load_checkpoint(path: Path, system: nn.Module, opt: torch.optim.Optimizer, 
             for name, theta in tunable_thetas(system).items():
                 theta.copy_(saved[name])
         opt.load_state_dict(ck["optimizer"])
-        return _State(signals=Sines.from_dict(ck["signals"]), **{k: ck[k] for k in _STATE_FIELDS})
+        optional = ("validated", "last_validated", "unimproved")  # absent from checkpoints written before them
+        return _State(signals=Sines.from_dict(ck["signals"]), **{k: ck[k] for k in _STATE_FIELDS if k in ck or k not in optional})
     except (KeyError, TypeError, RuntimeError) as exc:
         raise CheckpointError(f"{path}: incomplete checkpoint ({type(exc).__name__}: {exc})") from exc
 
@@ -597,6 +628,8 @@ class _Run:
     _solver: MinimaxSQP | None = None
     _hard: dict = field(default_factory=dict)  # hard max of the costs at the points the SQP saw (logsumexp runs)
     centre: Tensor | None = None  # θ at the configured start: where the weight decay pulls
+    validation: tuple[nn.Module, Sines] | None = None  # the validation system and scenarios
+    local: "LocalLimits | None" = None  # the soft limits on elements' local rates
 
     def decay(self) -> Tensor:
         """``½ γ ‖θ_w − centre_w‖²`` over the weight tensors (differentiable; Adam)."""
@@ -656,6 +689,45 @@ class _Run:
         saved = f"; last good state saved to {self.checkpoint_path}" if self.checkpoint_path else ""
         return e.with_context(f"{where}{saved}")
 
+    # -------------------------------------------------------------- local limits and validation
+    def refresh_local(self, x: Tensor | None = None) -> None:
+        """Sample the visited states for the local limits from the training rollouts at ``x``
+        (default: the system's own parameters)."""
+        if self.local is None:
+            return
+        own = tunable_vector(self.system)
+        if x is not None:
+            set_tunable_vector(self.system, x)
+        try:
+            self.local.refresh(self.system, self.state.signals, self.integrator)
+        except DivergenceError as e:
+            raise self.diverged(e, f"local limits' states, step {self.state.step}") from None
+        finally:
+            set_tunable_vector(self.system, own)
+
+    def validate(self, x: Tensor, training_worst: float) -> None:
+        """Judge ``x`` on the validation scenarios (forward only); keep it if it is the best so far."""
+        st = self.state
+        system, signals = self.validation
+        set_tunable_vector(system, x)
+        try:
+            with torch.no_grad():
+                costs = all_costs(system, signals, self.metric, self.integrator)
+        except DivergenceError as e:
+            raise self.diverged(e, f"validation, step {st.step}") from None
+        point = {"step": st.step, "worst_cost": float(costs.max()), "mean_cost": float(costs.mean()),
+                 "training_worst_cost": training_worst}
+        st.last_validated = point
+        if st.validated is None or point["worst_cost"] < st.validated["worst_cost"]:
+            st.validated, st.unimproved = {**point, "x": x.detach().clone()}, 0
+        else:
+            st.unimproved += 1
+        self.row("validation", validation_worst=point["worst_cost"], validation_mean=point["mean_cost"],
+                 worst_cost=training_worst, best_validated_step=st.validated["step"])
+
+    def validation_stopped(self) -> bool:
+        return self.validation is not None and self.state.unimproved >= self.settings.validation_patience
+
     # ------------------------------------------------------------------------- Adam (the paper's)
     def adam_phase(self, bar) -> None:
         """Adam steps on theta minimising the worst case over the current set (plus the penalty)."""
@@ -669,6 +741,13 @@ class _Run:
             penalty = soft_limit_penalty(self.system.tunable, s.limits, s.limit_weight)
             if s.weight_decay:
                 penalty = penalty + self.decay()
+            if self.local is not None:
+                self.refresh_local()
+                penalty = penalty + self.local.penalty(self.system)
+            if self.validation is not None and st.phase_step % s.validate_every == 0:
+                self.validate(tunable_vector(self.system), float(worst))
+                if self.validation_stopped():
+                    break
             smooth = worst_case(costs, s.max, s.temperature)
             loss = smooth + penalty
             self.row("controller", worst_cost=float(worst), worst_scenario=int(costs.detach().argmax()),
@@ -714,6 +793,9 @@ class _Run:
             G = torch.cat(distributed.gather(G.transpose(0, 1).contiguous(), B)).transpose(0, 1)
         for x, j in zip(X, J):
             self._hard[x.numpy().tobytes()] = (float(j.max()), int(j.argmax()))
+        if self.local is not None:  # the same penalty added to every scenario's cost: max_i (J_i + P) = max_i J_i + P
+            P, dP = self.local.at(self.system, X)
+            J, G = J + P[:, None], G + dP[:, None, :]
         if self.settings.max == "logsumexp":
             T = self.settings.temperature
             weights = torch.softmax(J / T, 1)
@@ -761,14 +843,24 @@ class _Run:
         sqp = self.solver()
         if not sqp.starts:
             X0 = start_points(self.system.tunable, s, torch.Generator().manual_seed(self.seed))
+            self.refresh_local(X0[0])
             try:
                 sqp.initialise(X0, lambda X: self.evaluate(X, strict=0))
             except DivergenceError as e:
                 raise self.diverged(e, "at the start point") from None
             for n, start in enumerate(sqp.starts):
                 self.sqp_row(n, start)
+            if self.validation is not None:
+                self.validate(sqp.starts[sqp.best()].x, self._hard.get(sqp.starts[sqp.best()].x.numpy().tobytes(), (math.nan,))[0])
             self.save()
-        while st.phase_step < s.steps and any(start.status == "running" for start in sqp.starts):
+        while st.phase_step < s.steps and any(start.status == "running" for start in sqp.starts) and not self.validation_stopped():
+            if self.local is not None and st.phase_step and st.phase_step % s.validate_every == 0:
+                # the visited states at the current point (the penalty moves with them): re-evaluate warm
+                self.refresh_local(sqp.starts[sqp.best()].x)
+                pruned = [n for n, start in enumerate(sqp.starts) if start.status == "pruned"]
+                sqp.rescenario(lambda X: self.evaluate(X, strict=0))
+                for n in pruned:
+                    sqp.starts[n].status = "pruned"
             try:
                 records = sqp.iterate(lambda X: self.evaluate(X))
             except DivergenceError as e:  # only from a rank mismatch; the SQP rejects diverging trials
@@ -785,11 +877,17 @@ class _Run:
             bar.update(1)
             bar.set_postfix(worst=f"{float(best.J.max()):.4g}", stationarity=f"{best.certificate.measure:.2g}",
                             scenarios=st.signals.batch)
+            if self.validation is not None and st.phase_step % s.validate_every == 0:
+                x = best.x
+                self.validate(x, self._hard.get(x.numpy().tobytes(), (float(best.J.max()),))[0])
             if st.phase_step % s.checkpoint_every == 0:
                 self.save()
         for start in sqp.starts:
             if start.status == "running":
-                start.status = "budget"
+                start.status = "validation" if self.validation_stopped() else "budget"
+        if self.validation is not None and (st.last_validated or {}).get("step") != st.step:
+            best = sqp.starts[sqp.best()]
+            self.validate(best.x, self._hard.get(best.x.numpy().tobytes(), (float(best.J.max()),))[0])
         set_tunable_vector(self.system, sqp.starts[sqp.best()].x)
 
     def controller_phase(self, bar) -> None:
@@ -807,7 +905,9 @@ class _Run:
                    "budget": f"iteration budget used up ({self.settings.steps} per round): stationarity {m:.3g} > tolerance {tol:g}",
                    "collapsed": f"trust region collapsed (radius {best.radius:.3g}): stationarity {m:.3g} > tolerance {tol:g}",
                    "failed": f"QP subproblem failed ({best.last.get('error', '')})",
-                   "diverged": "the start point diverged", "pruned": "pruned"}
+                   "diverged": "the start point diverged", "pruned": "pruned",
+                   "validation": f"validation stopped improving ({self.settings.validation_patience} validations without a "
+                                 f"new best): stationarity {m:.3g}"}
         where = f" (start {n} of {len(sqp.starts)})" if len(sqp.starts) > 1 else ""
         cert = {"measure": m, "tolerance": tol, "converged": best.status == "converged" or m <= tol,
                 "active": best.certificate.active, "multipliers": best.certificate.multipliers, "start": n,
@@ -906,6 +1006,7 @@ def tune(
     fingerprint: dict | None = None,
     progress: bool = True,
     pool: tuple[nn.Module, Sines] | None = None,
+    validation: tuple[nn.Module, Sines] | None = None,
 ) -> TuningResult:
     """Tune ``system.tunable`` in place (sampled or adversarial, per ``settings.kind``; SQP or Adam,
     per ``settings.method``).
@@ -923,6 +1024,8 @@ def tune(
         progress: show a tqdm progress bar.
         pool: the robust loop's candidates ``(system built for them, their signals)``
             (``settings.robust``; :func:`torchvm.config.build_fresh`).
+        validation: the validation scenarios ``(system built for them, their signals)``
+            (``settings.validation``; :func:`torchvm.config.build_validation`).
 
     Raises:
         DivergenceError: a rollout diverged (for the SQP: at the configured start, or on the grown
@@ -933,6 +1036,9 @@ def tune(
     centre = tunable_vector(system)  # the configured start (before a resume moves the system)
     if settings.robust is not None and pool is None:
         raise ValueError("tuner.robust: the robust loop needs its candidate pool (tune(..., pool=(system, signals)))")
+    if settings.validation and validation is None:
+        raise ValueError("tuner.validation: the tuner needs its validation scenarios (tune(..., validation=(system, signals)))")
+    local = LocalLimits(system, settings.local_limits, settings.limit_weight, settings.local_every) if settings.local_limits else None
     ck_path = Path(checkpoint) if checkpoint is not None else None
     opt = torch.optim.Adam(list(tunable_thetas(system).values()), lr=settings.lr)
     if resume and ck_path is not None and ck_path.exists():
@@ -940,7 +1046,8 @@ def tune(
     else:
         state = _State(signals=scenarios)
     run = _Run(system, metric, integrator, settings, opt, state, ck_path, fingerprint, seed,
-               time.perf_counter() - state.elapsed, pool, (system, scenarios), centre=centre)
+               time.perf_counter() - state.elapsed, pool, (system, scenarios), centre=centre,
+               validation=validation if settings.validation else None, local=local)
     if state.pool_added:
         run.use_pool_rows()
     total = settings.steps * (settings.rounds + 1)
@@ -960,10 +1067,19 @@ def tune(
     reason, cert, starts = run.summary()
     if reason:
         state.stop_reason = reason if settings.rounds == 0 else f"{state.stop_reason}; last round {reason}"
+    validated = None
+    if run.validation is not None:
+        best = state.validated
+        set_tunable_vector(system, best["x"])
+        validated = {"count": run.validation[1].batch, "best": {k: v for k, v in best.items() if k != "x"},
+                     "last": state.last_validated, "stopped": run.validation_stopped()}
+        state.stop_reason += (f"; kept the best validated point (step {best['step']}: validation worst "
+                              f"{best['worst_cost']:.6g}; the last one validated, step {state.last_validated['step']}: "
+                              f"{state.last_validated['worst_cost']:.6g})")
     final = run.costs(grad=False)
     if not state.history or state.history[-1]["phase"] != "final":
         run.row("final", worst_cost=float(final.max()), worst_scenario=int(final.argmax()),
                 mean_cost=float(final.mean()))
         run.save()
     return TuningResult(float(final.max()), state.signals, state.history, state.stop_reason, cert, starts,
-                        list(state.pool_added))
+                        list(state.pool_added), validated)

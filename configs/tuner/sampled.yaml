@@ -22,3 +22,8 @@ hessian: auto        # sqp curvature: dense | limited (L-BFGS, QP in its dual: m
 memory: 20           # sqp, limited: curvature pairs kept
 dense_max: 200       # sqp, auto: the most parameters solved with the dense matrix
 robust: null         # sampled sqp: {pool: 400, rounds: 3, add: 5, tol: 0.0}: add the worst of a fresh candidate pool, re-solve warm
+validation: 0        # fresh validation scenarios (their own seeds): judged forward-only, the best validated point is kept
+validate_every: 5    # iterations between validations (and between re-samplings of the local limits' states)
+validation_patience: 3  # stop after this many validations in a row without a new best
+local_limits: {}     # soft limits on elements' local stiffness / damping over visited states, e.g. {ee_ref_spring: 3000.0}
+local_every: 50      # the local limits' states: every this many points of the training rollouts' time grid
