@@ -120,3 +120,35 @@ class ScalarLoop(nn.Module):
 
     def dynamics(self, t: Tensor, x: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
         return self.rhs(self.tunable[self.name].value, x, w, getattr(self, "c", None)), self.out(x, w)
+
+
+class TanhForceLoop(nn.Module):
+    """A loop as a new user writes one around a network: a unit mass pulled by a tuned spring and
+    damper and by a learned force ``f = MLP(q, q̇)`` (2 → 32 → 32 → 1, tanh; every weight tunable),
+    ``q̈ = −k q − b q̇ + f + d``; ``w = (d,)``, ``y = (q, f)``."""
+
+    n_w, n_y, channels, uses_input_rate = 1, 2, {"d": slice(0, 1)}, False
+
+    def __init__(self, k: float = 40.0, b: float = 4.0, hidden: int = 32, seed: int = 0):
+        super().__init__()
+        self.stiffness = PositiveParameter(k, scale=STIFFNESS_SCALE, unit="N/m", name="k")
+        self.damping = PositiveParameter(b, scale=DAMPING_SCALE, unit="N*s/m", name="b")
+        g = torch.Generator().manual_seed(seed)
+        self.force = nn.Sequential(nn.Linear(2, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(), nn.Linear(hidden, 1))
+        with torch.no_grad():
+            for p in self.force.parameters():
+                p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype) / p.shape[-1] ** 0.5)
+        self.to(torch.float64)
+
+    @property
+    def tunable(self) -> dict[str, PositiveParameter]:
+        return {"spring.stiffness": self.stiffness, "damper.damping": self.damping}
+
+    def initial_state(self, batch: int) -> Tensor:
+        return torch.zeros(batch, 2, dtype=torch.float64)
+
+    def dynamics(self, t: Tensor, x: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+        q, qd = x.unbind(-1)
+        f = self.force(x)[:, 0]
+        qdd = -self.stiffness.value * q - self.damping.value * qd + f + w[:, 0]
+        return torch.stack([qd, qdd], -1), torch.stack([q, f], -1)

@@ -10,7 +10,9 @@ One step = rollout of all scenarios + gradient + Adam update, exactly as the tun
 * the PD cart (Sec. VI.A), framework-built and hand-written, at T = 10 s, dt = 4 ms, with 7, 50
   and 500 sampled sinusoids;
 * the PD cart with a learned force (``tests/user_systems.py``: an MLP 2-64-64-1, tanh; every
-  weight tuned, 4 419 parameters), same horizon and signals.
+  weight tuned, 4 419 parameters), same horizon and signals;
+* a user's own loop around a network (``tests/user_systems.py``'s ``TanhForceLoop``: a mass with an
+  MLP 2-32-32-1 force, tanh, every weight tuned) at T = 5 s, dt = 10 ms (500 RK4 steps).
 
 Every case runs in its own process (so its peak memory is its own): the fast path once with an
 empty kernel cache (the first step includes tracing and compiling) and once with the cache
@@ -58,6 +60,11 @@ def build(case: str, count: int, device: str):
         else:
             system = laparoscopy_system(scenario_count=count, seed=0, rcm_std=0.05)
             signals = sum_of_sines(count, system.n_w, system.channels, RANGES, generator=torch.Generator().manual_seed(0))
+    elif case == "user_mlp":
+        from tests.user_systems import TanhForceLoop
+
+        system = TanhForceLoop()
+        signals = sine_bank(count, 1, 0.5, 20.0, generator=torch.Generator().manual_seed(0))
     else:
         from tests.user_systems import MLPCart
         from torchvm.systems import PDCart
@@ -79,7 +86,8 @@ def worker(spec: dict) -> dict:
     torch.set_num_threads(spec["threads"])
     system, signals = build(spec["case"], spec["count"], spec["device"])
     integrator = Integrator(method="rk4", dt=spec["dt"], horizon=spec["horizon"], fast=spec["fast"], gradient=spec["gradient"])
-    thetas = list(system.parameters()) if spec["case"] == "mlp_cart" else [p.theta for p in system.tunable.values()]
+    networks = ("mlp_cart", "user_mlp")  # every weight tuned
+    thetas = list(system.parameters()) if spec["case"] in networks else [p.theta for p in system.tunable.values()]
     opt = torch.optim.Adam(thetas, lr=1e-3)
     times = []
     for _ in range(spec["steps"]):
@@ -113,7 +121,7 @@ def main(argv=None) -> str:
     ap.add_argument("--steps", type=int, default=4, help="steps per case (the first is reported apart)")
     ap.add_argument("--eager-horizon", type=float, default=0.2, help="horizon [s] of the timed eager steps")
     ap.add_argument("--gradient", default="adjoint", choices=GRADIENTS)
-    ap.add_argument("--cases", nargs="+", default=["laparoscopy", "pd_cart", "pd_cart_closed_form", "mlp_cart"])
+    ap.add_argument("--cases", nargs="+", default=["laparoscopy", "pd_cart", "pd_cart_closed_form", "mlp_cart", "user_mlp"])
     ap.add_argument("--counts", type=int, nargs="+", default=None)
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -131,7 +139,7 @@ def main(argv=None) -> str:
     ]
     warm_cache = tempfile.mkdtemp(prefix="torchvm-bench-")
     for case in args.cases:
-        horizon, dt = (5.0, 2e-3) if case == "laparoscopy" else (10.0, 4e-3)
+        horizon, dt = (5.0, 2e-3) if case == "laparoscopy" else (5.0, 1e-2) if case == "user_mlp" else (10.0, 4e-3)
         if args.quick:
             horizon = 0.5 if case == "laparoscopy" else 1.0
         for count in counts:

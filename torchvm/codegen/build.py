@@ -36,6 +36,7 @@ import stat
 import subprocess
 import sys
 import tempfile
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -320,10 +321,34 @@ def library_path(source: str, tgt: Target) -> Path:
     return cache_dir() / f"{key}.so"
 
 
-def build(source: str, announce: str | None = None) -> ctypes.CDLL:
-    """The loaded library of ``source``, compiled on a cache miss (then ``announce``, if given,
-    is printed as one line before compiling). Raises :class:`BuildError`."""
+def _compile(tgt: Target, sources: Sequence[str], folder: Path, out: Path) -> subprocess.CompletedProcess:
+    """Compile ``sources`` into the library ``out``: one of them directly; several as objects
+    compiled in parallel (one compiler process each), then linked."""
+    if len(sources) == 1:
+        src = folder / "kernel.cpp"
+        src.write_text(sources[0])
+        return _run([tgt.compiler, *tgt.flags, "-o", str(out), str(src), *tgt.libs])
+    procs, objects = [], []
+    for i, text in enumerate(sources):
+        src, obj = folder / f"kernel{i}.cpp", folder / f"kernel{i}.o"
+        src.write_text(text)
+        objects.append(str(obj))
+        procs.append(subprocess.Popen([tgt.compiler, *tgt.flags, "-c", "-o", str(obj), str(src)], stdout=subprocess.PIPE,
+                                      stderr=subprocess.PIPE, text=True))
+    results = [(p, *p.communicate()) for p in procs]
+    for p, stdout, stderr in results:
+        if p.returncode != 0:
+            return subprocess.CompletedProcess(p.args, p.returncode, stdout, stderr)
+    return _run([tgt.compiler, *tgt.flags, "-o", str(out), *objects, *tgt.libs])
+
+
+def build(source: str | Sequence[str], announce: str | None = None) -> ctypes.CDLL:
+    """The loaded library of ``source`` (one translation unit, or several compiled in parallel and
+    linked), compiled on a cache miss (then ``announce``, if given, is printed as one line before
+    compiling). Raises :class:`BuildError`."""
     tgt = target()
+    sources = [source] if isinstance(source, str) else list(source)
+    source = "\n// ---- next translation unit\n".join(sources)
     path = library_path(source, tgt)
     lib = _LOADED.get(str(path))
     if lib is not None:
@@ -334,9 +359,8 @@ def build(source: str, announce: str | None = None) -> ctypes.CDLL:
             if announce:
                 notice(announce)
             with tempfile.TemporaryDirectory(dir=folder) as tmp:
-                src, out = Path(tmp) / "kernel.cpp", Path(tmp) / "kernel.so"
-                src.write_text(source)
-                p = _run([tgt.compiler, *tgt.flags, "-o", str(out), str(src), *tgt.libs])
+                out = Path(tmp) / "kernel.so"
+                p = _compile(tgt, sources, Path(tmp), out)
                 if p.returncode != 0:
                     log = path.with_suffix(".log")
                     log.write_text(p.stderr)

@@ -497,7 +497,7 @@ def write_function(src: Source, signature: str, outputs: Sequence[Output], array
                    scalars: Mapping[object, str] | None = None, finite: str | None = None, prefix: str = "t",
                    uniform: Mapping[str, str] | None = None, c99: bool = False,
                    located: Mapping[int, tuple[str, int]] | None = None, assumed: Sequence[Node] | None = None,
-                   defer: Deferral | None = None) -> int:
+                   defer: Deferral | None = None, units: list[Source] | None = None) -> int:
     """Write ``static void <signature> { ... }`` computing ``outputs``; returns the workspace
     (``V ws[]``, a parameter of the signature) it needs, in vectors.
 
@@ -509,7 +509,10 @@ def write_function(src: Source, signature: str, outputs: Sequence[Output], array
     into it (see the module docstring). ``uniform`` maps input kinds to a ``const double*`` that,
     where not null, holds the one value all lanes share (dense products read it then). ``c99``:
     write plain C99 on ``double`` (after :func:`head99`) instead, as one function. ``defer``: the
-    outer products accumulating into its targets are deferred (:class:`Deferral`, filled in)."""
+    outer products accumulating into its targets are deferred (:class:`Deferral`, filled in).
+    ``units``: a long function's parts are written each into a new :class:`Source` appended to it
+    (functions with external, hidden linkage, for other translation units compiled in parallel),
+    and only their declarations and the calling function into ``src``."""
     scalars = dict(scalars or {})
     located = dict(located or {})
     values = [o.value for o in outputs]
@@ -540,9 +543,19 @@ def write_function(src: Source, signature: str, outputs: Sequence[Output], array
             body(0)
     else:
         args = ", ".join(q.strip().split()[-1].lstrip("*") for q in params.split(","))
+        head = f"{name}_p{{}}({params})"
         for p in range(len(plan.parts)):
-            with src.block(f"static __attribute__((noinline)) void {name}_p{p}({params})"):
+            if units is None:
+                with src.block(f"static __attribute__((noinline)) void {head.format(p)}"):
+                    body(p)
+                continue
+            unit = Source()  # a part of its own, for another translation unit
+            writer.src = unit
+            with unit.block(f'__attribute__((noinline, visibility("hidden"))) void {head.format(p)}'):
                 body(p)
+            writer.src = src
+            units.append(unit)
+            src.line(f"void {head.format(p)};")
         with src.block(f"static void {signature}"):
             for p in range(len(plan.parts)):
                 src.line(f"{name}_p{p}({args});")

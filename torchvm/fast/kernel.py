@@ -39,7 +39,7 @@ from ..codegen.hoist import Hoisting, parameter_only
 from ..codegen.ops import VMATH
 from .program import RhsProgram, Unavailable
 
-__all__ = ["SCHEMES", "Kernel", "compile_kernel"]
+__all__ = ["SCHEMES", "Kernel", "compile_kernel", "kernel_source", "kernel_sources"]
 
 #: Explicit Runge–Kutta tableaus ``(c, a, b)`` of the fixed-step schemes, as torchdiffeq forms them.
 SCHEMES = {
@@ -133,16 +133,16 @@ def adjoint(rhs: RhsProgram, hoist: Hoisting, stages: int) -> Adjoint:
     return Adjoint(grads, tuple(tape))
 
 
-def _write_rhs(src: Source, rhs: RhsProgram, hoist: Hoisting, tape: tuple = ()) -> int:
+def _write_rhs(src: Source, rhs: RhsProgram, hoist: Hoisting, tape: tuple = (), units: list | None = None) -> int:
     outputs = [Output("out", i, v) for i, v in enumerate(rhs.zdot)] + _check_outputs(rhs)
     outputs += [Output("tp", k, n) for k, n in enumerate(tape)]
     check = assumption_check(rhs)
     return write_function(src, f"rhs({_SIGNATURE}, V* out, M* ok, V* tp, V* ws)", outputs, _ARRAYS, _SCALARS,
                           finite=None if check is None else f"ok[{check}]", uniform=_UNIFORM, located=_located(hoist),
-                          assumed=_sources(rhs, hoist)[1])
+                          assumed=_sources(rhs, hoist)[1], units=units)
 
 
-def _write_vjp(src: Source, rhs: RhsProgram, hoist: Hoisting, adj: Adjoint, defer: Deferral) -> int:
+def _write_vjp(src: Source, rhs: RhsProgram, hoist: Hoisting, adj: Adjoint, defer: Deferral, units: list | None = None) -> int:
     grads = adj.grads
     nz, nt, ns = rhs.n_z, rhs.n_theta, rhs.n_sig
     outputs = [Output("gz", i, g) for i, g in enumerate(grads[:nz])]
@@ -151,10 +151,10 @@ def _write_vjp(src: Source, rhs: RhsProgram, hoist: Hoisting, adj: Adjoint, defe
     outputs += [Output("gp", k, g, accumulate=True) for k, g in enumerate(grads[nz + nt + ns :])]
     located = _located(hoist) | {n.idx: ("tape", k) for k, n in enumerate(adj.tape)}
     return write_function(src, f"rhs_vjp({_SIGNATURE}, const V* tp, const V* lam, V* gz, V* gth, V* gsg, V* gp, V* df, V* ws)",
-                          outputs, _ARRAYS, _SCALARS, prefix="u", uniform=_UNIFORM, located=located, defer=defer)
+                          outputs, _ARRAYS, _SCALARS, prefix="u", uniform=_UNIFORM, located=located, defer=defer, units=units)
 
 
-def _write_jvp(src: Source, rhs: RhsProgram) -> int:
+def _write_jvp(src: Source, rhs: RhsProgram, units: list | None = None) -> int:
     p, nz, nt = rhs.program, rhs.n_z, rhs.n_theta
     theta = rhs.inputs("theta", nt)
     outputs = [Output("out", i, v) for i, v in enumerate(rhs.zdot)] + _check_outputs(rhs)
@@ -164,23 +164,31 @@ def _write_jvp(src: Source, rhs: RhsProgram) -> int:
         outputs += [Output("Sdot", i * nt + j, d) for i, d in enumerate(ad.jvp(rhs.zdot, seeds, p))]
     check = assumption_check(rhs)
     return write_function(src, f"rhs_jvp({_SIGNATURE}, const V* S, V* out, V* Sdot, M* ok, V* ws)", outputs,
-                          _ARRAYS, _SCALARS, finite=None if check is None else f"ok[{check}]", uniform=_UNIFORM)
+                          _ARRAYS, _SCALARS, finite=None if check is None else f"ok[{check}]", uniform=_UNIFORM, units=units)
 
 
 def kernel_source(rhs: RhsProgram, method: str, sensitivity: bool, tgt: Target) -> str:
+    """The C++ source of the rollout library as one translation unit (:func:`kernel_sources`)."""
+    return kernel_sources(rhs, method, sensitivity, tgt, 1)[0]
+
+
+def kernel_sources(rhs: RhsProgram, method: str, sensitivity: bool, tgt: Target, count: int = 2) -> list[str]:
     """The C++ source of the rollout library: the parameter-only part of the right-hand side (once
     per block) and the rest, with its vector-Jacobian products (or, with ``sensitivity``, the whole
-    right-hand side with its Jacobian-vector products), then the driver."""
+    right-hand side with its Jacobian-vector products), then the driver; in up to ``count``
+    translation units (the first with the driver; the others with parts of the long generated
+    functions, balanced by size), which the build compiles in parallel."""
     c, a, b = SCHEMES[method]
     hoist = Hoisting(frozenset(), ()) if sensitivity else hoisting(rhs)
     functions = Source()
+    units: list[Source] | None = [] if count > 1 else None
     adj = None if sensitivity else adjoint(rhs, hoist, len(c))
     defer = Deferral("df", ("gth", "gp"))
-    parts = [_write_pre(functions, rhs, hoist), _write_rhs(functions, rhs, hoist, () if adj is None else adj.tape)]
+    parts = [_write_pre(functions, rhs, hoist), _write_rhs(functions, rhs, hoist, () if adj is None else adj.tape, units)]
     if adj is None:
-        parts.append(_write_jvp(functions, rhs))
+        parts.append(_write_jvp(functions, rhs, units))
     else:
-        parts += [_write_vjp(functions, rhs, hoist, adj, defer), _write_pre_vjp(functions, rhs, hoist)]
+        parts += [_write_vjp(functions, rhs, hoist, adj, defer, units), _write_pre_vjp(functions, rhs, hoist)]
     workspace = max(parts)
     src = head(tgt.lanes, tgt.mvec_prefix)
     n_checks = len(rhs.checks) + (assumption_check(rhs) is not None)
@@ -200,6 +208,12 @@ def kernel_source(rhs: RhsProgram, method: str, sensitivity: bool, tgt: Target) 
     src.line(f"static const double BW[NSTAGE] = {{ {', '.join(map(repr, b))} }};")
     # the generated functions are long straight-line code: at -O1 they compile in about half the time of
     # -O2 and run within a few per cent of it (measured on the laparoscopy loops); the driver keeps -O2
+    others = [[] for _ in range(count - 1)]
+    weights = [len(functions.text())] + [0] * (count - 1)
+    for unit in sorted(units or [], key=lambda u: -len(u.text())):  # the parts, the largest first, to the lightest unit
+        k = min(range(count), key=lambda i: weights[i])
+        (functions.verbatim(unit.text()) if k == 0 else others[k - 1].append(unit.text()))
+        weights[k] += len(unit.text())
     src.line("#pragma GCC push_options")
     src.line('#pragma GCC optimize ("O1")')
     src.verbatim(functions.text())
@@ -207,7 +221,15 @@ def kernel_source(rhs: RhsProgram, method: str, sensitivity: bool, tgt: Target) 
     if sensitivity:
         src.line("#define TVM_SENSITIVITY")
     src.verbatim(DRIVER.read_text())
-    return src.text()
+    sources = [src.text()]
+    for texts in others:
+        if texts:
+            unit = head(tgt.lanes, tgt.mvec_prefix)
+            unit.line('#pragma GCC optimize ("O1")')
+            for text in texts:
+                unit.verbatim(text)
+            sources.append(unit.text())
+    return sources
 
 
 def _ptr(t: Tensor | None) -> ctypes.c_void_p:
@@ -300,7 +322,7 @@ class Kernel:
 def _build(rhs: RhsProgram, method: str, sensitivity: bool, what: str) -> ctypes.CDLL:
     try:
         tgt = target()
-        source = kernel_source(rhs, method, sensitivity, tgt)
+        source = kernel_sources(rhs, method, sensitivity, tgt)
         announce = (f"compiling the fast path ({what}) of a {rhs.n_z}-state closed loop, {rhs.program.operations} scalar "
                     f"operations — once; cached in {cache_dir()}")
         return build(source, announce)
