@@ -59,7 +59,7 @@ HELDOUT = 200
 ADVERSARIAL_ROUNDS = 6
 
 
-def _linear_values(doc: dict) -> dict[str, float]:
+def linear_values(doc: dict) -> dict[str, float]:
     return {name: float(p["value"]) for name, p in doc["parameters"].items()}
 
 
@@ -99,7 +99,7 @@ def tuned_system(config: dict, run: Path):
     return cfg, system
 
 
-def _audit(system, signals: Sines, integrator) -> dict:
+def audit_energy(system, signals: Sines, integrator) -> dict:
     """The energy audit of the final rollouts: ``E(T) − E(0) ≤ ∫P_supplied`` in every scenario, and the
     balance residual relative to the supplied energy."""
     dE, supplied, dissipated = (t.detach() for t in audit(system, signals, integrator))
@@ -111,7 +111,7 @@ def _audit(system, signals: Sines, integrator) -> dict:
 # ------------------------------------------------------------------------------------------ PD cart
 def cart(out: Path, quick: bool) -> dict:
     linear_doc = json.loads((LINEAR_CART / "tuned_params.json").read_text())
-    values = _linear_values(linear_doc)
+    values = linear_values(linear_doc)
     config = json.loads(json.dumps(linear_doc["config"]))
     hidden = [4, 4] if quick else [8, 8]
     config.update(name="learned_cart", resume=True, progress=False, figures=False)
@@ -143,7 +143,7 @@ def cart(out: Path, quick: bool) -> dict:
         omega, gain = find_worst_signal(system, metric, cfg.integrator, judge, torch.Generator().manual_seed(7))
         gains[label] = {"gain": gain, "cpu_s": time.process_time() - t0}
         worst = Sines.cat([final, sines_from_parameters(omega, True)])
-        audits[label] = _audit(system, worst, cfg.integrator)
+        audits[label] = audit_energy(system, worst, cfg.integrator)
     return {"hidden": hidden, "rounds": config["tuner"]["adversary"]["rounds"], "initial_signals": start.batch,
             "signals": final.batch,
             "linear_k": values["spring.stiffness"], "linear_b": values["damper.damping"],
@@ -153,7 +153,7 @@ def cart(out: Path, quick: bool) -> dict:
 
 
 # ------------------------------------------------------------------------------------- laparoscopy
-def _heldout_config(config: dict, learned: dict | None, quick: bool) -> dict:
+def heldout_config(config: dict, learned: dict | None, quick: bool) -> dict:
     """The laparoscopy_50 distribution (random RCM and sinusoids) with ``config``'s integrator and
     metric, for the held-out judgement of either run."""
     base = json.loads((LINEAR_LAPAROSCOPY / "laparoscopy_50" / "tuned_params.json").read_text())["config"]
@@ -165,7 +165,7 @@ def _heldout_config(config: dict, learned: dict | None, quick: bool) -> dict:
     return out
 
 
-def _costs_on(cfg_dict: dict, system, count: int) -> tuple[torch.Tensor, object, Sines, object]:
+def heldout_costs(cfg_dict: dict, system, count: int) -> tuple[torch.Tensor, object, Sines, object]:
     """Costs of ``system``'s parameters on ``count`` held-out scenarios (the system rebuilt for them)."""
     cfg = parse_config(cfg_dict)
     fresh, signals = build_heldout(cfg, count)
@@ -179,7 +179,7 @@ def _costs_on(cfg_dict: dict, system, count: int) -> tuple[torch.Tensor, object,
 def laparoscopy(name: str, out: Path, quick: bool) -> dict:
     linear_run = LINEAR_LAPAROSCOPY / name
     linear_doc = json.loads((linear_run / "tuned_params.json").read_text())
-    values = _linear_values(linear_doc)
+    values = linear_values(linear_doc)
     hidden = [4, 4] if quick else [32, 32]
     learned_options = _with_hidden(LAPAROSCOPY_LEARNED, hidden)
     config = json.loads(json.dumps(linear_doc["config"]))
@@ -208,12 +208,12 @@ def laparoscopy(name: str, out: Path, quick: bool) -> dict:
     for label, system, learned_opts in (("learned", learned, learned_options), ("linear", linear, None)):
         with torch.no_grad():
             train = rollout_costs(system, signals, metric, cfg.integrator)
-        held, fresh, held_signals, held_cfg = _costs_on(_heldout_config(config, learned_opts, quick), system, count)
+        held, fresh, held_signals, held_cfg = heldout_costs(heldout_config(config, learned_opts, quick), system, count)
         row[label] = {"train_worst": float(train.max()), "train_mean": float(train.mean()),
                       "heldout_worst": float(held.max()), "heldout_mean": float(held.mean()),
                       "heldout_worst_scenario": int(held.argmax()),
-                      "audit_train": _audit(system, signals, cfg.integrator),
-                      "audit_heldout": _audit(fresh, held_signals, held_cfg.integrator)}
+                      "audit_train": audit_energy(system, signals, cfg.integrator),
+                      "audit_heldout": audit_energy(fresh, held_signals, held_cfg.integrator)}
     # which learned element the held-out change comes from: each network put back to its start (its
     # linear part; not in the quick mode, where each eager laparoscopy rebuild costs seconds)
     start = None if quick else build_system(cfg.system, cfg.scenarios.count, cfg.seed)
@@ -224,7 +224,7 @@ def laparoscopy(name: str, out: Path, quick: bool) -> dict:
             for pname, p in probe.tunable.items():
                 source = start if pname == f"{element}.network" else learned
                 p.theta.copy_(source.tunable[pname].theta)
-        held, *_ = _costs_on(_heldout_config(config, learned_options, quick), probe, count)
+        held, *_ = heldout_costs(heldout_config(config, learned_options, quick), probe, count)
         ablation[element] = {"heldout_worst": float(held.max()), "heldout_mean": float(held.mean())}
     row["linear_network_at"] = ablation
     row["change_heldout_worst"] = row["learned"]["heldout_worst"] / row["linear"]["heldout_worst"] - 1
@@ -282,7 +282,7 @@ def _laparoscopy_panels(out: Path, ax, name: str) -> None:
     config = json.loads((run / "tuned_params.json").read_text())["config"]
     cfg, lap = tuned_system(config, run)
     comps = lap.controller.components
-    linear_values = _linear_values(json.loads((LINEAR_LAPAROSCOPY / name / "tuned_params.json").read_text()))
+    linear = linear_values(json.loads((LINEAR_LAPAROSCOPY / name / "tuned_params.json").read_text()))
     e = torch.linspace(-0.02, 0.02, 201, dtype=torch.float64)
     spring = comps["ee_ref_spring"]
     with torch.no_grad():
@@ -290,7 +290,7 @@ def _laparoscopy_panels(out: Path, ax, name: str) -> None:
             z = torch.zeros(len(e), 3, dtype=torch.float64)
             z[:, axis] = e
             ax[0, 2].plot(e * 1e3, spring.energy(z), label=f"learned, along {label}")
-        kl = linear_values["ee_ref_spring.stiffness"]
+        kl = linear["ee_ref_spring.stiffness"]
         ax[0, 2].plot(e * 1e3, 0.5 * kl * e**2, "k:", label=f"linear ½·{kl:.0f}·e²")
         q0 = lap.initial_state(cfg.scenarios.count)[0, : lap.n_r]  # the first scenario's start (one RCM each in laparoscopy_50)
         w = torch.linspace(-0.5, 0.5, 201, dtype=torch.float64)[:, None]
@@ -299,7 +299,7 @@ def _laparoscopy_panels(out: Path, ax, name: str) -> None:
             for offset in (0.0, 0.3):
                 zq = torch.full_like(w, float(q0[joint]) + offset)
                 ax[1, col].plot(w[:, 0], damper.force(zq, w)[:, 0], label=f"learned, q = q₀ {offset:+g} rad")
-            cl = linear_values[f"{element}.damping"]
+            cl = linear[f"{element}.damping"]
             ax[1, col].plot(w[:, 0], cl * w[:, 0], "k:", label=f"linear {cl:.2f}·q̇")
             ax[1, col].set(title=f"laparoscopy ({name}): {element}", xlabel="q̇ [rad/s]", ylabel="τ [N m]")
         # the EE-ref spring's stiffness along x: V'' by differences of the force

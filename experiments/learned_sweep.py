@@ -41,8 +41,8 @@ from pathlib import Path
 import torch
 
 from experiments.common import machine
-from experiments.learned_components import (HELDOUT, LAPAROSCOPY_LEARNED, LINEAR_LAPAROSCOPY, _audit, _costs_on,
-                                            _heldout_config, _linear_values)
+from experiments.learned_components import (HELDOUT, LAPAROSCOPY_LEARNED, LINEAR_LAPAROSCOPY, audit_energy, heldout_config,
+                                            heldout_costs, linear_values)
 from torchvm.config import build_metric, build_scenarios, build_system, build_validation, parse_config
 from torchvm.io import load_tuned_params, save_tuned_params, write_atomic
 from torchvm.local_limits import local_maxima
@@ -72,7 +72,7 @@ def run_config(name: str, quick: bool) -> dict:
     config = json.loads(json.dumps(linear_doc["config"]))
     hidden = [4, 4] if quick else list(hidden)
     config.update(name=f"sweep_{name}", resume=True, progress=False, figures=False)
-    config["system"] = {**config["system"], "initial": _linear_values(linear_doc),
+    config["system"] = {**config["system"], "initial": linear_values(linear_doc),
                         "learned": {e: {"hidden": hidden, **LAPAROSCOPY_LEARNED[e]} for e in elements}}
     config["tuner"].update(method="sqp", starts=1, halve_every=0, heldout=0, robust=None, weight_decay=decay,
                            steps=2 if quick else 60, validation=2 if quick else VALIDATION, validate_every=1 if quick else 5,
@@ -117,12 +117,12 @@ def judge(config: dict, system, learned: dict | None, quick: bool) -> dict:
     every = 1 if quick else EVERY
     with torch.no_grad():
         train = rollout_costs(system, signals, metric, cfg.integrator)
-    held, fresh, held_signals, held_cfg = _costs_on(_heldout_config(config, learned, quick), system, 2 if quick else HELDOUT)
+    held, fresh, held_signals, held_cfg = heldout_costs(heldout_config(config, learned, quick), system, 2 if quick else HELDOUT)
     return {"train_worst": float(train.max()), "train_mean": float(train.mean()),
             "heldout_worst": float(held.max()), "heldout_mean": float(held.mean()),
             "local_train": local_maxima(system, signals, cfg.integrator, elements, every),
             "local_heldout": local_maxima(fresh, held_signals, held_cfg.integrator, elements, every),
-            "audit_heldout": _audit(fresh, held_signals, held_cfg.integrator)}
+            "audit_heldout": audit_energy(fresh, held_signals, held_cfg.integrator)}
 
 
 def linear_rows(quick: bool) -> dict:

@@ -61,6 +61,7 @@ from .rigid import (
     rnea,
 )
 from .errors import CheckpointError, WeightFileError
+from .local_limits import local_maxima, local_rate
 from .rollout import DivergenceError, Integrator, rollout_costs
 from .signals import Sines
 from .structures import Body, rigid_tree
@@ -77,6 +78,7 @@ __all__ = [
     "RobotPoint", "Sines", "StructureJoints", "StructurePoint", "TanhDamper", "TanhSpring", "UrdfError",
     "UrdfWarning", "WeightFileError", "WeightParameter", "WorldPoint", "body_kinematics", "build_model", "check_system",
     "crba", "end_stops", "forward_dynamics",
-    "forward_kinematics", "gravity_torque", "kinetic_energy", "link_pose", "load_robot", "point_jacobian",
+    "forward_kinematics", "gravity_torque", "kinetic_energy", "link_pose", "load_robot", "local_maxima", "local_rate",
+    "point_jacobian",
     "point_position", "potential_energy", "read_urdf", "rigid_tree", "rnea", "rollout_costs",
 ]
