@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 from pathlib import Path
@@ -12,6 +13,7 @@ from torchdiffeq import odeint
 
 from torchvm.closed_loop import ClosedLoop
 from torchvm.io import save_figure  # noqa: F401 - the examples' figure writer
+from torchvm.io import write_atomic
 
 
 @torch.no_grad()
@@ -51,3 +53,19 @@ def run_example(main: Callable, doc: str) -> None:
     a = p.parse_args()
     torch.set_num_threads(1)
     main(a.quick, a.out)
+
+
+def open_results(out: Path, quick: bool) -> tuple[Path, dict]:
+    """An experiment's ``OUT/results.json`` (``OUT`` created) and what it holds so far (``{}`` in the
+    quick mode, which never builds on a full run's results). Single-threaded float64, as every
+    experiment runs."""
+    torch.set_default_dtype(torch.float64)
+    torch.set_num_threads(1)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "results.json"
+    return path, (json.loads(path.read_text()) if path.exists() and not quick else {})
+
+
+def save_results(path: Path, results: dict) -> None:
+    """``results`` written to ``path`` as JSON, atomically (no NaN)."""
+    write_atomic(path, (json.dumps(results, indent=2, allow_nan=False) + "\n").encode())

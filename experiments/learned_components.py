@@ -36,10 +36,11 @@ from pathlib import Path
 
 import torch
 
-from experiments.common import machine
+from experiments.common import machine, open_results, save_results
 from experiments.laparoscopy_table import audit
 from torchvm.baselines import pd_cart_hinf_optimum
-from torchvm.config import build_heldout, build_metric, build_scenarios, build_system, parse_config
+from torchvm.config import build_metric, build_scenarios, build_system, parse_config
+from torchvm.evaluation import build_heldout
 from torchvm.io import load_tuned_params, save_figure, save_tuned_params, write_atomic
 from torchvm.rollout import rollout_costs
 from torchvm.signals import Sines, sines_from_parameters
@@ -378,12 +379,8 @@ def main(argv=None) -> dict:
                     help="run only these parts (repeatable; the table and figure use what is in OUT)")
     ap.add_argument("--report-only", action="store_true", help="run nothing: the table and figure of OUT/results.json")
     args = ap.parse_args(argv)
-    torch.set_default_dtype(torch.float64)
-    torch.set_num_threads(1)
     out = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "results.json"
-    results = json.loads(path.read_text()) if path.exists() and not args.quick else {}
+    path, results = open_results(out, args.quick)
     parts = args.only or ["cart", "laparoscopy_7", "laparoscopy_50"]
     if args.quick:
         parts = ["cart", "laparoscopy_7"]
@@ -391,7 +388,7 @@ def main(argv=None) -> dict:
         parts = []
     for part in parts:
         results[part] = cart(out, args.quick) if part == "cart" else laparoscopy(part, out, args.quick)
-        write_atomic(path, (json.dumps(results, indent=2, allow_nan=False) + "\n").encode())
+        save_results(path, results)
     names = [n for n in ("laparoscopy_7", "laparoscopy_50") if n in results]
     if names:
         figure(out, args.quick, names)

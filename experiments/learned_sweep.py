@@ -40,10 +40,11 @@ from pathlib import Path
 
 import torch
 
-from experiments.common import machine
+from experiments.common import machine, open_results, save_results
 from experiments.learned_components import (HELDOUT, LAPAROSCOPY_LEARNED, LINEAR_LAPAROSCOPY, audit_energy, heldout_config,
                                             heldout_costs, linear_values)
-from torchvm.config import build_metric, build_scenarios, build_system, build_validation, parse_config
+from torchvm.config import build_metric, build_scenarios, build_system, parse_config
+from torchvm.evaluation import build_validation
 from torchvm.io import load_tuned_params, save_tuned_params, write_atomic
 from torchvm.local_limits import local_maxima
 from torchvm.rollout import rollout_costs
@@ -192,16 +193,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--only", choices=list(RUNS), action="append", help="run only these entries (repeatable)")
     ap.add_argument("--report-only", action="store_true", help="run nothing: the table of OUT/results.json")
     args = ap.parse_args(argv)
-    torch.set_default_dtype(torch.float64)
-    torch.set_num_threads(1)
     out = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "results.json"
-    results = json.loads(path.read_text()) if path.exists() and not args.quick else {}
+    path, results = open_results(out, args.quick)
     names = [] if args.report_only else (args.only or (["base", "spring_j1"] if args.quick else list(RUNS)))
     if names and "linear" not in results:
         results["linear"] = linear_rows(args.quick)
-        write_atomic(path, (json.dumps(results, indent=2, allow_nan=False) + "\n").encode())
+        save_results(path, results)
     for name in names:
         elements, hidden, decay = RUNS[name]
         config = run_config(name, args.quick)
@@ -211,7 +208,7 @@ def main(argv=None) -> dict:
                "wall_s": doc.get("wall_s"), "validation": doc.get("validation"),
                **judge(config, system, config["system"]["learned"], args.quick)}
         results.setdefault("runs", {})[name] = row
-        write_atomic(path, (json.dumps(results, indent=2, allow_nan=False) + "\n").encode())
+        save_results(path, results)
     text = table(results, args.quick)
     write_atomic(out / "table.md", text.encode())
     print(text)

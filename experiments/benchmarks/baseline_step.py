@@ -1,6 +1,6 @@
 """Benchmark (not a test): the laparoscopy tuning step against an earlier commit, alternated.
 
-    flock /work/bench.lock python -m experiments.benchmarks.baseline_step [--baseline 56209c2] [--counts 7 50] [--out FILE]
+    flock LOCKFILE python -m experiments.benchmarks.baseline_step [--baseline 56209c2] [--counts 7 50] [--out FILE]
 
 The baseline commit is checked out into a temporary git worktree. Two worker processes, one per tree
 (each with its own kernel cache), build the same loop — the laparoscopy loop of

@@ -19,15 +19,14 @@ keep finite values finite, and a value whose finiteness follows from a checked o
 from __future__ import annotations
 
 import contextlib
-import math
 from collections import defaultdict
 from collections.abc import Hashable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .expr import Node, topological
+from .expr import Node, Program, topological
 from .loops import Chain, Cluster, Group, find_chains, find_groups, fuse
-from .ops import OPS, VMATH
+from .ops import OPS, VMATH, literal
 
 __all__ = ["Source", "Output", "Deferral", "literal", "write_function", "head", "head99"]
 
@@ -65,18 +64,6 @@ class Source:
 
     def text(self) -> str:
         return "\n".join(self._lines) + "\n"
-
-
-def literal(c) -> str:
-    """A constant as C++: ``MTRUE``/``MFALSE`` for masks, ``C(...)`` (broadcast) for values."""
-    if isinstance(c, bool):
-        return "MTRUE" if c else "MFALSE"
-    c = float(c)
-    if math.isnan(c):
-        return "C(NAN)"
-    if math.isinf(c):
-        return "C(INFINITY)" if c > 0 else "C(-INFINITY)"
-    return f"C({c!r})"
 
 
 def head(lanes: int, mvec_prefix: str | None, programs: Sequence[Program] = ()) -> Source:
