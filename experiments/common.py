@@ -69,3 +69,9 @@ def open_results(out: Path, quick: bool) -> tuple[Path, dict]:
 def save_results(path: Path, results: dict) -> None:
     """``results`` written to ``path`` as JSON, atomically (no NaN)."""
     write_atomic(path, (json.dumps(results, indent=2, allow_nan=False) + "\n").encode())
+
+
+def write_table(out: Path, text: str) -> None:
+    """An experiment's Markdown table written to ``OUT/table.md`` (atomically) and printed."""
+    write_atomic(out / "table.md", text.encode())
+    print(text)

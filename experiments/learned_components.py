@@ -36,12 +36,12 @@ from pathlib import Path
 
 import torch
 
-from experiments.common import machine, open_results, save_results
+from experiments.common import machine, open_results, save_results, write_table
 from experiments.laparoscopy_table import audit
 from torchvm.baselines import pd_cart_hinf_optimum
 from torchvm.config import build_metric, build_scenarios, build_system, parse_config
 from torchvm.evaluation import build_heldout
-from torchvm.io import load_tuned_params, save_figure, save_tuned_params, write_atomic
+from torchvm.io import load_tuned_params, save_figure, save_tuned_params
 from torchvm.rollout import rollout_costs
 from torchvm.signals import Sines, sines_from_parameters
 from torchvm.tuning import AdversarySettings, find_worst_signal, tune, write_history_csv
@@ -392,9 +392,7 @@ def main(argv=None) -> dict:
     names = [n for n in ("laparoscopy_7", "laparoscopy_50") if n in results]
     if names:
         figure(out, args.quick, names)
-    text = table(results, args.quick)
-    write_atomic(out / "table.md", text.encode())
-    print(text)
+    write_table(out, table(results, args.quick))
     return results
 
 

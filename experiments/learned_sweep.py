@@ -40,12 +40,12 @@ from pathlib import Path
 
 import torch
 
-from experiments.common import machine, open_results, save_results
+from experiments.common import machine, open_results, save_results, write_table
 from experiments.learned_components import (HELDOUT, LAPAROSCOPY_LEARNED, LINEAR_LAPAROSCOPY, audit_energy, heldout_config,
                                             heldout_costs, linear_values)
 from torchvm.config import build_metric, build_scenarios, build_system, parse_config
 from torchvm.evaluation import build_validation
-from torchvm.io import load_tuned_params, save_tuned_params, write_atomic
+from torchvm.io import load_tuned_params, save_tuned_params
 from torchvm.local_limits import local_maxima
 from torchvm.rollout import rollout_costs
 from torchvm.tuning import tune, write_history_csv
@@ -209,9 +209,7 @@ def main(argv=None) -> dict:
                **judge(config, system, config["system"]["learned"], args.quick)}
         results.setdefault("runs", {})[name] = row
         save_results(path, results)
-    text = table(results, args.quick)
-    write_atomic(out / "table.md", text.encode())
-    print(text)
+    write_table(out, table(results, args.quick))
     return results
 
 

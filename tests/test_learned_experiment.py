@@ -32,3 +32,16 @@ def test_quick_mode_runs_and_audits(tmp_path):
     _, system = learned_components.tuned_system(json.loads((run / "tuned_params.json").read_text())["config"], run)
     for name, p in system.tunable.items():
         assert torch.equal(runtime.controller.parameters_by_name()[name].theta, p.theta), name
+
+
+@pytest.mark.slow
+def test_sweep_quick_mode_judges_learned_and_linear_alike(tmp_path):
+    from experiments import learned_sweep
+
+    results = learned_sweep.main(["--quick", "--out", str(tmp_path)])
+    assert set(results["runs"]) == {"base", "spring_j1"} and set(results["linear"]) == {"laparoscopy_50", "laparoscopy_7"}
+    for row in [*results["runs"].values(), *results["linear"].values()]:
+        assert row["heldout_worst"] >= row["heldout_mean"] > 0 and row["audit_heldout"]["holds"]
+        assert row["local_heldout"]["ee_ref_spring"] > 0
+    assert json.loads((tmp_path / "results.json").read_text()) == json.loads(json.dumps(results))
+    assert "| base |" in (tmp_path / "table.md").read_text()

@@ -36,15 +36,8 @@ torch.set_default_dtype(torch.float64)
 torch.set_num_threads(1)
 from torchvm import Integrator, Metric
 from torchvm.rollout import rollout_costs
-from torchvm.signals import sum_of_sines
-from torchvm.systems.laparoscopy import RANGES, laparoscopy_system, table3_signals
-count = int(sys.argv[1])
-if count == 7:
-    system = laparoscopy_system()
-    signals = table3_signals(system.channels, system.n_w)
-else:
-    system = laparoscopy_system(scenario_count=count, seed=0, rcm_std=0.05)
-    signals = sum_of_sines(count, system.n_w, system.channels, RANGES, generator=torch.Generator().manual_seed(0))
+from experiments.benchmarks.tuning_step import build  # the same loop in both trees (56209c2 has it too)
+system, signals = build("laparoscopy", int(sys.argv[1]), "cpu")
 integrator = Integrator(method="rk4", dt=2e-3, horizon=5.0, fast=True, gradient="adjoint")
 opt = torch.optim.Adam([p.theta for p in system.tunable.values()], lr=1e-6)
 for line in sys.stdin:
