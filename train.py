@@ -54,7 +54,7 @@ from torchvm.config import (
     check_against_system,
     parse_config,
 )
-from torchvm.evaluation import POOL_SEED, build_fresh, evaluate_heldout
+from torchvm.evaluation import POOL_SEED, build_fresh, build_validation, evaluate_heldout
 from torchvm.io import save_figure, save_tuned_params
 from torchvm.errors import CheckpointError, DivergenceError
 from torchvm.tuning import TuningResult, tune, write_history_csv
@@ -174,6 +174,7 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
     out = Path(distributed.broadcast_object(str(out)))  # every rank reads rank 0's checkpoint; only rank 0 writes
     robust = config.tuner.robust
     pool = build_fresh(config, robust.pool, POOL_SEED) if robust else None
+    validation = build_validation(config, config.tuner.validation) if config.tuner.validation else None
     result = tune(
         system,
         scenarios,
@@ -186,6 +187,7 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
         fingerprint=fingerprint,
         progress=config.progress and distributed.is_writer(),
         pool=pool,
+        validation=validation,
     )
     heldout = heldout_report(config, system, result) if config.tuner.heldout else None
     if not distributed.is_writer():
@@ -217,7 +219,8 @@ def run(config: Config, config_dict: dict, out: Path) -> dict:
                "steps": final["step"], "wall_s": final["elapsed_s"], "mean_cost": final.get("mean_cost"),
                "certificate": result.certificate,
                "robust": {"pool": pool[1].batch, "seed": config.seed + POOL_SEED, "added": result.pool_added} if robust else None,
-               "starts": result.starts, "heldout": heldout, "hinf": hinf, "system_info": getattr(system, "build_info", {})},
+               "starts": result.starts, "heldout": heldout, "hinf": hinf, "system_info": getattr(system, "build_info", {}),
+               "validation": result.validation},
     )
     if config.figures:
         write_figures(result, out, system, (hinf["optimum_k"], hinf["optimum_b"]) if hinf else None)

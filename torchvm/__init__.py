@@ -73,6 +73,7 @@ from .rigid import (
 )
 from .errors import CheckpointError, RunFileError, WeightFileError
 from .ground import ground_contact
+from .local_limits import local_maxima, local_rate
 from .rollout import DivergenceError, Integrator, rollout_costs
 from .signals import Sines
 from .structures import Body, rigid_tree
@@ -90,6 +91,7 @@ __all__ = [
     "RobotPoint", "RunFileError", "Sines", "StructureJoints", "StructurePoint", "TanhDamper", "TanhSpring", "UrdfError",
     "UrdfWarning", "WeightFileError", "WeightParameter", "WorldPoint", "body_kinematics", "build_model", "check_system",
     "crba", "difference", "end_stops", "integrate", "neutral", "quaternion_rotation", "forward_dynamics",
-    "forward_kinematics", "gravity_torque", "kinetic_energy", "link_pose", "load_robot", "point_jacobian",
+    "forward_kinematics", "gravity_torque", "kinetic_energy", "link_pose", "load_robot", "local_maxima", "local_rate",
+    "point_jacobian",
     "point_position", "potential_energy", "read_urdf", "rigid_tree", "rnea", "rollout_costs",
 ]

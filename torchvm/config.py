@@ -423,7 +423,8 @@ def parse_config(d: Mapping[str, Any], *, trusted: bool | Collection[str] = Fals
         {"kind": str, "method": str, "lr": float, "steps": int, "max": str, "temperature": float, "limits": _limits,
          "limit_weight": float, "bounds": _bounds, "checkpoint_every": int, "adversary": _adversary,
          "tolerance": float, "starts": int, "halve_every": int, "start_decades": float, "radius": float, "active_radius": _optional_float,
-         "heldout": int, "robust": _robust, "weight_decay": float, "hessian": str, "memory": int, "dense_max": int},
+         "heldout": int, "robust": _robust, "weight_decay": float, "hessian": str, "memory": int, "dense_max": int,
+         "validation": int, "validate_every": int, "validation_patience": int, "local_limits": _limits, "local_every": int},
     )
     kwargs = {k: _convert(k, d[k], kind) for k, kind in top.items() if k in d}
     if "name" not in kwargs:

@@ -3,7 +3,8 @@ judged on held-out draws, and the system a run was tuned on (with the robust loo
 
 :mod:`torchvm.config` parses and builds; what simulates (held-out draws, the robust pool) lives
 here. Seeds: held-out scenarios are drawn with ``seed + HELDOUT_SEED + i`` and the robust loop's
-candidate pool with ``seed + POOL_SEED + i`` (never the training draws, never each other's).
+candidate pool with ``seed + POOL_SEED + i``, and the validation scenarios (``tuner.validation``)
+with ``seed + VALIDATION_SEED + i`` (never the training draws, never each other's).
 """
 
 from __future__ import annotations
@@ -19,12 +20,15 @@ from torchvm.signals import Sines
 from torchvm.system import join_scenarios, scenario_buffers, select_scenarios
 from torchvm.tuning import all_costs
 
-__all__ = ["HELDOUT_SEED", "POOL_SEED", "build_fresh", "build_heldout", "evaluate_heldout", "training_system"]
+__all__ = ["HELDOUT_SEED", "POOL_SEED", "VALIDATION_SEED", "build_fresh", "build_heldout", "build_validation",
+           "evaluate_heldout", "training_system"]
 
 #: Offset of the held-out draws' seeds.
 HELDOUT_SEED = 1_000_003
 #: Offset of the robust loop's pool seeds.
 POOL_SEED = 2_000_003
+#: Offset of the validation draws' seeds.
+VALIDATION_SEED = 3_000_003
 
 
 def build_fresh(cfg: Config, count: int, offset: int = HELDOUT_SEED) -> tuple[nn.Module, Sines]:
@@ -52,6 +56,11 @@ def build_fresh(cfg: Config, count: int, offset: int = HELDOUT_SEED) -> tuple[nn
 def build_heldout(cfg: Config, count: int) -> tuple[nn.Module, Sines]:
     """:func:`build_fresh` with the held-out seeds."""
     return build_fresh(cfg, count, HELDOUT_SEED)
+
+
+def build_validation(cfg: Config, count: int) -> tuple[nn.Module, Sines]:
+    """:func:`build_fresh` with the validation seeds (apart from the training, held-out and pool ones)."""
+    return build_fresh(cfg, count, VALIDATION_SEED)
 
 
 def evaluate_heldout(cfg: Config, system: nn.Module, count: int) -> dict:

@@ -39,6 +39,7 @@ import stat
 import subprocess
 import sys
 import tempfile
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -323,6 +324,27 @@ def library_path(source: str, tgt: Target) -> Path:
     return cache_dir() / f"{key}.so"
 
 
+def _compile_units(tgt: Target, sources: Sequence[str], folder: Path, out: Path) -> subprocess.CompletedProcess:
+    """Compile ``sources`` into the library ``out``: one of them directly; several as objects
+    compiled in parallel (one compiler process each), then linked."""
+    if len(sources) == 1:
+        src = folder / "kernel.cpp"
+        src.write_text(sources[0])
+        return _run([tgt.compiler, *tgt.flags, "-o", str(out), str(src), *tgt.libs])
+    procs, objects = [], []
+    for i, text in enumerate(sources):
+        src, obj = folder / f"kernel{i}.cpp", folder / f"kernel{i}.o"
+        src.write_text(text)
+        objects.append(str(obj))
+        procs.append(subprocess.Popen([tgt.compiler, *tgt.flags, "-c", "-o", str(obj), str(src)], stdout=subprocess.PIPE,
+                                      stderr=subprocess.PIPE, text=True))
+    results = [(p, *p.communicate()) for p in procs]
+    for p, stdout, stderr in results:
+        if p.returncode != 0:
+            return subprocess.CompletedProcess(p.args, p.returncode, stdout, stderr)
+    return _run([tgt.compiler, *tgt.flags, "-o", str(out), *objects, *tgt.libs])
+
+
 def _digest_path(path: Path) -> Path:
     return path.with_name(path.name + ".sha256")
 
@@ -342,15 +364,14 @@ def _damage(path: Path) -> str | None:
     return None if actual == recorded else "it does not match the SHA-256 of its build (truncated or changed)"
 
 
-def _compile(source: str, tgt: Target, path: Path, folder: Path, announce: str | None) -> None:
-    """Compile ``source`` into ``path`` (a temporary file, then renamed) and record its SHA-256
-    beside it; the caller holds the lock."""
+def _compile(sources: Sequence[str], tgt: Target, path: Path, folder: Path, announce: str | None) -> None:
+    """Compile ``sources`` (translation units) into ``path`` (a temporary file, then renamed) and
+    record its SHA-256 beside it; the caller holds the lock."""
     if announce:
         notice(announce)
     with tempfile.TemporaryDirectory(dir=folder) as tmp:
-        src, out = Path(tmp) / "kernel.cpp", Path(tmp) / "kernel.so"
-        src.write_text(source)
-        p = _run([tgt.compiler, *tgt.flags, "-o", str(out), str(src), *tgt.libs])
+        out = Path(tmp) / "kernel.so"
+        p = _compile_units(tgt, sources, Path(tmp), out)
         if p.returncode != 0:
             log = path.with_suffix(".log")
             log.write_text(p.stderr)
@@ -363,13 +384,16 @@ def _compile(source: str, tgt: Target, path: Path, folder: Path, announce: str |
         os.replace(out, path)
 
 
-def build(source: str, announce: str | None = None) -> ctypes.CDLL:
-    """The loaded library of ``source``, compiled on a cache miss (then ``announce``, if given,
+def build(source: str | Sequence[str], announce: str | None = None) -> ctypes.CDLL:
+    """The loaded library of ``source`` (one translation unit, or several compiled in parallel and
+    linked), compiled on a cache miss (then ``announce``, if given,
     is printed as one line before compiling). A cached library that does not match the SHA-256 its
     build recorded, or that cannot be loaded, is built again, once (said in one line); one that
     this call built and that still cannot be loaded is a :class:`BuildError` (a ``noexec`` mount).
     Raises :class:`BuildError`."""
     tgt = target()
+    sources = [source] if isinstance(source, str) else list(source)
+    source = "\n// ---- next translation unit\n".join(sources)
     path = library_path(source, tgt)
     lib = _LOADED.get(str(path))
     if lib is not None:
@@ -384,7 +408,7 @@ def build(source: str, announce: str | None = None) -> ctypes.CDLL:
                 notice(f"the cached kernel {path.name} is not used: {damage}; building it again")
                 path.unlink()
             if not path.exists():
-                _compile(source, tgt, path, folder, announce)
+                _compile(sources, tgt, path, folder, announce)
                 built = True
         _check_private(path, "file")
         try:

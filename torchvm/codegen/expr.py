@@ -21,7 +21,7 @@ larger than its ``limit`` raises :class:`TooLarge`.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Collection, Iterator, Sequence
 
 import numpy as np
 
@@ -113,9 +113,10 @@ class Program:
         self.zeros.add(node.idx)
         return node
 
-    def finite_sources(self, x: Node) -> list[Node]:
-        """The values whose finiteness makes the zero node ``x`` finite (its non-zero operands)."""
-        out, stack, seen = [], [x], set()
+    def finite_sources(self, x: Node | Sequence[Node]) -> list[Node]:
+        """The values whose finiteness makes the zero node ``x`` (or every one of the zero nodes ``x``)
+        finite: its non-zero operands, each once."""
+        out, stack, seen = [], [x] if isinstance(x, Node) else list(x), set()
         while stack:
             n = stack.pop()
             if n.idx in seen:
@@ -195,8 +196,9 @@ class Program:
         return out
 
 
-def topological(outputs) -> list[Node]:
-    """The nodes the ``outputs`` (nodes or constants) depend on, each after its operands."""
+def topological(outputs, stop: Collection[int] = ()) -> list[Node]:
+    """The nodes the ``outputs`` (nodes or constants) depend on, each after its operands; the
+    nodes whose index is in ``stop`` are included but not walked through (leaves)."""
     order, seen = [], set()
     stack = [(o, False) for o in outputs if isinstance(o, Node)]
     while stack:
@@ -208,5 +210,6 @@ def topological(outputs) -> list[Node]:
             continue
         seen.add(node.idx)
         stack.append((node, True))
-        stack.extend((a, False) for a in node.args if isinstance(a, Node) and a.idx not in seen)
+        if node.idx not in stop:
+            stack.extend((a, False) for a in node.args if isinstance(a, Node) and a.idx not in seen)
     return order
