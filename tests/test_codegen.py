@@ -92,6 +92,7 @@ def trace(fn, *sizes):
     return p, lower(gm, ins, p)
 
 
+@pytest.mark.slow
 def test_a_nan_guard_survives_lowering():
     def guarded(q):
         v = torch.sqrt(q - 10.0)

@@ -487,7 +487,8 @@ def test_end_stop_is_one_sided_and_passive(z, zd, k, c):
     torch.testing.assert_close(V, 0.5 * k * (above**2 + below**2).sum(), rtol=1e-12, atol=0)
     assert (F[inside] == 0).all() and V >= 0 and (F * (z - z.clamp(lower, upper)) >= 0).all()  # pushes back in
     w = torch.minimum((above + below) / 0.2, torch.ones(3, dtype=D64))
-    torch.testing.assert_close(damper.force(z, zd), c * w * zd, rtol=1e-12, atol=0)
+    # atol: the products' order differs, so a subnormal ż (5e-324) may round to 0 on one side only
+    torch.testing.assert_close(damper.force(z, zd), c * w * zd, rtol=1e-12, atol=1e-300)
     assert (damper.force(z, zd)[inside] == 0).all() and damper.power(z, zd) >= 0
 
 

@@ -74,6 +74,7 @@ def test_no_compiler_on_path_runs_eagerly_with_one_line(tmp_path):
     assert any("CompiledDynamics.gravity_torque runs eagerly" in line for line in lines), lines
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("refuse", ["-fopenmp", "-lmvec"])
 def test_a_compiler_without_openmp_or_libmvec_still_builds(tmp_path, refuse):
     env = {"CXX": fake_compiler(tmp_path, refuse), "TORCHVM_CACHE": str(tmp_path / "cache")}
@@ -118,6 +119,7 @@ def test_a_cache_that_others_can_write_is_refused(cache):
         build(SOURCE.format(3))
 
 
+@pytest.mark.slow
 def test_a_group_writable_cache_sends_the_rollout_to_the_eager_path(tmp_path):
     cache = tmp_path / "shared"
     (cache / "kernels").mkdir(parents=True)

@@ -210,6 +210,7 @@ def test_fast_path_equals_eager_on_a_learned_closed_loop():
     assert float(G[False][..., 2:].abs().max()) > 0  # the weights' gradients are not trivially zero
 
 
+@pytest.mark.slow
 def test_two_hidden_layers_of_32_on_the_laparoscopy_loop_stay_within_the_node_budget():
     """The EE-ref spring and the J1/J4 dampers as learned elements (2 × 32): the traced right-hand side
     lowers to a scalar program (dense layers as loops) far inside the node budget."""

@@ -251,7 +251,7 @@ def test_factory_trees_have_required_features(seed: int, tmp_path: Path) -> None
 
 
 # -------------------------------------------------------------------------------- compiled
-@pytest.mark.parametrize("name", ["panda", "tree2"])
+@pytest.mark.parametrize("name", [pytest.param("panda", marks=pytest.mark.slow), "tree2"])
 def test_compiled_dynamics_match_pinocchio(name: str, tmp_path: Path) -> None:
     """The compiled kernels (torchvm.rigid.compiled) against Pinocchio, on a batch of 11 states
     (not a multiple of the SIMD width) with a (11,) batch and an (11, 1) batch."""

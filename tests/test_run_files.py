@@ -100,6 +100,7 @@ open(sys.argv[1], "wb").write(pickle.dumps({"version": 3, "evil": Evil()}))
 """
 
 
+@pytest.mark.slow
 def test_a_checkpoint_is_data_resume_never_unpickles_code(tmp_path):
     """``train.py resume=true`` with a checkpoint that pickles a call: refused (exit 4), not run."""
     run, marker = tmp_path / "run", tmp_path / "PWNED"
@@ -116,6 +117,7 @@ def test_a_checkpoint_is_data_resume_never_unpickles_code(tmp_path):
     assert "Traceback" not in p.stderr and not marker.exists()
 
 
+@pytest.mark.slow
 def test_train_imports_only_the_code_its_command_line_names(tmp_path):
     """A dotted path that reaches the configuration from a file (an experiment of another config
     folder) is refused, naming ``trust_code=true``; typed on the command line it is trusted."""
@@ -196,6 +198,7 @@ def system_learned_options(run):
     return config["learned"]
 
 
+@pytest.mark.slow
 def test_the_export_cli_names_its_arguments(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     file = tmp_path / "a_file"
