@@ -137,6 +137,9 @@ def score(ident, truth, validation: Log, fit: FitSettings) -> dict:
         "delay": [plant.delay.tolist(), truth.delay.tolist()], "delay_error_s": (plant.delay - truth.delay).abs().tolist(),
         "base": {"count": int(len(rel)), "significant": int(significant.sum()),
                  "max_error_significant": float(rel[significant].max()) if significant.any() else None,
+                 "within_2_percent": int((rel[significant] <= 0.02).sum()),
+                 "worst": sorted(([ident.identifiability.names[c], float(r)] for c, r, ok in
+                                  zip(ident.identifiability.columns, rel, significant) if ok), key=lambda e: -e[1])[:6],
                  "norm_error": float((beta_fit - beta_true).norm() / beta_true.norm())},
         "consistency": {"min_mass": float(report["mass"].min()), "min_pseudo_inertia_eig": float(report["min_eig"].min()),
                         "min_triangle": float(report["triangle"].min())},
@@ -238,6 +241,12 @@ def retune(out: Path, quick: bool) -> dict[str, Path]:
     and, to see what the paper's soft limits still do once the actuators are modelled, the same
     without them (``tuner.limit_weight=0``) on the identified plant and on the nominal model
     (``--quick``: 2 SQP iterations on a 0.3 s horizon, the first run only); the run folders."""
+    plant, _ = load_plant(out / "plant")
+    constants = torch.cat((plant.lag, plant.delay))
+    positive = constants[constants > 0]
+    # RK4 is stable on the actuator states for dt < 2.785 τ (torchvm.config.check_actuator_step):
+    # the laparoscopy step of 2 ms, or the shortest time constant rounded down to 0.25 ms
+    dt = 2e-3 if not len(positive) else min(2e-3, max(2.5e-4, math.floor(float(positive.min()) / 2.5e-4) * 2.5e-4))
     runs = {}
     for name, (identified, limits) in RUNS.items():
         if quick and name != "retuned":
@@ -246,7 +255,7 @@ def retune(out: Path, quick: bool) -> dict[str, Path]:
         command = [sys.executable, "train.py", "experiment=laparoscopy_7", f"name=laparoscopy_7_{name}",
                    f"hydra.run.dir={_shown(run)}", "figures=false", "progress=false"]
         if identified:
-            command.append(f"system.plant={_shown(out / 'plant')}")
+            command += [f"system.plant={_shown(out / 'plant')}", f"integrator.dt={dt}"]
         if not limits:
             command.append("tuner.limit_weight=0")
         if quick:
@@ -274,6 +283,27 @@ def deploy(out: Path, perturbation: Perturbation, quick: bool) -> dict:
     return result
 
 
+def audit(out: Path) -> dict:
+    """The energy audit of the re-tuned controller on the identified plant, over its scenarios:
+    per scenario ``ΔE`` (the storage's change, the identified gravity mismatch, friction and
+    actuators included), ``∫P_supplied`` and ``∫P_dissipated`` (:class:`~torchvm.closed_loop.EnergyAudit`);
+    passive when ``ΔE ≤ ∫P_supplied``. Written to ``OUT/audit.json``."""
+    from experiments.laparoscopy_table import audit as energy_audit
+    from torchvm.config import build_scenarios, parse_config
+    from torchvm.deploy import load_system
+
+    loop, doc = load_system(out / "runs" / "retuned", "laparoscopy")
+    cfg = parse_config(doc["config"])
+    signals = build_scenarios(cfg.scenarios, loop, cfg.seed)
+    delta, supplied, dissipated = energy_audit(loop, signals, cfg.integrator)
+    result = {"delta_E": delta.tolist(), "supplied": supplied.tolist(), "dissipated": dissipated.tolist(),
+              "largest_excess_J": float((delta - supplied).max()),
+              "largest_balance_error_J": float((delta - (supplied - dissipated)).abs().max()),
+              "integrator_dt": cfg.integrator.dt}
+    write_atomic(out / "audit.json", (json.dumps(result, indent=2) + "\n").encode())
+    return result
+
+
 def report(out: Path) -> str:
     """``OUT/report.md`` (identification and deployment tables) and ``OUT/deployment.png`` from the
     JSON files of the earlier steps; returns the Markdown."""
@@ -290,7 +320,7 @@ def report(out: Path) -> str:
     ms = lambda v: " ".join(f"{1e3 * x:.2f}" for x in v)  # noqa: E731
     excitation = json.loads((out / "excitation.json").read_text())
     lines = [
-        "# Data-driven tuning: results", "",
+        "### Identification", "",
         f"Excitation design: condition number of the column-scaled base regressor "
         f"{excitation.get('condition_at_1kHz', float('nan')):.1f} on the 1 kHz samples of the logs "
         f"({excitation['condition_number']:.1f} on the design's own grid); every limit held "
@@ -307,13 +337,16 @@ def report(out: Path) -> str:
         f"| lag [ms] | {ms(ident['lag'][0])} | {ms(ident['lag'][1])} | ≤ {1e3 * max(ident['lag_error_s']):.3f} ms |",
         f"| delay [ms] | {ms(ident['delay'][0])} | {ms(ident['delay'][1])} | ≤ {1e3 * max(ident['delay_error_s']):.3f} ms |",
         f"| base parameters (> 10 σ: {ident['base']['significant']} of {ident['base']['count']}) | | | "
-        f"≤ {100 * (ident['base']['max_error_significant'] or 0.0):.2f} % each, {100 * ident['base']['norm_error']:.2f} % in norm |",
+        f"{ident['base'].get('within_2_percent', '?')} within 2 %, ≤ {100 * (ident['base']['max_error_significant'] or 0.0):.1f} % "
+        f"each, {100 * ident['base']['norm_error']:.2f} % in norm |",
+        "", "The base parameters farthest from the truth (relative error): "
+        + ", ".join(f"{name} {100 * err:.1f} %" for name, err in ident["base"].get("worst", [])) + ".",
         "", "Held-out torque RMSE [N·m], validation log, joints " + ", ".join(map(str, j)) + ": "
         + ", ".join(f"{x:.3f}" for x in ident["validation_rmse"]) + ".", "",
         f"Physical consistency of every identified body: smallest mass {ident['consistency']['min_mass']:.3g} kg, "
         f"smallest pseudo-inertia eigenvalue {ident['consistency']['min_pseudo_inertia_eig']:.3g}, "
         f"smallest triangle-inequality margin {ident['consistency']['min_triangle']:.3g}.", "",
-        "## Deployment on the real robot", "",
+        "### Deployment on the real robot", "",
         "| controller | robot | predicted worst | measured worst | measured / predicted |", "|---|---|---|---|---|",
     ]
     names = {"nominal_tuned_on_nominal_robot": ("nominal-tuned", "nominal (no perturbation)"),
@@ -328,11 +361,17 @@ def report(out: Path) -> str:
     for i, scenario in enumerate(dep["nominal_tuned"]["scenarios"]):
         lines.append(f"| {scenario} | " + " | ".join(f"{dep[k]['predicted'][i]:.5f} → {dep[k]['measured'][i]:.5f}"
                                                        for k in names) + " |")
+    if (out / "audit.json").exists():
+        energy = json.loads((out / "audit.json").read_text())
+        lines += ["", f"Energy audit of the re-tuned controller on the identified plant (RK4 at "
+                  f"{1e3 * energy['integrator_dt']:g} ms): largest ΔE − ∫P_supplied over the scenarios "
+                  f"{energy['largest_excess_J']:.3g} J (passive: ≤ 0), largest |ΔE − (∫P_supplied − ∫P_dissipated)| "
+                  f"{energy['largest_balance_error_J']:.3g} J."]
     runs = {"nominal-tuned (committed laparoscopy_7)": NOMINAL_RUN,
             **{name: out / "runs" / name for name in RUNS if (out / "runs" / name / "tuned_params.json").exists()}}
     docs = {label: json.loads((run / "tuned_params.json").read_text()) for label, run in runs.items()}
     names_of = list(next(iter(docs.values()))["parameters"])
-    lines += ["", "## The tuned parameters", "",
+    lines += ["", "### The tuned parameters", "",
               "| run | model | soft limits | worst case (its model) | " + " | ".join(names_of) + " |",
               "|---|---|---|---|" + "---|" * len(names_of)]
     for label, doc in docs.items():
@@ -364,13 +403,13 @@ def main(argv=None) -> int:
     ap.add_argument("--plant", type=Path, default=DEFAULT, help="the real robot's perturbations (JSON)")
     ap.add_argument("--out", type=Path, default=RESULTS)
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--only", choices=["excite", "identify", "tune", "deploy", "report"])
+    ap.add_argument("--only", choices=["excite", "identify", "tune", "deploy", "audit", "report"])
     a = ap.parse_args(argv)
     torch.set_default_dtype(torch.float64)
     perturbation = Perturbation.load(a.plant)
     out = a.out
     out.mkdir(parents=True, exist_ok=True)
-    steps = [a.only] if a.only else ["excite", "identify", "tune", "deploy", "report"]
+    steps = [a.only] if a.only else ["excite", "identify", "tune", "deploy", "audit", "report"]
     if "excite" in steps:
         excite(perturbation, out, a.quick)
     if "identify" in steps:
@@ -392,6 +431,9 @@ def main(argv=None) -> int:
         result = deploy(out, perturbation, a.quick)
         for name, part in result.items():
             print(f"{name}: predicted worst {part['predicted_worst']:.5f}, measured worst {part['measured_worst']:.5f}")
+    if "audit" in steps:
+        result = audit(out)
+        print(f"energy audit on the identified plant: largest ΔE − ∫P_supplied {result['largest_excess_J']:.3g} J")
     if "report" in steps:
         report(out)
     return 0

@@ -117,8 +117,14 @@ def _learned(ns):
     assert all(v == v and v > 0 for v in ns["worst"].values())
 
 
+def _identification(ns):
+    plant = ns["plant"]
+    assert abs(float(plant.payload[0]) - 0.55) < 0.1  # the real tool, not the nominal 0.3 kg
+    assert ((plant.lag > 0) & (plant.delay > 0)).all() and ns["run"]["config"]["system"]["plant"] == "plant"
+
+
 RUNS = {"own_component": _own_component, "panda_mechanism": _panda, "own_robot": _own_robot, "franka": _franka,
-        "learned_components": _learned}
+        "learned_components": _learned, "identification": _identification}
 QUICK = {"own_component"}
 
 

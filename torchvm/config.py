@@ -10,6 +10,7 @@ system (channels, parameter names) before anything is simulated.
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Collection, Iterator, Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -519,3 +520,28 @@ def check_against_system(cfg: Config, system: nn.Module) -> None:
         count = next(iter(rows.values())).shape[0]
         if count != cfg.scenarios.count:
             raise ConfigError(f"scenarios.count: the system holds data for {count} scenarios, got {cfg.scenarios.count}")
+    check_actuator_step(cfg.integrator, system)
+
+
+#: The largest ``dt / τ`` for which a fixed-step method is stable on a first-order state ``ẋ = −x/τ``.
+STABLE_STEP = {"rk4": 2.785, "euler": 2.0, "midpoint": 2.0, "heun3": 2.51}
+
+
+def check_actuator_step(integrator: Integrator, system: nn.Module) -> None:
+    """A closed loop on a plant with actuator states (a lag, a delay) is integrated stably by a
+    fixed-step method only with ``dt`` below its stability limit times the shortest time constant:
+    :class:`ConfigError` naming ``integrator.dt`` otherwise (rather than a rollout that diverges)."""
+    if not getattr(system, "n_a", 0) or not integrator.fixed_step or integrator.method not in STABLE_STEP:
+        return
+    constants = torch.cat((system.plant_lag, system.plant_delay)).detach()
+    positive = constants[constants > 0]
+    if not len(positive):
+        return
+    tau = float(positive.min())
+    limit = STABLE_STEP[integrator.method] * tau
+    if integrator.dt >= limit:
+        index = int(torch.argmin(torch.where(constants > 0, constants, torch.full_like(constants, math.inf))))
+        kind, joint = ("lag", "delay")[index // system.n_r], system.robot.joint_names[index % system.n_r]
+        raise ConfigError(f"integrator.dt: {integrator.dt:g} s is too long for the plant's actuators: {integrator.method} is "
+                          f"stable on a first-order state only for dt < {STABLE_STEP[integrator.method]:g} × its time "
+                          f"constant, and the shortest is {tau:.3g} s ({joint}'s {kind}); use integrator.dt < {limit:.3g}")

@@ -46,6 +46,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cutoff", type=float, default=10.0, help="low-pass cut-off [Hz] (default 10)")
     ap.add_argument("--no-refine", action="store_true", help="stage 1 only (no lag, delay or smoothing)")
     ap.add_argument("--windows", type=int, default=16, help="shooting windows of stage 2 (default 16)")
+    ap.add_argument("--iterations", type=int, default=10, help="Levenberg-Marquardt iterations of stage 2 (default 10)")
     ap.add_argument("--allow-unexcited", action="store_true",
                     help="fit the other joints when a joint was not excited (its parameters are reported as not identified)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -71,7 +72,7 @@ def main(argv=None) -> int:
         for log in logs + validation:
             log.check_robot(robot.nq, robot.name)
         fit = FitSettings(cutoff=a.cutoff, allow_unexcited=a.allow_unexcited)
-        refine = None if a.no_refine else RefineSettings(windows=a.windows)
+        refine = None if a.no_refine else RefineSettings(windows=a.windows, iterations=a.iterations)
         result = identify(logs, nominal, fit, refine, progress=not a.quiet)
         paths = result.save(a.out, source)
         paths |= write_report(a.out, result, validation, fit)

@@ -3,7 +3,7 @@
 
 ``plant.json``::
 
-    {"format": "torchvm.identify.Plant/1", "robot": "<the URDF it was identified on>", "urdf": "robot.urdf",
+    {"format": "torchvm.identify.Plant/1", "robot": "<the file name of the URDF it was identified on>", "urdf": "robot.urdf",
      "flange": "link8", "friction": "coulomb",
      "bodies":  {link: {"m": {"value", "std", "identifiable"}, "h_x": ..., ...}},   (π of each moving body)
      "payload": {"m": {...}, ...} | null,                                          (in the flange frame)
@@ -80,7 +80,7 @@ def save_plant(folder: str | Path, plant: Plant, source_urdf: str | Path, std: d
     joints = {}
     for j, name in enumerate(robot.joint_names):
         joints[name] = {f: _entry(getattr(plant, f)[j], float(std.get(f, nan((plant.nq,)))[j])) for f in JOINT_FIELDS}
-    doc = {"format": FORMAT, "robot": str(source_urdf), "urdf": URDF_FILE, "flange": plant.flange,
+    doc = {"format": FORMAT, "robot": Path(source_urdf).name, "urdf": URDF_FILE, "flange": plant.flange,
            "friction": plant.friction, "joint_order": list(robot.joint_names), "bodies": bodies, "payload": payload,
            "joints": joints,
            "sigmoid": None if plant.sigmoid is None else {n: plant.sigmoid[j].tolist() for j, n in enumerate(robot.joint_names)},

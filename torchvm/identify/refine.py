@@ -37,7 +37,8 @@ from .fit import FitSettings, applied_command
 from .log import Log
 from ..plant import Plant
 
-__all__ = ["RefineSettings", "Windows", "windows_of", "simulate", "simulation_residual", "refine", "FREE"]
+__all__ = ["RefineSettings", "Windows", "windows_of", "simulate", "simulation_residual", "actuator_start", "fit_actuator", "refine",
+           "FREE"]
 
 #: The parameters stage 2 may fit, per joint.
 FREE = ("lag", "delay", "smoothing", "viscous", "coulomb", "armature")
@@ -169,16 +170,16 @@ def simulate(plant: Plant, w: Windows) -> tuple[Tensor, Tensor]:
     return torch.stack(qs, 1), torch.stack(qds, 1)
 
 
-def simulation_residual(plant: Plant, windows: Sequence[Windows]) -> Tensor:
+def simulation_residual(plant: Plant, windows: Sequence[Windows], torque: bool = True) -> Tensor:
     """The residual vector of stage 2 (module docstring): simulated minus measured ``q`` and ``q̇``
-    over every window, and applied minus sensed torque over every sample, in noise units."""
+    over every window, and (``torque``) applied minus sensed torque over every sample, in noise
+    units."""
     parts = []
     for w in windows:
         q, qd = simulate(plant, w)
         parts += [((q - w.q) / w.noise_q).reshape(-1), ((qd - w.qd) / w.noise_qd).reshape(-1)]
-        if w.tau is not None:
-            times = torch.arange(w.u.shape[0], dtype=w.u.dtype) * w.period
-            parts.append(((applied_torque(w.u, w.period, plant.lag, plant.delay, times) - w.tau) / w.noise_tau).reshape(-1))
+    if torque and any(w.tau is not None for w in windows):
+        parts.append(_torque_residual(windows, plant.lag, plant.delay))
     return torch.cat(parts)
 
 
@@ -216,23 +217,95 @@ def actuator_start(windows: Sequence[Windows]) -> tuple[Tensor, Tensor] | None:
     return lag_best, delay_best
 
 
+def _levenberg_marquardt(residual, x: Tensor, iterations: int, progress=None) -> tuple[Tensor, Tensor, int, list[float]]:
+    """Minimise ``|residual(x)|²`` from ``x`` by Levenberg–Marquardt on the exact (forward-mode)
+    Jacobian: ``(x, r, iterations, history)``. A trial step whose residual cannot be formed (a
+    ``ValueError``: the step left the physical plants) is rejected like one that does not lower
+    the cost; the loop stops when no step lowers it or the relative decrease falls below 1e-9."""
+    r = residual(x)
+    cost, mu, history, done = float(r @ r), 1e-3, [], 0
+    jac = torch.func.jacfwd(residual)
+    for done in range(1, iterations + 1):
+        J = jac(x)
+        JtJ, g = J.T @ J, J.T @ r
+        improved, relative = False, 0.0
+        for _ in range(12):
+            step = torch.linalg.solve(JtJ + mu * torch.diag(torch.diagonal(JtJ).clamp(min=1e-12)), -g)
+            trial = x + step
+            try:
+                r_t = residual(trial)
+                c_t = float(r_t @ r_t)
+            except ValueError:
+                c_t = math.inf
+            if math.isfinite(c_t) and c_t < cost:
+                x, r, improved = trial, r_t, True
+                relative = (cost - c_t) / cost
+                cost, mu = c_t, max(mu / 3, 1e-9)
+                break
+            mu *= 4
+        history.append(cost)
+        if progress is not None:
+            progress(done, cost)
+        if not improved or relative < 1e-9:
+            break
+    return x, r, done, history
+
+
+def _covariance(residual, x: Tensor, r: Tensor) -> Tensor:
+    """``σ² (JᵀJ)⁺`` at ``x`` with ``σ²`` the residual variance per degree of freedom."""
+    J = torch.func.jacfwd(residual)(x)
+    return float(r @ r) / max(len(r) - len(x), 1) * torch.linalg.pinv(J.T @ J, hermitian=True)
+
+
+def _torque_residual(windows: Sequence[Windows], lag: Tensor, delay: Tensor) -> Tensor:
+    """The applied minus the sensed torque over every sample of the logs with torque sensors, in
+    noise units."""
+    return torch.cat([((applied_torque(w.u, w.period, lag, delay, torch.arange(w.u.shape[0], dtype=w.u.dtype) * w.period)
+                        - w.tau) / w.noise_tau).reshape(-1) for w in windows if w.tau is not None])
+
+
+def fit_actuator(windows: Sequence[Windows], iterations: int = 20) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
+    """The lag and delay (n,) of every joint from the logs with torque sensors alone, with their
+    standard errors: ``(lag, delay, lag_std, delay_std)``, or ``None`` without such logs. The
+    sensed torque is the actuator's output for the logged commands, so it identifies the actuator
+    without the rest of the plant: from :func:`actuator_start`'s grid point, Levenberg–Marquardt
+    on :func:`~torchvm.identify.actuator.applied_torque` (log parameters)."""
+    start = actuator_start(windows)
+    if start is None:
+        return None
+    n = start[0].shape[0]
+    x0 = torch.cat((start[0].log(), start[1].clamp(min=1e-4).log()))
+    residual = lambda x: _torque_residual(windows, x[:n].exp(), x[n:].exp())  # noqa: E731
+    x, r, _, _ = _levenberg_marquardt(residual, x0, iterations)
+    std = torch.sqrt(torch.diagonal(_covariance(residual, x, r)).clamp(min=0)) * x.exp()
+    return x[:n].exp(), x[n:].exp(), std[:n], std[n:]
+
+
 def refine(plant: Plant, windows: Sequence[Windows], settings: RefineSettings, prior_std: dict[str, Tensor] | None = None,
            progress=None) -> tuple[Plant, dict]:
-    """Stage 2 from ``plant`` (stage 1's; its lag and delay start at ``settings.start_*`` where zero):
-    ``(plant, info)`` with ``info["std"]`` ``{name: (n,)}`` standard errors of the fitted
-    parameters, ``info["rms"]`` the residual RMS in noise units and ``info["iterations"]``.
+    """Stage 2 from ``plant`` (stage 1's): ``(plant, info)`` with ``info["std"]`` ``{name: (n,)}``
+    standard errors of the fitted parameters, ``info["rms"]`` the residual RMS in noise units and
+    ``info["iterations"]``.
+
+    With torque sensors in the logs, the lag and delay come from the sensed torque alone
+    (:func:`fit_actuator`) and stay fixed while the simulation error fits the rest of
+    ``settings.free``: the motion would otherwise bend the actuator to absorb what the friction
+    model lacks. Without them, they start at ``settings.start_*`` (where the plant has none) and
+    are fitted with the rest.
 
     ``prior_std``: stage 1's standard errors ``{name: (n,)}`` of ``viscous``/``coulomb``/``armature``
     (a prior centred on their stage-1 values; an entry that is not finite adds no prior)."""
     n = plant.nq
     free = list(settings.free)
-    start = actuator_start(windows)
-    start_lag, start_delay = start if start is not None else (torch.full((n,), settings.start_lag),
-                                                               torch.full((n,), settings.start_delay))
-    # a zero delay on the grid starts the log-parameterised fit at a small one instead
-    start_delay = start_delay.clamp(min=1e-4)
-    base = replace(plant, lag=torch.where(plant.lag > 0, plant.lag, start_lag),
-                   delay=torch.where(plant.delay > 0, plant.delay, start_delay))
+    std: dict[str, Tensor] = {}
+    actuator = fit_actuator(windows)
+    if actuator is not None:
+        lag, delay, std["lag"], std["delay"] = actuator
+        base = replace(plant, lag=lag, delay=delay)
+        free = [name for name in free if name not in ("lag", "delay")]
+    else:
+        base = replace(plant, lag=torch.where(plant.lag > 0, plant.lag, torch.full((n,), settings.start_lag)),
+                       delay=torch.where(plant.delay > 0, plant.delay, torch.full((n,), settings.start_delay)))
     centre = {name: getattr(plant, name).detach().clone() for name in free}
     floor = 1e-9
 
@@ -243,49 +316,23 @@ def refine(plant: Plant, windows: Sequence[Windows], settings: RefineSettings, p
     x0 = torch.cat([getattr(base, name).clamp(min=floor).log() for name in free]).detach()
 
     def residual(x: Tensor) -> Tensor:
-        parts = [simulation_residual(plant_of(x), windows)]
+        p = plant_of(x)
+        parts = [simulation_residual(p, windows, torque=actuator is None)]
         for i, name in enumerate(free):
-            std = (prior_std or {}).get(name)
-            if std is None:  # a weak prior in log space (a factor e^LOG_PRIOR is one standard deviation)
+            prior = (prior_std or {}).get(name)
+            if prior is None:  # a weak prior in log space (a factor e^LOG_PRIOR is one standard deviation)
                 parts.append((x[i * n : (i + 1) * n] - x0[i * n : (i + 1) * n]) / LOG_PRIOR)
                 continue
-            ok = torch.isfinite(std) & (std > 0)
+            ok = torch.isfinite(prior) & (prior > 0)
             value = x[i * n : (i + 1) * n].exp()
-            parts.append(torch.where(ok, (value - centre[name]) / torch.where(ok, std, torch.ones_like(std)), torch.zeros_like(value)))
+            parts.append(torch.where(ok, (value - centre[name]) / torch.where(ok, prior, torch.ones_like(prior)), torch.zeros_like(value)))
         return torch.cat(parts)
 
-    x = x0.clone()
-    r = residual(x)
-    cost, mu, history = float(r @ r), 1e-3, []
-    jac = torch.func.jacfwd(residual)
-    iterations = 0
-    for iterations in range(1, settings.iterations + 1):
-        J = jac(x)
-        JtJ, g = J.T @ J, J.T @ r
-        improved = False
-        for _ in range(12):
-            step = torch.linalg.solve(JtJ + mu * torch.diag(torch.diagonal(JtJ).clamp(min=1e-12)), -g)
-            trial = x + step
-            try:
-                r_t = residual(trial)
-                c_t = float(r_t @ r_t)
-            except ValueError:  # the step left the physical plants (a value overflowed): a rejected step
-                c_t = math.inf
-            if math.isfinite(c_t) and c_t < cost:
-                x, r, improved = trial, r_t, True
-                relative = (cost - c_t) / cost
-                cost, mu = c_t, max(mu / 3, 1e-9)
-                break
-            mu *= 4
-        history.append(cost)
-        if progress is not None:
-            progress(iterations, cost)
-        if not improved or relative < 1e-9:
-            break
-    J = jac(x)
-    sigma2 = cost / max(len(r) - len(x), 1)
-    cov = sigma2 * torch.linalg.pinv(J.T @ J, hermitian=True)
+    if not free:
+        return base, {"std": std, "rms": math.nan, "iterations": 0, "history": []}
+    x, r, iterations, history = _levenberg_marquardt(residual, x0, settings.iterations, progress)
+    cov = _covariance(residual, x, r)
     fitted = plant_of(x)
     std_x = torch.sqrt(torch.diagonal(cov).clamp(min=0))
-    std = {name: getattr(fitted, name) * std_x[i * n : (i + 1) * n] for i, name in enumerate(free)}  # d e^x = e^x dx
-    return fitted, {"std": std, "rms": math.sqrt(cost / len(r)), "iterations": iterations, "history": history}
+    std.update({name: getattr(fitted, name) * std_x[i * n : (i + 1) * n] for i, name in enumerate(free)})  # d e^x = e^x dx
+    return fitted, {"std": std, "rms": math.sqrt(float(r @ r) / len(r)), "iterations": iterations, "history": history}
