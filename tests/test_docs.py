@@ -190,7 +190,11 @@ def test_every_committed_figure_is_shown_in_the_docs():
     for page in DOCS.rglob("*.md"):
         for target in re.findall(r"!\[[^\]]*\]\(([^)\s]+\.png)\)", page.read_text()):
             shown.add((page.parent / target).resolve())
-    figures = sorted((ROOT / "experiments" / "results").rglob("*.png"))
+    listed = subprocess.run(["git", "ls-files", "experiments/results"], cwd=ROOT, capture_output=True, text=True)
+    if listed.returncode == 0:  # the committed ones (a run's own figures are ignored, see .gitignore)
+        figures = sorted(ROOT / f for f in listed.stdout.split() if f.endswith(".png"))
+    else:  # not a git checkout
+        figures = sorted((ROOT / "experiments" / "results").rglob("*.png"))
     assert figures, "no committed figures found"
     missing = [str(f.relative_to(ROOT)) for f in figures if f.resolve() not in shown]
     assert not missing, f"figures not shown in docs/: {missing}"
