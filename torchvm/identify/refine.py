@@ -186,6 +186,8 @@ def simulation_residual(plant: Plant, windows: Sequence[Windows], torque: bool =
 #: The grid of :func:`actuator_start`: delays [s] and lags [s].
 DELAY_GRID = tuple(i * 5e-4 for i in range(21))  # 0 to 10 ms
 LAG_GRID = tuple(2e-4 * 1.35**i for i in range(16))  # 0.2 to 18 ms
+#: The shortest lag or delay :func:`fit_actuator` reports, as a fraction of the log's period.
+RESOLVABLE = 0.01
 #: The samples per log that :func:`actuator_start` scores (its first ones).
 START_SAMPLES = 6000
 
@@ -269,7 +271,10 @@ def fit_actuator(windows: Sequence[Windows], iterations: int = 20) -> tuple[Tens
     standard errors: ``(lag, delay, lag_std, delay_std)``, or ``None`` without such logs. The
     sensed torque is the actuator's output for the logged commands, so it identifies the actuator
     without the rest of the plant: from :func:`actuator_start`'s grid point, Levenberg–Marquardt
-    on :func:`~torchvm.identify.actuator.applied_torque` (log parameters)."""
+    on :func:`~torchvm.identify.actuator.applied_torque` (log parameters). A value under
+    :data:`RESOLVABLE` times the log's period is reported as 0 (no actuator state for it in a
+    closed loop, and no step-size limit from it). A small lag and a delay trade off: their sum is
+    what a log determines best."""
     start = actuator_start(windows)
     if start is None:
         return None
@@ -278,7 +283,11 @@ def fit_actuator(windows: Sequence[Windows], iterations: int = 20) -> tuple[Tens
     residual = lambda x: _torque_residual(windows, x[:n].exp(), x[n:].exp())  # noqa: E731
     x, r, _, _ = _levenberg_marquardt(residual, x0, iterations)
     std = torch.sqrt(torch.diagonal(_covariance(residual, x, r)).clamp(min=0)) * x.exp()
-    return x[:n].exp(), x[n:].exp(), std[:n], std[n:]
+    # a lag or delay under RESOLVABLE of the log's period is none that the log can tell (log
+    # parameters drift towards 0 along a flat valley): 0, so no actuator state and no step limit
+    values = torch.where(x.exp() < RESOLVABLE * windows[0].period, torch.zeros_like(x), x.exp())
+    lag, delay = values[:n], values[n:]
+    return lag, delay, std[:n], std[n:]
 
 
 def refine(plant: Plant, windows: Sequence[Windows], settings: RefineSettings, prior_std: dict[str, Tensor] | None = None,
