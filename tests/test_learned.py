@@ -75,8 +75,10 @@ def test_learned_spring_force_is_the_gradient_of_its_potential(seed, weights, in
     spring = randomised(LearnedSpring(20.0, dim, (6, 4), length_scale=0.5, seed=seed), seed, weights)
     z = inputs * torch.randn(4, dim, generator=torch.Generator().manual_seed(seed + 2), dtype=torch.float64)
     z.requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda x: _Potential.apply(x, spring), (z,), eps=1e-6 * max(inputs, 1e-2),
-                                    atol=1e-7, rtol=1e-6)
+    eps = 1e-6 * max(inputs, 1e-2)
+    # central differences of V carry a rounding error of about ε|V| / eps (|V| reaches 1e5 here)
+    rounding = 20 * torch.finfo(torch.float64).eps * float(_Potential.apply(z, spring).detach().abs().max()) / eps
+    assert torch.autograd.gradcheck(lambda x: _Potential.apply(x, spring), (z,), eps=eps, atol=1e-7 + rounding, rtol=1e-6)
 
 
 def test_gradcheck_of_the_potential_fails_for_a_wrong_force():
