@@ -38,6 +38,7 @@ import torch
 from experiments.real_panda import DEFAULT, INSTRUMENT, Perturbation, RealPanda
 from torchvm.identify import FitSettings, Log, RefineSettings, identify, load_plant, nominal_plant, predict_torque
 from torchvm.identify.excite import DesignSettings, Fourier, Tracker, design
+from torchvm.identify.report import validation_figure
 from torchvm.io import write_atomic
 from torchvm.rigid import load_robot
 from torchvm.rigid.dynamics import BodyInertias
@@ -420,6 +421,7 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         ident = identify(logs, nominal(), fit, refine, progress=True)
         ident.save(out / "plant", ROOT / "torchvm" / "rigid" / "data" / "panda.urdf")
+        validation_figure(out / "validation.png", ident.plant, Log.load(out / info["logs"]["validation"]), fit, nominal())
         result = {"identify_s": time.perf_counter() - t0, "condition_number": ident.identifiability.condition,
                   "rank": ident.identifiability.rank,
                   **score(ident, perturbation.truth(nominal()), Log.load(out / info["logs"]["validation"]), fit)}

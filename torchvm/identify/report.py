@@ -10,13 +10,13 @@ from pathlib import Path
 import numpy as np
 
 from ..io import save_figure, write_atomic
-from ..plant import JOINT_FIELDS
+from ..plant import JOINT_FIELDS, Plant
 from ..rigid.regressor import PARAMETER_NAMES
 from .fit import FitSettings
 from .log import Log
 from .pipeline import Identification, predict_torque
 
-__all__ = ["write_report", "validation_rmse"]
+__all__ = ["write_report", "validation_rmse", "validation_figure"]
 
 
 def validation_rmse(result: Identification, logs: Sequence[Log], fit: FitSettings = FitSettings()) -> np.ndarray:
@@ -46,7 +46,7 @@ def write_report(folder: str | Path, result: Identification, validation: Sequenc
         lines += ["## Validation (logs not used for fitting)", "", "| joint | torque RMSE [N·m] |", "|---|---|"]
         lines += [f"| {j} | {r:.4f} |" for j, r in zip(robot.joint_names, rmse)]
         lines.append("")
-        paths["figure"] = _figure(folder / "validation.png", result, validation[0], fit)
+        paths["figure"] = validation_figure(folder / "validation.png", result.plant, validation[0], fit)
         lines += ["![predicted against measured torque](validation.png)", ""]
     lines += ["## Joints", "", "| joint | " + " | ".join(f"{f} [{u}]" for f, u in JOINT_FIELDS.items()) + " |",
               "|---" * (len(JOINT_FIELDS) + 1) + "|"]
@@ -68,21 +68,31 @@ def write_report(folder: str | Path, result: Identification, validation: Sequenc
     return paths
 
 
-def _figure(path: Path, result: Identification, log: Log, fit: FitSettings) -> Path:
+def validation_figure(path: Path, plant: Plant, log: Log, fit: FitSettings = FitSettings(),
+                      nominal: Plant | None = None) -> Path:
+    """``path`` (PNG): per joint, the torque measured on ``log`` beside the one ``plant`` predicts
+    (:func:`~torchvm.identify.pipeline.predict_torque`), with its RMSE; ``nominal``: also the
+    prediction of the model it started from, dashed."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    t, predicted, measured = predict_torque(result.plant, log, fit)
-    n = result.plant.nq
+    t, predicted, measured = predict_torque(plant, log, fit)
+    before = predict_torque(nominal, log, fit)[1] if nominal is not None else None
+    n = plant.nq
     fig, axes = plt.subplots(n, 1, figsize=(8, 1.5 * n), sharex=True)
     for j, ax in enumerate(np.atleast_1d(axes)):
         ax.plot(t, measured[:, j], color="0.6", lw=0.6, label="measured")
+        if before is not None:
+            ax.plot(t, before[:, j], color="tab:red", lw=0.8, ls="--", label="nominal model")
         ax.plot(t, predicted[:, j], color="tab:blue", lw=0.9, label="identified model")
         rmse = float(np.sqrt(np.mean((predicted[:, j] - measured[:, j]) ** 2)))
-        ax.set_ylabel(f"{result.plant.robot.joint_names[j]}\n[N·m]", fontsize=8)
-        ax.text(0.99, 0.9, f"RMSE {rmse:.3f} N·m", transform=ax.transAxes, ha="right", va="top", fontsize=8)
+        text = f"RMSE {rmse:.3f} N·m"
+        if before is not None:
+            text += f" (nominal {float(np.sqrt(np.mean((before[:, j] - measured[:, j]) ** 2))):.3f})"
+        ax.set_ylabel(f"{plant.robot.joint_names[j]}\n[N·m]", fontsize=8)
+        ax.text(0.99, 0.9, text, transform=ax.transAxes, ha="right", va="top", fontsize=8)
     np.atleast_1d(axes)[0].legend(fontsize=8, loc="upper left")
     np.atleast_1d(axes)[-1].set_xlabel("time [s]")
     fig.suptitle("Validation log: predicted against measured joint torque")
