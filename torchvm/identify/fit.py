@@ -336,8 +336,11 @@ def consistent_fit(reg: Regression, ident: Identifiability, nominal: Plant, sett
         return (M @ torch.func.jacfwd(unpack)(torch.from_numpy(x))).numpy()
 
     x0 = start_vector(init).numpy()
-    result = least_squares(fun, x0, jac=jac, method="trf", x_scale="jac", xtol=1e-8, ftol=1e-7, gtol=1e-8,
-                           max_nfev=400)
+    # a trial step that overflows (exp of a log-Cholesky coordinate) has an infinite cost, which
+    # the trust region rejects; numpy's overflow warning about it says nothing to the user
+    with np.errstate(over="ignore"):
+        result = least_squares(fun, x0, jac=jac, method="trf", x_scale="jac", xtol=1e-8, ftol=1e-7, gtol=1e-8,
+                               max_nfev=400)
     x = torch.from_numpy(result.x)
     p = unpack(x)
     plant = _plant_of(p, nominal)
