@@ -91,7 +91,7 @@ def excite(perturbation: Perturbation, out: Path, quick: bool) -> dict:
     t0 = time.perf_counter()
     trajectories, info = design(robot, settings, velocity_limits=torch.tensor(VELOCITY))
     design_s = time.perf_counter() - t0
-    write_design(out / "design", "panda", trajectories, info, settings)
+    write_design(out / "design", robot, trajectories, info, settings)
     validation, _ = design(robot, replace(settings, trajectories=1, seed=settings.seed + 5,
                                           iterations=max(settings.iterations // 5, 1)),
                            velocity_limits=torch.tensor(VELOCITY))
@@ -242,12 +242,10 @@ def retune(out: Path, quick: bool) -> dict[str, Path]:
     and, to see what the paper's soft limits still do once the actuators are modelled, the same
     without them (``tuner.limit_weight=0``) on the identified plant and on the nominal model
     (``--quick``: 2 SQP iterations on a 0.3 s horizon, the first run only); the run folders."""
-    plant, _ = load_plant(out / "plant")
-    constants = torch.cat((plant.lag, plant.delay))
-    positive = constants[constants > 0]
+    shortest = load_plant(out / "plant")[0].shortest_time_constant()
     # RK4 is stable on the actuator states for dt < 2.785 τ (torchvm.config.check_actuator_step):
     # the laparoscopy step of 2 ms, or the shortest time constant rounded down to 0.25 ms
-    dt = 2e-3 if not len(positive) else min(2e-3, max(2.5e-4, math.floor(float(positive.min()) / 2.5e-4) * 2.5e-4))
+    dt = 2e-3 if shortest is None else min(2e-3, max(2.5e-4, math.floor(shortest[0] / 2.5e-4) * 2.5e-4))
     runs = {}
     for name, (identified, limits) in RUNS.items():
         if quick and name != "retuned":

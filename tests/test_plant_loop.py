@@ -175,3 +175,23 @@ def test_exogenous_inputs_are_the_forces_the_model_applies():
     torch.testing.assert_close(ex["q_noise"], w[:, loop.channels["n_q"]] * loop._w_n_q)
     torch.testing.assert_close(ex["reference"], w[:, loop.channels["r"]] * loop._w_r)
     assert set(ex) == {"tau", "q_noise", "qd_noise", "reference", "reference_rate"}
+
+
+def test_a_step_too_long_for_the_actuators_is_a_config_error_naming_the_joint():
+    """RK4 on an actuator state of time constant τ is stable for dt < 2.785 τ: a longer
+    integrator.dt is refused before anything runs, naming the joint and the kind of the shortest
+    constant; a shorter one, another method's limit, a plant without actuators and a plain loop pass."""
+    from torchvm.config import ConfigError, check_actuator_step
+
+    plain = two_link_loop()
+    plant = two_link_plant(plain.robot, lag=torch.tensor([4e-3, 2e-3]), delay=torch.tensor([1e-3, 0.0]))
+    assert plant.shortest_time_constant() == (1e-3, "delay", plain.robot.joint_names[0])
+    loop = two_link_loop(plant)
+    with pytest.raises(ConfigError, match=rf"integrator.dt: 0.003 s .*0.001 s \({plain.robot.joint_names[0]}'s delay\)"):
+        check_actuator_step(Integrator(dt=3e-3), loop)
+    check_actuator_step(Integrator(dt=2.5e-3), loop)  # below 2.785 ms
+    with pytest.raises(ConfigError, match="euler"):
+        check_actuator_step(Integrator(method="euler", dt=2.5e-3), loop)  # above 2 ms
+    assert two_link_plant(plain.robot).shortest_time_constant() is None
+    check_actuator_step(Integrator(dt=1.0), two_link_loop(two_link_plant(plain.robot)))
+    check_actuator_step(Integrator(dt=1.0), plain)

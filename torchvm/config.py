@@ -20,6 +20,7 @@ from torch import nn
 
 from torchvm import registry
 from torchvm.metrics import Metric
+from torchvm.plant import Plant
 from torchvm.rollout import Integrator
 from torchvm.signals import Sines
 from torchvm.system import check_system, scenario_buffers
@@ -532,17 +533,15 @@ def check_actuator_step(integrator: Integrator, system: nn.Module) -> None:
     """A closed loop on a plant with actuator states (a lag, a delay) is integrated stably by a
     fixed-step method only with ``dt`` below its stability limit times the shortest time constant:
     :class:`ConfigError` naming ``integrator.dt`` otherwise (rather than a rollout that diverges)."""
-    if not getattr(system, "n_a", 0) or not integrator.fixed_step or integrator.method not in STABLE_STEP:
+    plant = getattr(system, "plant", None)
+    if not isinstance(plant, Plant) or not integrator.fixed_step or integrator.method not in STABLE_STEP:
         return
-    constants = torch.cat((system.plant_lag, system.plant_delay)).detach()
-    positive = constants[constants > 0]
-    if not len(positive):
+    shortest = plant.shortest_time_constant()
+    if shortest is None:
         return
-    tau = float(positive.min())
+    tau, kind, joint = shortest
     limit = STABLE_STEP[integrator.method] * tau
     if integrator.dt >= limit:
-        index = int(torch.argmin(torch.where(constants > 0, constants, torch.full_like(constants, math.inf))))
-        kind, joint = ("lag", "delay")[index // system.n_r], system.robot.joint_names[index % system.n_r]
         raise ConfigError(f"integrator.dt: {integrator.dt:g} s is too long for the plant's actuators: {integrator.method} is "
                           f"stable on a first-order state only for dt < {STABLE_STEP[integrator.method]:g} × its time "
                           f"constant, and the shortest is {tau:.3g} s ({joint}'s {kind}); use integrator.dt < {limit:.3g}")

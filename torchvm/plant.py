@@ -28,6 +28,7 @@ friction torque opposes the motion (``τ_f · q̇ ≥ 0`` for the passive terms)
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -161,6 +162,16 @@ class Plant:
         return self.robot.with_inertials(m, c, I)
 
     # ------------------------------------------------------------------------------ joints
+    def shortest_time_constant(self) -> tuple[float, str, str] | None:
+        """The shortest positive actuator time constant ``(τ [s], "lag" or "delay", joint name)``,
+        or ``None`` when no joint has a lag or a delay (what bounds a fixed step's length)."""
+        constants = torch.stack((self.lag, self.delay)).detach()  # (2, n)
+        if not bool((constants > 0).any()):
+            return None
+        index = int(torch.argmin(torch.where(constants > 0, constants, torch.full_like(constants, math.inf))))
+        kind, joint = divmod(index, self.nq)
+        return float(constants.reshape(-1)[index]), ("lag", "delay")[kind], self.robot.joint_names[joint]
+
     def friction_torque(self, qd: Tensor) -> Tensor:
         """``τ_f`` (..., n) at the joint velocities ``q̇`` (..., n) (module docstring)."""
         v, off = self.viscous.to(qd), self.offset.to(qd)

@@ -46,6 +46,7 @@ from ..rigid.dynamics import crba, gravity_torque, rnea
 from ..rigid.model import RigidBodyModel
 from ..rigid.urdf import load_robot
 from ..rigid.regressor import torque_regressor
+from .fit import independent_columns
 from .log import LogRecorder
 
 __all__ = ["Fourier", "DesignSettings", "design", "base_columns", "condition_number", "Tracker", "write_design",
@@ -142,23 +143,14 @@ def _columns(robot: RigidBodyModel, q: Tensor, qd: Tensor, qdd: Tensor, smoothin
 
 def base_columns(robot: RigidBodyModel, smoothing: float = 0.01, samples: int = 400, seed: int = 0) -> list[int]:
     """The independent columns of :func:`_columns` for ``robot`` (its structural base parameters),
-    from random states: the first of every dependent group (QR with column pivoting)."""
-    from scipy.linalg import qr
-
+    from random states: the first of every dependent group
+    (:func:`~torchvm.identify.fit.independent_columns`)."""
     g = torch.Generator().manual_seed(seed)
     n = robot.nq
     q = robot.lower.clamp(min=-math.pi) + (robot.upper.clamp(max=math.pi) - robot.lower.clamp(min=-math.pi)) * torch.rand(
         samples, n, generator=g, dtype=torch.float64)
     qd, qdd = torch.randn(samples, n, generator=g, dtype=torch.float64), torch.randn(samples, n, generator=g, dtype=torch.float64)
-    A = _columns(robot, q, qd, qdd, smoothing).numpy()
-    norms = np.linalg.norm(A, axis=0)
-    # a column that is zero up to rounding (a first moment along a vertical first axis, ...) is
-    # not a parameter the data can see: scaled to unit norm it would read as an independent one
-    live = np.flatnonzero(norms > 1e-9 * norms.max())
-    W = A[:, live] / norms[live]
-    _, R, piv = qr(W, mode="economic", pivoting=True)
-    d = np.abs(np.diag(R))
-    return sorted(int(live[c]) for c in piv[: int((d > 1e-8 * d[0]).sum())])
+    return independent_columns(_columns(robot, q, qd, qdd, smoothing).numpy(), 1e-8)[0]
 
 
 def condition_number(robot: RigidBodyModel, trajectories: Sequence[Fourier], columns: Sequence[int], samples: int = 200,
@@ -341,12 +333,13 @@ class Tracker:
         return self.recorder.log()
 
 
-def write_design(out: str | Path, robot_source: str, trajectories: Sequence[Fourier], info: dict,
+def write_design(out: str | Path, robot: RigidBodyModel, trajectories: Sequence[Fourier], info: dict,
                  settings: DesignSettings, rate: float = 1000.0) -> dict[str, Path]:
-    """Write ``OUT/excitation.json`` (the trajectories' coefficients, the settings, the limits, the
-    condition number on the design's samples and, as ``condition_at_rate``, on the samples the
-    robot will log at ``rate`` [Hz]: the number that the identification sees, which the design's
-    coarser grid only estimates) and ``OUT/excitation.png`` (the joint positions); atomically.
+    """Write ``OUT/excitation.json`` (the robot's name, the trajectories' coefficients, the
+    settings, the limits, the condition number on the design's samples and, as
+    ``condition_at_rate``, on the samples the robot will log at ``rate`` [Hz]: the number that the
+    identification sees, which the design's coarser grid only estimates) and ``OUT/excitation.png``
+    (the joint positions); atomically.
     :func:`load_design` reads the trajectories back for :class:`Tracker`."""
     import matplotlib
 
@@ -357,11 +350,10 @@ def write_design(out: str | Path, robot_source: str, trajectories: Sequence[Four
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    robot = load_robot(robot_source)
     logged = max(round(settings.period * rate), settings.samples)
     with torch.no_grad():
         denser = float(condition_number(robot, trajectories, info["columns"], logged, settings.smoothing))
-    doc = {"robot": str(robot_source), "settings": dict(settings.__dict__), "condition": info["condition"],
+    doc = {"robot": robot.name, "settings": dict(settings.__dict__), "condition": info["condition"],
            "condition_at_rate": denser, "rate": rate, "violation": info["violation"],
            "base_columns": len(info["columns"]), "limits": info["limits"],
            "trajectories": [tr.to_dict() for tr in trajectories]}
@@ -425,7 +417,7 @@ def main(argv=None) -> int:
                 bar.set_postfix(condition=f"{cond:.1f}", violation=f"{bad:.2g}")
 
             trajectories, info = design(robot, settings, limits, progress)
-        paths = write_design(a.out, a.robot, trajectories, info, settings)
+        paths = write_design(a.out, robot, trajectories, info, settings)
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -45,6 +45,7 @@ from .log import Log, LogError
 from ..plant import Plant, payload_transform
 
 __all__ = ["FitSettings", "Samples", "IdentificationError", "prepare", "regression", "Regression", "identifiability",
+           "independent_columns",
            "Identifiability", "consistent_fit", "column_names"]
 
 
@@ -233,23 +234,33 @@ class Identifiability:
         return " ".join(parts) + (" ..." if int((k.abs() > 1e-12).sum()) > terms else "")
 
 
-def identifiability(reg: Regression, tolerance: float, joints: int) -> Identifiability:
-    """Rank, base parameters, condition number, null space and the weighted least-squares base
-    parameters with their standard errors (module docstring)."""
-    from scipy.linalg import qr, solve_triangular
+def independent_columns(A: np.ndarray, tolerance: float) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """The independent columns of ``A`` (N, P) by QR with column pivoting on the columns scaled to
+    unit norm, the first of every dependent group (a pivot below ``tolerance`` times the first
+    ends them): ``(columns, scale (P,), W)`` with ``W = A / scale``. A column that is zero up to
+    rounding (norm ≤ 1e-9 × the largest: a first moment along a vertical first axis, ...) is a
+    parameter the data cannot see: it gets scale 1 and a zero column in ``W``, where scaled to unit
+    norm its rounding noise would read as an independent column."""
+    from scipy.linalg import qr
 
-    A = (reg.A * reg.weights[:, None]).numpy()
-    b = (reg.b * reg.weights).numpy()
     scale = np.linalg.norm(A, axis=0)
-    # a column that is zero up to rounding is a parameter the data cannot see; scaled to unit norm
-    # its rounding noise would read as an independent column
     dead = scale <= 1e-9 * scale.max()
     scale = np.where(dead, 1.0, scale)
     W = np.where(dead[None, :], 0.0, A / scale)
     _, R, piv = qr(W, mode="economic", pivoting=True)
     diag = np.abs(np.diag(R))
-    rank = int((diag > tolerance * diag[0]).sum())
-    cols = sorted(int(c) for c in piv[:rank])
+    return sorted(int(c) for c in piv[: int((diag > tolerance * diag[0]).sum())]), scale, W
+
+
+def identifiability(reg: Regression, tolerance: float, joints: int) -> Identifiability:
+    """Rank, base parameters, condition number, null space and the weighted least-squares base
+    parameters with their standard errors (module docstring)."""
+    from scipy.linalg import solve_triangular
+
+    A = (reg.A * reg.weights[:, None]).numpy()
+    b = (reg.b * reg.weights).numpy()
+    cols, scale, W = independent_columns(A, tolerance)
+    rank = len(cols)
     # base parameters: W_dep = W_b K_s (scaled); base value β_i = p_i + Σ_d K[i, d] p_d (unscaled)
     Wb = W[:, cols]
     P = W.shape[1]

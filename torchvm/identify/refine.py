@@ -192,26 +192,41 @@ RESOLVABLE = 0.01
 START_SAMPLES = 6000
 
 
+def _torque_errors(windows: Sequence[Windows], lag: Tensor, delay: Tensor, samples: int | None = None) -> list[Tensor]:
+    """The applied minus the sensed torque (N', n) of every log with torque sensors, over its first
+    ``samples`` samples (all by default), in noise units."""
+    out = []
+    for w in windows:
+        if w.tau is None:
+            continue
+        u, tau = w.u[:samples], w.tau[:samples]
+        times = torch.arange(u.shape[0], dtype=u.dtype) * w.period
+        out.append((applied_torque(u, w.period, lag, delay, times) - tau) / w.noise_tau)
+    return out
+
+
+def _torque_residual(windows: Sequence[Windows], lag: Tensor, delay: Tensor) -> Tensor:
+    """:func:`_torque_errors` over every sample, as one residual vector."""
+    return torch.cat([e.reshape(-1) for e in _torque_errors(windows, lag, delay)])
+
+
 def actuator_start(windows: Sequence[Windows]) -> tuple[Tensor, Tensor] | None:
     """Each joint's ``(lag, delay)`` (n,) on :data:`LAG_GRID` × :data:`DELAY_GRID` that best
     explains the sensed torque from the commands (:func:`~torchvm.identify.actuator.applied_torque`
     over the first :data:`START_SAMPLES` samples of every log with torque sensors), or ``None``
-    without such logs. The
-    joints are independent and the search global: Levenberg–Marquardt then starts in the right
-    basin (lag and delay trade off along a valley that a local start rarely leaves)."""
-    sensed = [w for w in windows if w.tau is not None]
-    if not sensed:
+    without such logs. The joints are independent and the search global: Levenberg–Marquardt then
+    starts in the right basin (lag and delay trade off along a valley that a local start rarely
+    leaves)."""
+    if all(w.tau is None for w in windows):
         return None
-    n = sensed[0].u.shape[1]
+    n = windows[0].u.shape[1]
     best = torch.full((n,), math.inf, dtype=torch.float64)
     lag_best, delay_best = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.float64)
     with torch.no_grad():
         for lag in LAG_GRID:
             for delay in DELAY_GRID:
                 lags, delays = torch.full((n,), lag, dtype=torch.float64), torch.full((n,), delay, dtype=torch.float64)
-                cost = sum(((applied_torque(w.u[:START_SAMPLES], w.period, lags, delays,
-                                            torch.arange(min(w.u.shape[0], START_SAMPLES), dtype=w.u.dtype) * w.period)
-                             - w.tau[:START_SAMPLES]) / w.noise_tau).pow(2).sum(0) for w in sensed)
+                cost = sum(e.pow(2).sum(0) for e in _torque_errors(windows, lags, delays, START_SAMPLES))
                 better = cost < best
                 best = torch.where(better, cost, best)
                 lag_best = torch.where(better, lags, lag_best)
@@ -259,13 +274,6 @@ def _covariance(residual, x: Tensor, r: Tensor) -> Tensor:
     return float(r @ r) / max(len(r) - len(x), 1) * torch.linalg.pinv(J.T @ J, hermitian=True)
 
 
-def _torque_residual(windows: Sequence[Windows], lag: Tensor, delay: Tensor) -> Tensor:
-    """The applied minus the sensed torque over every sample of the logs with torque sensors, in
-    noise units."""
-    return torch.cat([((applied_torque(w.u, w.period, lag, delay, torch.arange(w.u.shape[0], dtype=w.u.dtype) * w.period)
-                        - w.tau) / w.noise_tau).reshape(-1) for w in windows if w.tau is not None])
-
-
 def fit_actuator(windows: Sequence[Windows], iterations: int = 20) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
     """The lag and delay (n,) of every joint from the logs with torque sensors alone, with their
     standard errors: ``(lag, delay, lag_std, delay_std)``, or ``None`` without such logs. The
@@ -285,9 +293,9 @@ def fit_actuator(windows: Sequence[Windows], iterations: int = 20) -> tuple[Tens
     std = torch.sqrt(torch.diagonal(_covariance(residual, x, r)).clamp(min=0)) * x.exp()
     # a lag or delay under RESOLVABLE of the log's period is none that the log can tell (log
     # parameters drift towards 0 along a flat valley): 0, so no actuator state and no step limit
-    values = torch.where(x.exp() < RESOLVABLE * windows[0].period, torch.zeros_like(x), x.exp())
-    lag, delay = values[:n], values[n:]
-    return lag, delay, std[:n], std[n:]
+    values = x.exp()
+    values = torch.where(values < RESOLVABLE * windows[0].period, torch.zeros_like(values), values)
+    return values[:n], values[n:], std[:n], std[n:]
 
 
 def refine(plant: Plant, windows: Sequence[Windows], settings: RefineSettings, prior_std: dict[str, Tensor] | None = None,
